@@ -1,0 +1,129 @@
+"""One place for every setting of a run: the paper's values and the documented defaults.
+
+``Config`` is a plain frozen dataclass of Python numbers and strings (hashable, so it
+can be read from TOML and compared); ``simulate.build_model`` turns it into the traced
+pytrees. Static choices (controller, structure, step counts) change the program and
+recompile; the numbers become array leaves.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from exjax.control import CONTROLLERS
+from exjax.trajectory import MODES
+
+STRUCTURES = ("single", "two_rate")
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    # loop structure (static)
+    controller: str = "paper"  # paper | ctc | pd
+    structure: str = "single"  # single: everything at Ts; two_rate: CTC at the substep rate
+    ts: float = 0.1  # control period [s], paper section 5
+    n_sub: int = 10  # plant RK4 substeps per period (10 ms)
+    n_dirs: int = 32  # template directions of the information sets
+    # kinematic control
+    mode: str = "combined"
+    ik_lambda: float = 1e-2
+    # gains and cost (per joint)
+    kp: tuple = (1.0, 1.0, 1.0)
+    kv: tuple = (1.2, 1.2, 1.2)
+    p11: tuple = (3.2, 3.2, 3.2)
+    p12: tuple = (1.12, 1.12, 1.12)
+    p22: tuple = (1.86, 1.86, 1.86)
+    r: tuple = (0.7, 0.5, 0.2)
+    da_limit: float = math.inf  # |delta_a| limit [rad/s^2] (Omega_u of (17)), off by default
+    torque_limit: tuple = (math.inf, math.inf, math.inf)  # [N m], off by default
+    pd_wn: float = 2.0  # PD: natural frequency [rad/s] scaled by D(q0) into torque gains
+    observer_alpha: float = 0.05  # two-rate inner alpha-beta observer
+    observer_beta: float = 0.002
+    observer_vel_bound: float = 0.05  # assumed bound on its velocity error [rad/s]
+    # arm and soil
+    com_fraction: float = 0.5
+    inertia_about: str = "com"
+    friction_scale: float = 1.0
+    width: float = 1.0
+    psi: float = 0.25
+    ground_z: float = -1.8
+    kc_range: tuple = (117600.0, 245000.0)
+    rho_range: tuple = (1600.0, 1900.0)
+    noise_deg: float = 0.5
+    # initial state: |e0| and |e_dot0| bounds (the initial information set)
+    init_e_deg: float = 0.5
+    init_edot_deg: float = 0.5
+    # Omega_eta method (docs/estimator.md)
+    eta_margin: float = 0.5  # relative inflation of the corner evaluation
+    eta_floor: float = 0.05  # absolute inflation [rad/s^2]
+    eta_window: int = 5  # +- periods over which the corner evaluation is maximised
+    # soil profile knots along x [m]
+    knots_x: tuple = (3.5, 4.25, 5.0, 5.75, 6.5, 7.25)
+
+    def validate(self):
+        """Raise ValueError with a one-line reason for any inconsistent setting."""
+        def finite_pos(name, v):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite positive number, got {v!r}")
+
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {self.controller!r}; choose from {', '.join(CONTROLLERS)}")
+        if self.structure not in STRUCTURES:
+            raise ValueError(f"unknown structure {self.structure!r}; choose from {', '.join(STRUCTURES)}")
+        if self.mode not in MODES:
+            raise ValueError(f"unknown digging mode {self.mode!r}; choose from {', '.join(MODES)}")
+        for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn"):
+            finite_pos(name, getattr(self, name))
+        if not isinstance(self.n_sub, int) or self.n_sub < 1:
+            raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
+        for name in ("kc_range", "rho_range"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+                raise ValueError(f"{name} must be an increasing pair of positive numbers, got {(lo, hi)!r}")
+        for name in ("kp", "kv", "p11", "p22", "r"):
+            vals = getattr(self, name)
+            if len(vals) != 3 or not all(math.isfinite(v) and v > 0 for v in vals):
+                raise ValueError(f"{name} must be three finite positive numbers, got {vals!r}")
+        for a, b, c in zip(self.p11, self.p12, self.p22):
+            if not (math.isfinite(b) and a * c - b * b > 0):
+                raise ValueError("each P block [[p11, p12], [p12, p22]] must be positive definite")
+        if not (0 <= self.psi < 10 and math.isfinite(self.psi)):
+            raise ValueError(f"psi must be in [0, 10), got {self.psi!r}")
+        if self.friction_scale < 0 or not math.isfinite(self.friction_scale):
+            raise ValueError("friction_scale must be finite and >= 0")
+        if self.init_e_deg < 0 or self.init_edot_deg < 0 or self.eta_margin < 0 or self.eta_floor < 0:
+            raise ValueError("initial-set widths and eta margins must be >= 0")
+        k = list(self.knots_x)
+        if len(k) < 2 or any(b <= a for a, b in zip(k, k[1:])):
+            raise ValueError("knots_x must be at least two increasing positions")
+        return self
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(10.0 / self.ts))
+
+
+def from_dict(d: dict) -> Config:
+    """Config from a flat mapping (e.g. a TOML table); unknown keys are an error."""
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    out = {}
+    for key, val in d.items():
+        if key not in fields:
+            raise ValueError(f"unknown config key {key!r}")
+        default = fields[key].default
+        if isinstance(default, tuple):
+            if not isinstance(val, (list, tuple)):
+                raise ValueError(f"config key {key!r} must be a list")
+            val = tuple(float(v) for v in val)
+        elif isinstance(default, bool) or isinstance(default, str):
+            if not isinstance(val, type(default)):
+                raise ValueError(f"config key {key!r} must be a {type(default).__name__}")
+        elif isinstance(default, int) and not isinstance(default, bool):
+            if not isinstance(val, int):
+                raise ValueError(f"config key {key!r} must be an integer")
+        elif isinstance(default, float):
+            if not isinstance(val, (int, float)) or isinstance(val, bool):
+                raise ValueError(f"config key {key!r} must be a number")
+            val = float(val)
+        out[key] = val
+    return Config(**out).validate()

@@ -1,0 +1,137 @@
+"""Computed-torque control (6)-(7), its sampled-data error model (14), and the
+guaranteed-cost correction delta_a, the min-max (16)-(17).
+
+With diagonal K_p, K_v and the block-diagonal P of the paper, each joint's (e, e_dot)
+is its own 2-D problem; everything below works per joint on (3, ...) arrays.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+
+from exjax import dynamics as dyn
+from exjax import soil as soil_mod
+from exjax.params import Arm, Soil, pytree_dataclass
+
+CONTROLLERS = ("paper", "ctc", "pd")
+
+
+@pytree_dataclass
+class Gains:
+    """Per-joint gains and cost weights (all (3,)).
+
+    kp, kv: outer-loop gains of a = qdd_d + Kv e_dot + Kp e [1/s^2], [1/s].
+    p11, p12, p22: the 2x2 blocks of P in (16) for each joint.
+    r: the diagonal of R in (16).
+    """
+
+    kp: jnp.ndarray
+    kv: jnp.ndarray
+    p11: jnp.ndarray
+    p12: jnp.ndarray
+    p22: jnp.ndarray
+    r: jnp.ndarray
+
+
+def paper_gains() -> Gains:
+    """P and R of the paper (section 5) with K_p = I, K_v = 1.2 I (MODEL.md inference)."""
+    o = jnp.ones(3)
+    return Gains(kp=o, kv=1.2 * o, p11=3.2 * o, p12=1.12 * o, p22=1.86 * o, r=jnp.array([0.7, 0.5, 0.2]))
+
+
+def lyapunov_p(kp: float, kv: float, q: float) -> np.ndarray:
+    """Continuous Lyapunov solution of A^T P + P A = -q I for one joint's A of (8)."""
+    a = np.array([[0.0, 1.0], [-kp, -kv]])
+    return scipy.linalg.solve_continuous_lyapunov(a.T, -q * np.eye(2))
+
+
+def p_blocks(g: Gains):
+    """(3, 2, 2) per-joint P blocks."""
+    return jnp.stack([jnp.stack([g.p11, g.p12], -1), jnp.stack([g.p12, g.p22], -1)], -2)
+
+
+def zoh_model(ts: float):
+    """Exact one-period model of the single-rate loop, per joint (docs/estimator.md).
+
+    With the commanded acceleration held over Ts, e_{k+1} = F x_k + G (qdd_d(t_k) - a_k)
+    + d_k + w_k: F = [[1, Ts], [0, 1]], G = [Ts^2/2, Ts], w_k the response to
+    eta(s) = a_k - qdd(s). Returns (F (2, 2), G (2,), b(s) on the quadrature grid).
+    """
+    f = np.array([[1.0, ts], [0.0, 1.0]])
+    g = np.array([ts**2 / 2, ts])
+    return f, g
+
+
+def paper_model(kp, kv, ts: float):
+    """A_d = expm(A Ts), B_d = int_0^Ts expm(A s) B ds of (8) -> (14), per joint (3, 2, 2), (3, 2)."""
+    ads, bds = [], []
+    for p, v in zip(np.asarray(kp, float), np.asarray(kv, float)):
+        a = np.array([[0.0, 1.0], [-p, -v]])
+        big = np.zeros((3, 3))
+        big[:2, :2] = a * ts
+        big[1, 2] = ts
+        e = scipy.linalg.expm(big)
+        ads.append(e[:2, :2])
+        bds.append(e[:2, 2])
+    return np.stack(ads), np.stack(bds)
+
+
+def input_response(kp, kv, ts: float, two_rate: bool, n_quad: int = 400):
+    """(3, Q, 2) b(s) at quadrature midpoints: response at Ts to a unit input at time s."""
+    s = (np.arange(n_quad) + 0.5) * ts / n_quad
+    out = []
+    for p, v in zip(np.asarray(kp, float), np.asarray(kv, float)):
+        if two_rate:
+            a = np.array([[0.0, 1.0], [-p, -v]])
+            out.append(np.stack([scipy.linalg.expm(a * (ts - si)) @ np.array([0.0, 1.0]) for si in s]))
+        else:
+            out.append(np.stack([ts - s, np.ones_like(s)], axis=-1))
+    return np.stack(out)
+
+
+def min_max_correction(verts, g_vec, p, r, iters: int = 60, limit=jnp.inf):
+    """Solve min_da max_{z in Z} (z - G da)^T P (z - G da) + r da^2 for one joint, (17).
+
+    Z is a convex polygon given by its vertices (K, 2) (the max of a convex function
+    over Z is at a vertex). All K quadratics share the leading coefficient
+    a = G^T P G + r, so the objective is a da^2 + max_i (c_i - 2 s_i da), convex; its
+    subgradient is monotone and bisection on it converges to the minimiser.
+
+    Returns:
+        (da, bound): the correction and the exact max of the objective over Z at da.
+    """
+    a = g_vec @ p @ g_vec + r
+    s = verts @ (p @ g_vec)  # (K,)
+    c = jnp.einsum("ki,ij,kj->k", verts, p, verts)
+
+    def objective(da):
+        return a * da**2 + jnp.max(c - 2 * s * da)
+
+    lo = jnp.clip(jnp.min(s) / a, -limit, limit)
+    hi = jnp.clip(jnp.max(s) / a, -limit, limit)
+
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        i = jnp.argmax(c - 2 * s * mid)
+        grad = 2 * a * mid - 2 * s[i]
+        return jnp.where(grad > 0, lo, mid), jnp.where(grad > 0, mid, hi)
+
+    lo, hi = jax.lax.fori_loop(0, iters, body, (lo, hi))
+    da = 0.5 * (lo + hi)
+    return da, objective(da)
+
+
+def computed_torque(arm_nom: Arm, soil: Soil, kc_nom, q_hat, qd_hat, acc, payload_nom):
+    """(3,) torque of (7): D^(q^) a + N^(q^, qd^) + tau_L^(q^, qd^), nominal parameters."""
+    d = dyn.mass_matrix(arm_nom, q_hat, payload_nom)
+    n = dyn.bias_forces(arm_nom, q_hat, qd_hat, payload_nom)
+    tl = soil_mod.load_torque(arm_nom, soil, q_hat, qd_hat, kc_nom)
+    return d @ acc + n + tl
+
+
+def pd_torque(arm_nom: Arm, q_meas, e, e_dot, kp_t, kd_t, payload_nom):
+    """(3,) plain PD with gravity compensation (Koivo et al. 1996): G^(q) + Kp e + Kd e_dot."""
+    return dyn.gravity(arm_nom, q_meas, payload_nom) + kp_t * e + kd_t * e_dot

@@ -1,0 +1,62 @@
+"""Planar forward kinematics and Jacobians of the 3-link arm (MODEL.md conventions).
+
+Angles q = (theta2, theta3, theta4) are relative, counter-clockwise positive; the
+absolute link angles are alpha_j = theta2 + ... + theta_j; the tip (bucket teeth) is at
+x = sum_j l_j cos alpha_j, z = sum_j l_j sin alpha_j, the sign convention of the
+paper's H matrix in (10).
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from exjax.params import Arm
+
+
+def _perp(v):
+    """Rotate planar vectors (..., 2) by +90 degrees: d/dq of a point about z."""
+    return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)
+
+
+def link_angles(q):
+    """(3,) absolute link angles alpha [rad] from relative joint angles q [rad]."""
+    return jnp.cumsum(q)
+
+
+def joint_positions(arm: Arm, q):
+    """(4, 2) positions [m] of boom foot, stick joint, bucket joint and teeth."""
+    a = link_angles(q)
+    seg = arm.length[:, None] * jnp.stack([jnp.cos(a), jnp.sin(a)], axis=-1)
+    return jnp.concatenate([jnp.zeros((1, 2), seg.dtype), jnp.cumsum(seg, axis=0)])
+
+
+def tip_position(arm: Arm, q):
+    """(2,) bucket-teeth position [x, z] [m]."""
+    return joint_positions(arm, q)[-1]
+
+
+def tip_jacobian(arm: Arm, q):
+    """(2, 3) d(tip)/dq [m/rad]: column k is ez x (tip - joint_k)."""
+    p = joint_positions(arm, q)
+    return _perp(p[-1] - p[:3]).T
+
+
+def com_positions(arm: Arm, q):
+    """(3, 2) centre-of-mass positions [m] of boom, stick, bucket."""
+    a = link_angles(q) + arm.com_angle
+    p = joint_positions(arm, q)
+    return p[:3] + arm.com_dist[:, None] * jnp.stack([jnp.cos(a), jnp.sin(a)], axis=-1)
+
+
+def com_jacobians(arm: Arm, q):
+    """(3, 2, 3) linear Jacobians of the centres of mass: [link, xz, joint]."""
+    c = com_positions(arm, q)
+    p = joint_positions(arm, q)
+    # d c_i / d q_k = ez x (c_i - p_k) for joints k <= i, zero beyond.
+    cols = _perp(c[:, None, :] - p[None, :3, :])  # (link i, joint k, 2)
+    lower = jnp.tril(jnp.ones((3, 3)))[:, :, None]
+    return jnp.swapaxes(cols * lower, 1, 2)
+
+
+def angular_jacobians():
+    """(3, 3) rows: d(alpha_i)/dq, the planar angular-velocity Jacobian of each link."""
+    return jnp.tril(jnp.ones((3, 3)))

@@ -1,0 +1,131 @@
+"""Information sets of one joint's (e, e_dot) plane, stored as template polygons.
+
+Storage (docs/estimator.md): a convex polygon is kept as its support values h_i in M
+fixed directions n_i (sorted counter-clockwise), always *tight*: h_i is the support
+of the set in n_i. The set {x : n_i . x <= h_i} is then an outer approximation whose
+vertices are the intersections of neighbouring lines. Every operation computes the
+exact support of its exact result in the template directions, so each stored set
+contains the exact set (sound); the only loss is the polygon's wrapping in M fixed
+directions. Shapes are fixed: (M,) per set, (M, 2) for vertices.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from exjax import rfunctions as rf
+
+
+class Template(NamedTuple):
+    """Fixed template directions and the inverses that give the polygon's vertices."""
+
+    normals: jnp.ndarray  # (M, 2)
+    vertex_maps: jnp.ndarray  # (M, 2, 2): inv([n_i; n_{i+1}])
+
+
+def make_template(n_dirs: int, scale: float) -> Template:
+    """Directions evenly spaced in the plane (e, scale * e_dot).
+
+    ``scale`` (a time, e.g. Ts) balances the units of e [rad] and e_dot [rad/s]; the
+    directions include +-e and +-e_dot (n_dirs a multiple of 4) so that the bounding
+    box, and the tracking bound, are read off exactly.
+    """
+    if n_dirs < 8 or n_dirs % 4:
+        raise ValueError("n_dirs must be a multiple of 4, at least 8")
+    phi = 2 * np.pi * np.arange(n_dirs) / n_dirs
+    normals = np.stack([np.cos(phi), np.sin(phi) / scale], axis=-1)
+    pairs = np.stack([normals, np.roll(normals, -1, axis=0)], axis=1)  # (M, 2, 2)
+    return Template(jnp.asarray(normals), jnp.asarray(np.linalg.inv(pairs)))
+
+
+def axis_index(template: Template):
+    """Indices of the +e, +e_dot, -e, -e_dot directions."""
+    m = template.normals.shape[0]
+    return 0, m // 4, m // 2, 3 * m // 4
+
+
+def vertices(template: Template, h):
+    """(M, 2) polygon vertices of tight supports h (M,)."""
+    rhs = jnp.stack([h, jnp.roll(h, -1)], axis=-1)
+    return jnp.einsum("mij,mj->mi", template.vertex_maps, rhs)
+
+
+def support_of_points(template: Template, points, mask=None):
+    """(M,) supports of the convex hull of points (K, 2); masked-out points are ignored."""
+    proj = points @ template.normals.T  # (K, M)
+    if mask is not None:
+        proj = jnp.where(mask[:, None], proj, -jnp.inf)
+    return jnp.max(proj, axis=0)
+
+
+def box_supports(template: Template, lo, hi):
+    """(M,) supports of the box lo <= x <= hi (lo, hi: (2,))."""
+    corners = jnp.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+    return support_of_points(template, corners)
+
+
+def linear_map(template: Template, h, a, shift):
+    """(M,) supports of A X + shift for a tight set X; A: (2, 2), shift: (2,)."""
+    return support_of_points(template, vertices(template, h) @ a.T + shift)
+
+
+def intersect_strip(template: Template, h, lo, hi):
+    """Exact X AND {lo <= e <= hi}, paper (20): supports (M,) and an emptiness flag.
+
+    The vertices of a convex polygon cut by a strip are its vertices inside the strip
+    and the crossings of its edges with the strip's two lines.
+    """
+    v = vertices(template, h)
+    w = jnp.roll(v, -1, axis=0)
+    ev, ew = v[:, 0], w[:, 0]
+    inside = (ev >= lo) & (ev <= hi)
+    cands, masks = [v], [inside]
+    for line in (lo, hi):
+        straddle = (ev - line) * (ew - line) < 0
+        t = jnp.where(straddle, (line - ev) / jnp.where(straddle, ew - ev, 1.0), 0.0)
+        cands.append(v + t[:, None] * (w - v))
+        masks.append(straddle)
+    pts = jnp.concatenate(cands)
+    mask = jnp.concatenate(masks)
+    empty = ~jnp.any(mask)
+    return support_of_points(template, pts, mask), empty
+
+
+def rfunction(template: Template, h, x):
+    """R-function of the template polygon at points x (..., 2): >0 inside, <0 outside."""
+    return rf.convex_polygon(x, template.normals, h)
+
+
+def strip_rfunction(x, lo, hi):
+    """R-function of the measurement strip lo <= e <= hi in the (e, e_dot) plane."""
+    return rf.strip(x, jnp.array([1.0, 0.0]), 0.5 * (lo + hi), 0.5 * (hi - lo))
+
+
+def extent(template: Template, h):
+    """Bounding box of the set: (e_min, e_max, edot_min, edot_max)."""
+    ie, iv, ime, imv = axis_index(template)
+    n = template.normals
+    return h[ime] / n[ime, 0], h[ie] / n[ie, 0], h[imv] / n[imv, 1], h[iv] / n[iv, 1]
+
+
+def segment_integral_supports(template: Template, b_of_s, ts: float, lo, hi, n_quad: int = 400):
+    """(..., M) supports of W = {int_0^Ts b(s) u(s) ds : lo <= u(s) <= hi}, an upper bound.
+
+    The reachable set of a bounded scalar input through b(s) (2,). Its support in
+    direction n is int max(lo n.b, hi n.b) ds; composite midpoint quadrature, then an
+    inflation of 1e-3 relative (the integrand is smooth but for its kink) plus a floor,
+    so the value returned is never below the true support.
+
+    Args:
+        b_of_s: (Q, 2) b evaluated at the Q = n_quad midpoints, as a NumPy array.
+        lo, hi: (...,) input bounds (broadcast).
+    """
+    ds = ts / n_quad
+    proj = jnp.asarray(b_of_s) @ template.normals.T  # (Q, M)
+    lo = jnp.asarray(lo)[..., None, None]
+    hi = jnp.asarray(hi)[..., None, None]
+    val = jnp.sum(jnp.maximum(lo * proj, hi * proj), axis=-2) * ds
+    scale = jnp.sum(jnp.abs(proj), axis=0) * ds * jnp.maximum(jnp.abs(lo[..., 0, :]), jnp.abs(hi[..., 0, :]))
+    return val + 1e-3 * scale + 1e-15

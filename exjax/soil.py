@@ -1,0 +1,77 @@
+"""Digging resistance, paper (3)-(5): Dombrovskij's F_t = k_c b h, F_n = psi F_t, tau_L = J^T F_r.
+
+Signs (docs/assumptions.md A6): ``soil_force`` is the force the soil exerts on the
+teeth; F_t opposes the tip velocity, F_n is normal to it and points out of the soil
+for a drag toward the machine. The load torque tau_L of (1) is what the actuators
+must overcome, tau_L = J^T F_r with F_r = -F_soil, so it enters (1) as tau - tau_L.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from exjax import kinematics as kin
+from exjax.params import Arm, Soil
+
+
+def smooth_relu(x, width):
+    """Softplus of width ``width``: ~max(x, 0), smooth so gradients flow through contact."""
+    return width * jax.nn.softplus(x / width)
+
+
+def cut_depth(soil: Soil, tip):
+    """() cut thickness h [m]: depth of the teeth below the flat ground, smoothly zero above."""
+    return smooth_relu(soil.ground_z - tip[1], soil.depth_smoothing)
+
+
+def soil_profile_value(knots_x, values, x):
+    """Soil property at horizontal tip position x [m], piecewise linear in (knots_x, values).
+
+    Holding the end values outside the knots. This is how k_c and rho_s vary along the cut.
+    """
+    return jnp.interp(x, knots_x, values)
+
+
+def soil_force(soil: Soil, tip, tip_vel, kc):
+    """(2,) Cartesian force of the soil on the teeth [N], paper (3)-(4).
+
+    Args:
+        tip, tip_vel: (2,) teeth position [m] and velocity [m/s].
+        kc: () specific cutting force at this point of the cut [N/m^2].
+    """
+    h = cut_depth(soil, tip)
+    ft = kc * soil.width * h
+    speed2 = tip_vel @ tip_vel
+    # F_t direction: against the velocity, fading smoothly to zero at rest.
+    d = -tip_vel / jnp.sqrt(speed2 + soil.speed_eps**2)
+    n = jnp.stack([-d[1], d[0]])  # d turned by +90 deg: up for a drag toward the machine
+    return ft * d + soil.psi * ft * n
+
+
+def load_torque(arm: Arm, soil: Soil, q, qd, kc):
+    """(3,) joint load torques tau_L = J(q)^T F_r [N m], F_r = -soil_force (paper (5))."""
+    jac = kin.tip_jacobian(arm, q)
+    tip = kin.tip_position(arm, q)
+    return -jac.T @ soil_force(soil, tip, jac @ qd, kc)
+
+
+def payload_rate(soil: Soil, tip, tip_vel, rho):
+    """() dm_s/dt = rho_s b h |v_tip| [kg/s]: the swept soil entering the bucket."""
+    h = cut_depth(soil, tip)
+    speed = jnp.sqrt(tip_vel @ tip_vel + soil.speed_eps**2) - soil.speed_eps
+    return rho * soil.width * h * speed
+
+
+def paper_load_torque(arm: Arm, q, ft, fn, theta_b):
+    """(3,) tau_L in the triangular form of paper (5), an independent reference for tests.
+
+    Delta tau_j = l_j (F_t sin phi_j + F_n cos phi_j), phi_j the angle from link j's axis
+    to the direction of F_t in F_r (phi_4 = theta_b, phi_3 = theta_4 + theta_b,
+    phi_2 = theta_3 + theta_4 + theta_b), F_n of F_r at +90 deg from F_t. The printed
+    paper's signs are not one consistent convention (docs/assumptions.md A6).
+    """
+    th2, th3, th4 = q
+    phi = jnp.stack([th3 + th4 + theta_b, th4 + theta_b, theta_b])
+    dtau = arm.length * (ft * jnp.sin(phi) + fn * jnp.cos(phi))
+    tri = jnp.triu(jnp.ones((3, 3)))
+    return tri @ dtau

@@ -1,0 +1,56 @@
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import dataclasses  # noqa: E402
+
+import jax.numpy as jnp  # noqa: E402
+import pytest  # noqa: E402
+
+from exjax import simulate as sim  # noqa: E402
+from exjax.config import Config  # noqa: E402
+from exjax.params import default_arm  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def arm():
+    return default_arm()
+
+
+@pytest.fixture(scope="session")
+def cfg():
+    # "bucket" mode skips the combined-mode bisection; everything else is the paper's.
+    return Config(mode="bucket")
+
+
+@pytest.fixture(scope="session")
+def model(cfg):
+    return sim.build_model(cfg)
+
+
+@pytest.fixture(scope="session")
+def batched_rollout():
+    """One jitted, vmapped rollout shared by every test (compiles once per spec)."""
+    return jax.jit(jax.vmap(sim.rollout, (None, 0, None)), static_argnums=2)
+
+
+def make_batch(model, n, seed=0, kc_range=None):
+    """n samples with random k_c / rho profiles inside the ranges, random noise keys."""
+    k = model.knots_x.shape[0]
+    keys = jax.random.split(jax.random.key(seed), 4)
+    lo, hi = model.soil.kc_range if kc_range is None else jnp.asarray(kc_range)
+    kc = jax.random.uniform(keys[0], (n, k), minval=lo, maxval=hi)
+    rlo, rhi = model.soil.rho_range
+    rho = jax.random.uniform(keys[1], (n, k), minval=rlo, maxval=rhi)
+    arm_b = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), model.arm_nom)
+    x0 = jax.random.uniform(keys[3], (n, 3, 2), minval=-1, maxval=1) * jnp.deg2rad(0.4)
+    return sim.Sample(arm=arm_b, kc=kc, rho=rho, key=jax.random.split(keys[2], n), x0=x0)
+
+
+@pytest.fixture(scope="session")
+def spec(cfg):
+    return sim.spec_of(cfg)
+
+
+def with_replace(obj, **kw):
+    return dataclasses.replace(obj, **kw)

@@ -1,0 +1,143 @@
+"""Plant invariants (MODEL.md "Plant") against closed forms and independent references."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import exjax
+from exjax import dynamics as dyn
+from exjax import kinematics as kin
+from exjax import simulate as sim
+from exjax import soil as soil_mod
+from exjax.params import default_soil, replace
+
+
+def random_states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    q = rng.uniform([-0.5, -2.5, -2.5], [1.0, -0.3, 0.5], size=(n, 3))
+    qd = rng.normal(size=(n, 3))
+    return jnp.asarray(q), jnp.asarray(qd)
+
+
+def test_public_api_names(arm):
+    q = jnp.array([0.3, -1.2, -1.0])
+    assert exjax.tip_position(arm, q).shape == (2,)
+    assert exjax.tip_jacobian(arm, q).shape == (2, 3)
+    assert exjax.mass_matrix(arm, q).shape == (3, 3)
+    for f in (exjax.coriolis,):
+        assert f(arm, q, q).shape == (3,)
+    assert exjax.gravity(arm, q).shape == (3,)
+    assert exjax.friction(arm, q).shape == (3,)
+    assert exjax.forward_dynamics(arm, q, q, q, q).shape == (3,)
+
+
+def test_tip_matches_convention(arm):
+    q = jnp.array([0.3, -1.2, -1.0])
+    a = np.cumsum(np.asarray(q))
+    l_ = np.asarray(arm.length)
+    expect = [np.sum(l_ * np.cos(a)), np.sum(l_ * np.sin(a))]
+    np.testing.assert_allclose(exjax.tip_position(arm, q), expect, rtol=1e-12)
+    np.testing.assert_allclose(exjax.tip_jacobian(arm, q), jax.jacfwd(exjax.tip_position, 1)(arm, q), rtol=1e-12)
+
+
+def test_mass_matrix_spd(arm):
+    q, _ = random_states(200)
+    for payload in (0.0, 1500.0):
+        d = jax.vmap(exjax.mass_matrix, (None, 0, None))(arm, q, payload)
+        np.testing.assert_allclose(d, jnp.swapaxes(d, 1, 2), atol=1e-9)
+        assert float(jnp.linalg.eigvalsh(d).min()) > 0
+
+
+def test_ddot_minus_2c_skew(arm):
+    q, qd = random_states(50, 1)
+
+    def skew(q, qd):
+        _, d_dot = jax.jvp(lambda x: exjax.mass_matrix(arm, x, 700.0), (q,), (qd,))
+        return d_dot - 2 * dyn.christoffel_matrix(arm, q, qd, 700.0)
+
+    s = jax.vmap(skew)(q, qd)
+    scale = float(jnp.abs(s).max())
+    assert scale > 1.0  # non-trivial
+    np.testing.assert_allclose(s, -jnp.swapaxes(s, 1, 2), atol=1e-9 * scale)
+
+
+def test_gravity_is_gradient_of_potential(arm):
+    q, _ = random_states(20, 2)
+    for payload in (0.0, 900.0):
+        g_ref = jax.vmap(jax.grad(dyn.potential_energy, 1), (None, 0, None))(arm, q, payload)
+        np.testing.assert_allclose(jax.vmap(exjax.gravity, (None, 0, None))(arm, q, payload), g_ref, rtol=1e-10)
+
+
+def test_one_link_closed_form(arm):
+    """Stick and bucket massless (tiny inertia): the boom is a compound pendulum."""
+    one = replace(arm, mass=arm.mass.at[1:].set(0.0), inertia=arm.inertia.at[1:].set(1e-9),
+                  viscous=jnp.zeros(3), coulomb=jnp.zeros(3))
+    m, i, d, g = 1566.0, 14250.6, 5.16 / 2, 9.81
+    for th in (-0.4, 0.2, 1.1):
+        q = jnp.array([th, -1.0, -0.5])
+        qdd = exjax.forward_dynamics(one, q, jnp.zeros(3), jnp.zeros(3), jnp.zeros(3))
+        np.testing.assert_allclose(qdd[0], -m * g * d * np.cos(th) / (i + m * d * d), rtol=1e-6)
+        np.testing.assert_allclose(exjax.mass_matrix(one, q)[0, 0], i + m * d * d, rtol=1e-9)
+
+
+def test_energy_conserved_free_motion(arm):
+    """tau = 0, no friction, no soil: 10 s of RK4 at 1 ms keeps E within 1e-6 of max KE."""
+    free = replace(arm, viscous=jnp.zeros(3), coulomb=jnp.zeros(3))
+
+    def deriv(y):
+        qdd = exjax.forward_dynamics(free, y.q, y.qd, jnp.zeros(3), jnp.zeros(3))
+        return sim.PlantState(y.qd, qdd, jnp.zeros(())), None
+
+    def energy(y):
+        return dyn.kinetic_energy(free, y.q, y.qd) + dyn.potential_energy(free, y.q)
+
+    @jax.jit
+    def run(y0):
+        def body(y, _):
+            y, _ = sim.rk4_step(deriv, y, 1e-3)
+            return y, (energy(y), dyn.kinetic_energy(free, y.q, y.qd))
+
+        return jax.lax.scan(body, y0, None, length=10000)[1]
+
+    y0 = sim.PlantState(jnp.array([0.4, -1.0, -1.0]), jnp.array([0.1, -0.3, 0.5]), jnp.zeros(()))
+    e, ke = run(y0)
+    e0 = energy(y0)
+    drift = float(jnp.abs(e - e0).max() / ke.max())
+    assert float(ke.max()) > 1e4  # the arm really falls and swings
+    assert drift < 1e-6, drift
+
+
+def test_load_torque_equals_paper_triangular_form(arm):
+    soil = default_soil()
+    q = jnp.array([0.28, -1.5, -1.3])
+    tip = exjax.tip_position(arm, q)
+    soil = replace(soil, ground_z=tip[1] + 0.3)  # 0.3 m deep
+    for qd in (jnp.array([0.02, 0.1, -0.2]), jnp.array([-0.05, 0.3, 0.4])):
+        kc = 150000.0
+        tl = soil_mod.load_torque(arm, soil, q, qd, kc)
+        v = exjax.tip_jacobian(arm, q) @ qd
+        speed = float(jnp.linalg.norm(v))
+        h = float(soil_mod.cut_depth(soil, tip))
+        ft = kc * 1.0 * h * speed / np.sqrt(speed**2 + float(soil.speed_eps) ** 2)
+        alpha4 = float(jnp.sum(q))
+        theta_b = np.arctan2(float(v[1]), float(v[0])) - alpha4
+        ref = soil_mod.paper_load_torque(arm, q, ft, 0.25 * ft, theta_b)
+        np.testing.assert_allclose(tl, ref, rtol=1e-10)
+        assert float(jnp.abs(tl).max()) > 1e4
+
+
+def test_friction_opposes_motion(arm):
+    qd = jnp.array([0.3, -0.2, 0.0])
+    f = exjax.friction(arm, qd)
+    assert float(f[0]) > 0 and float(f[1]) < 0 and float(f[2]) == 0.0
+
+
+def test_inertia_about_joint_option():
+    # Table 1 read as inertia about the joint contradicts a mid-link COM (the stick's
+    # 727.7 kg m^2 < 735 kg * 1.295^2 m^2): the option refuses it (docs/assumptions.md).
+    with pytest.raises(ValueError):
+        exjax.default_arm(inertia_about="joint")
+    a = exjax.default_arm(com_fraction=0.3, inertia_about="joint")
+    b = exjax.default_arm(com_fraction=0.3)
+    np.testing.assert_allclose(a.inertia + a.mass * a.com_dist**2, b.inertia)
+    assert kin.com_positions(a, jnp.zeros(3)).shape == (3, 2)
