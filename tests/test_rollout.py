@@ -1,0 +1,97 @@
+"""The closed loop: batching, recompilation, soundness of the sets and of the cost bound."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import make_batch
+
+from exjax import simulate as sim
+from exjax.config import Config
+from exjax.params import replace
+
+
+def as_np(out):
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+@pytest.fixture(scope="module")
+def two_rate():
+    cfg = Config(mode="bucket", structure="two_rate", n_sub=100, kp=(400.0,) * 3, kv=(40.0,) * 3)
+    return sim.build_model(cfg), sim.spec_of(cfg)
+
+
+def test_vmap_equals_loop_of_single_rollouts(two_rate, batched_rollout):
+    # The two-rate loop tracks (the literal 10 Hz loop loses the arm, and a diverging
+    # run amplifies round-off differences between fused batched and single programs).
+    model, spec = two_rate
+    batch = make_batch(model, 3, seed=1)
+    out = as_np(batched_rollout(model, batch, spec))
+    single = jax.jit(sim.rollout, static_argnums=2)
+    for i in range(3):
+        s = jax.tree_util.tree_map(lambda a: a[i], batch)
+        one = as_np(single(model, s, spec))
+        for k in ("q", "tau", "cost_bound", "set_support", "delta_a"):
+            np.testing.assert_allclose(out[k][i], one[k], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+def test_rollout_outputs_and_no_recompile(model, spec, batched_rollout):
+    b1 = make_batch(model, 3, seed=2)
+    out = as_np(batched_rollout(model, b1, spec))
+    n = spec.n_steps
+    assert out["q"].shape == (3, n, 3) and out["tip"].shape == (3, n, 2)
+    for key in ("q_des", "q_meas", "tau", "tau_load", "depth", "payload", "tip_err", "cost", "cost_bound",
+                "contained", "eta_in", "delta_a", "set_support"):
+        assert key in out
+    size = batched_rollout._cache_size()
+    b2 = make_batch(model, 3, seed=3, kc_range=(120000.0, 130000.0))  # new soil values
+    batched_rollout(model, b2, spec)
+    assert batched_rollout._cache_size() == size
+    # the measurement noise stays inside its bound
+    assert np.all(np.abs(out["q_meas"] - out["q"]) <= np.deg2rad(0.5) + 1e-15)
+    # the soil is really cut and the bucket really fills
+    assert out["depth"].max() > 0.3 and out["payload"][:, -1].min() > 300
+
+
+def test_soundness_implication_literal_config(model, spec, batched_rollout):
+    """Whenever every earlier disturbance was inside B_d Omega_eta, the true state is in its set
+    and the realised cost is below its bound. (The literal configuration often breaks the
+    premise: that is a finding reported by the studies, not hidden here.)"""
+    out = as_np(batched_rollout(model, make_batch(model, 8, seed=4), spec))
+    w = out["w_in"].all(axis=-1)
+    premise = np.cumprod(np.concatenate([np.ones((8, 1), bool), w[:, :-1]], 1), axis=1).astype(bool)
+    assert premise.sum() > 8 * 5  # non-trivial: several steps per sample satisfy it
+    assert np.all(out["contained"].all(-1)[premise])
+    ok = premise & w
+    assert np.all(out["cost"].max(-1)[ok] <= out["cost_bound"].max(-1)[ok] * (1 + 1e-9) + 1e-15) or np.all(
+        (out["cost"] <= out["cost_bound"] * (1 + 1e-9) + 1e-15)[ok])
+
+
+def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
+    model, spec = two_rate
+    batch = make_batch(model, 4, seed=5)
+    out = as_np(batched_rollout(model, batch, spec))
+    assert out["w_in"].all(), "disturbances left the stated Omega_eta"
+    assert out["contained"].all()
+    assert np.all(out["cost"] <= out["cost_bound"] * (1 + 1e-9))
+    assert np.rad2deg(np.abs(out["e"]).max()) < 10.0
+    # the guarantee check must catch a deliberately too-small Omega_eta
+    small = replace(model, w_support=model.w_support * 0.01)
+    bad = as_np(batched_rollout(small, batch, spec))
+    assert (~bad["w_in"]).sum() > 0
+    assert (~bad["contained"]).sum() > 0
+
+
+def test_plant_step_convergence():
+    """10 ms RK4 substeps against 1 ms, same controller samples (PD, no noise).
+
+    Over the approach (first 1.5 s, free space) the two agree to well below 0.01 deg.
+    Over the whole dig the literal 10 Hz loops are so far from tracking (tens of degrees)
+    that small integration differences are amplified; docs/assumptions.md states both.
+    """
+    outs = []
+    for n_sub in (10, 100):
+        c = Config(mode="bucket", n_sub=n_sub, controller="pd", noise_deg=1e-9)
+        m = sim.build_model(c)
+        outs.append(as_np(jax.jit(sim.rollout, static_argnums=2)(m, sim.nominal_sample(m), sim.spec_of(c))))
+    diff = np.abs(outs[0]["q"][:15] - outs[1]["q"][:15]).max()
+    assert np.isfinite(diff) and np.rad2deg(diff) < 0.01, np.rad2deg(diff)

@@ -1,0 +1,142 @@
+"""R-functions, template-polygon sets and the min-max correction, against exact references."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from exjax import control as ctl
+from exjax import rfunctions as rf
+from exjax import sets
+
+
+def grid(n=41, r=2.0):
+    g = np.linspace(-r, r, n)
+    return jnp.asarray(np.stack(np.meshgrid(g, g), -1).reshape(-1, 2))
+
+
+@pytest.mark.parametrize("shape", ["box", "ellipse", "polygon", "strip", "half_plane"])
+def test_rfunction_signs_match_exact_membership(shape):
+    x = grid()
+    xn = np.asarray(x)
+    if shape == "box":
+        phi = rf.box(x, jnp.array([-1.0, -0.5]), jnp.array([1.0, 0.5]))
+        inside = (np.abs(xn[:, 0]) < 1) & (np.abs(xn[:, 1]) < 0.5)
+        on = ((np.abs(np.abs(xn[:, 0]) - 1) < 1e-12) & (np.abs(xn[:, 1]) <= 0.5)) | (
+            (np.abs(np.abs(xn[:, 1]) - 0.5) < 1e-12) & (np.abs(xn[:, 0]) <= 1))
+    elif shape == "ellipse":
+        phi = rf.ellipse(x, jnp.zeros(2), jnp.diag(jnp.array([1.0, 0.25])))
+        val = xn[:, 0] ** 2 + xn[:, 1] ** 2 / 0.25
+        inside, on = val < 1 - 1e-12, np.abs(val - 1) < 1e-12
+    elif shape == "polygon":  # triangle x >= -1, y >= -1, x + y <= 0
+        normals = jnp.array([[-1.0, 0.0], [0.0, -1.0], [1.0, 1.0]])
+        phi = rf.convex_polygon(x, normals, jnp.array([1.0, 1.0, 0.0]))
+        s = xn[:, 0] + xn[:, 1]
+        inside = (xn[:, 0] > -1) & (xn[:, 1] > -1) & (s < 0)
+        on = (~inside) & (xn[:, 0] >= -1) & (xn[:, 1] >= -1) & (s <= 1e-12)
+    elif shape == "strip":
+        phi = rf.strip(x, jnp.array([1.0, 0.0]), 0.5, 0.5)
+        inside = (xn[:, 0] > 0) & (xn[:, 0] < 1)
+        on = (np.abs(xn[:, 0]) < 1e-12) | (np.abs(xn[:, 0] - 1) < 1e-12)
+    else:
+        phi = rf.half_plane(x, jnp.array([0.0, 2.0]), 1.0)
+        inside, on = xn[:, 1] < 0.5, np.abs(xn[:, 1] - 0.5) < 1e-12
+    phi = np.asarray(phi)
+    assert on.any() and inside.any() and (~inside & ~on).any()
+    assert np.all(phi[inside] > 0)
+    assert np.all(np.abs(phi[on]) < 1e-9)
+    assert np.all(phi[~inside & ~on] < 0)
+
+
+def test_r_operations_sign_logic():
+    a = jnp.array([1.0, 1.0, -1.0, -1.0, 0.0, 2.0])
+    b = jnp.array([2.0, -1.0, 1.0, -3.0, 1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(rf.r_and(a, b)) > 0, [True, False, False, False, False, False])
+    np.testing.assert_array_equal(np.asarray(rf.r_or(a, b)) > 0, [True, True, True, False, True, True])
+    np.testing.assert_allclose(rf.r_and(a, b)[4:], 0.0, atol=1e-15)
+    np.testing.assert_array_equal(rf.r_not(a), -a)
+    g = jax.grad(lambda u: rf.r_and(u, 0.3))(0.7)
+    assert np.isfinite(g)
+
+
+def random_polygon_points(rng, n=12, scale=(0.02, 0.2)):
+    return rng.normal(size=(n, 2)) * np.asarray(scale)
+
+
+def inside_hull(points, hull_pts):
+    """Exact membership in a convex hull via the half-planes of scipy's ConvexHull."""
+    from scipy.spatial import ConvexHull
+
+    eq = ConvexHull(hull_pts).equations  # a.x + b <= 0 inside
+    return np.all(points @ eq[:, :2].T + eq[:, 2] <= 1e-12, axis=1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_template_operations_are_sound(seed):
+    rng = np.random.default_rng(seed)
+    tmpl = sets.make_template(32, 0.1)
+    pts = random_polygon_points(rng)
+    h = sets.support_of_points(tmpl, jnp.asarray(pts))
+    # outer: every point of the exact hull satisfies the template's half-planes
+    w = rng.dirichlet(np.ones(len(pts)), size=2000)
+    inner = w @ pts
+    assert np.all(np.asarray(sets.rfunction(tmpl, h, jnp.asarray(inner))) >= -1e-12)
+    # linear map + shift
+    a = np.array([[1.0, 0.1], [0.0, 1.0]])
+    c = np.array([0.003, -0.01])
+    h2 = sets.linear_map(tmpl, h, jnp.asarray(a), jnp.asarray(c))
+    assert np.all(np.asarray(sets.rfunction(tmpl, h2, jnp.asarray(inner @ a.T + c))) >= -1e-12)
+    # strip intersection: sound and exact in e
+    lo, hi = np.quantile(pts[:, 0], [0.3, 0.7])
+    h3, empty = sets.intersect_strip(tmpl, h, lo, hi)
+    assert not bool(empty)
+    keep = inner[(inner[:, 0] >= lo) & (inner[:, 0] <= hi)]
+    assert np.all(np.asarray(sets.rfunction(tmpl, h3, jnp.asarray(keep))) >= -1e-12)
+    e_min, e_max, _, _ = sets.extent(tmpl, h3)
+    np.testing.assert_allclose([e_min, e_max], [lo, hi], rtol=1e-9)
+
+
+def test_strip_outside_is_empty():
+    tmpl = sets.make_template(16, 0.1)
+    h = sets.box_supports(tmpl, jnp.array([-1.0, -1.0]), jnp.array([1.0, 1.0]))
+    _, empty = sets.intersect_strip(tmpl, h, 1.5, 2.0)
+    assert bool(empty)
+
+
+def test_template_tightness_on_a_box():
+    tmpl = sets.make_template(32, 0.1)
+    h = sets.box_supports(tmpl, jnp.array([-0.01, -0.1]), jnp.array([0.02, 0.3]))
+    np.testing.assert_allclose(sets.extent(tmpl, h), [-0.01, 0.02, -0.1, 0.3], rtol=1e-9)
+
+
+def test_min_max_against_brute_force():
+    rng = np.random.default_rng(3)
+    p = np.array([[3.2, 1.12], [1.12, 1.86]])
+    g = np.array([0.005, 0.1])
+    for _ in range(5):
+        verts = rng.normal(size=(9, 2)) * [0.05, 0.5]
+        r = rng.uniform(0.001, 0.7)
+        da, bound = ctl.min_max_correction(jnp.asarray(verts), jnp.asarray(g), jnp.asarray(p), r, 60)
+        grid_da = np.linspace(-20, 20, 400001)
+        z = verts[None] - grid_da[:, None, None] * g
+        obj = np.max(np.einsum("nki,ij,nkj->nk", z, p, z), axis=1) + r * grid_da**2
+        assert float(bound) <= obj.min() + 1e-12
+        np.testing.assert_allclose(float(bound), obj.min(), rtol=1e-6)
+        # the reported bound is the exact max over the vertices at the chosen da
+        zc = verts - float(da) * g
+        np.testing.assert_allclose(float(bound), np.max(np.einsum("ki,ij,kj->k", zc, p, zc)) + r * float(da) ** 2)
+
+
+def test_disturbance_set_contains_bang_bang_responses():
+    """W = {int b(s) u(s) ds}: extreme (bang-bang) and random inputs land inside its supports."""
+    tmpl = sets.make_template(32, 0.1)
+    ts, nq = 0.1, 400
+    b = ctl.input_response([1.0] * 3, [1.2] * 3, ts, two_rate=False, n_quad=nq)[0]
+    lo, hi = -3.0, 5.0
+    h = sets.segment_integral_supports(tmpl, b, ts, lo, hi, nq)
+    rng = np.random.default_rng(0)
+    ds = ts / nq
+    us = [np.where(np.arange(nq) < k, hi, lo) for k in range(0, nq + 1, 20)]
+    us += [np.where(np.arange(nq) < k, lo, hi) for k in range(0, nq + 1, 20)]
+    us += list(rng.uniform(lo, hi, size=(50, nq)))
+    w = np.stack([(u[:, None] * b).sum(0) * ds for u in us])
+    assert np.all(np.asarray(sets.rfunction(tmpl, h, jnp.asarray(w))) >= -1e-15)
