@@ -57,6 +57,9 @@ class Config:
     eta_margin: float = 0.5  # relative inflation of the corner evaluation
     eta_floor: float = 0.05  # absolute inflation [rad/s^2]
     eta_window: int = 5  # +- periods over which the corner evaluation is maximised
+    # what the Monte-Carlo samples (may break the controller's assumptions on purpose)
+    sample_range_scale: float = 1.0  # true k_c, rho_s ranges widened about their middle by this factor
+    mass_mismatch: float = 0.0  # true link masses drawn in (1 +- mass_mismatch) x nominal
     # soil profile knots along x [m]
     knots_x: tuple = (3.5, 4.25, 5.0, 5.75, 6.5, 7.25)
 
@@ -93,6 +96,10 @@ class Config:
             raise ValueError("friction_scale must be finite and >= 0")
         if self.init_e_deg < 0 or self.init_edot_deg < 0 or self.eta_margin < 0 or self.eta_floor < 0:
             raise ValueError("initial-set widths and eta margins must be >= 0")
+        if not (math.isfinite(self.sample_range_scale) and self.sample_range_scale > 0):
+            raise ValueError("sample_range_scale must be a finite positive number")
+        if not (math.isfinite(self.mass_mismatch) and 0 <= self.mass_mismatch < 1):
+            raise ValueError("mass_mismatch must be in [0, 1)")
         k = list(self.knots_x)
         if len(k) < 2 or any(b <= a for a, b in zip(k, k[1:])):
             raise ValueError("knots_x must be at least two increasing positions")

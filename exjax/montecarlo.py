@@ -1,0 +1,63 @@
+"""Samplers of the uncertainty (MODEL.md "Soil resistance") and batch reductions.
+
+Each sample is reproducible from the seed and its index alone: its key is
+fold_in(key(seed), index), so any chunking of N gives the same samples.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from exjax import simulate as sim
+from exjax.config import Config
+from exjax.params import replace
+
+
+def _widen(rng, scale):
+    lo, hi = rng
+    mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo) * scale
+    return mid - half, mid + half
+
+
+def sample_one(model: sim.Model, cfg: Config, seed_key, index):
+    """One realisation: k_c and rho_s drawn independently at each knot along the cut
+    (uniform in their, possibly widened, ranges: "varied arbitrarily"), a noise key,
+    the initial error uniform in the initial set, optional mass mismatch."""
+    key = jax.random.fold_in(seed_key, index)
+    k_kc, k_rho, k_noise, k_x0, k_m = jax.random.split(key, 5)
+    n = model.knots_x.shape[0]
+    kc_lo, kc_hi = _widen(cfg.kc_range, cfg.sample_range_scale)
+    r_lo, r_hi = _widen(cfg.rho_range, cfg.sample_range_scale)
+    kc = jax.random.uniform(k_kc, (n,), minval=kc_lo, maxval=kc_hi)
+    rho = jax.random.uniform(k_rho, (n,), minval=r_lo, maxval=r_hi)
+    e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
+    x0 = jax.random.uniform(k_x0, (3, 2), minval=-1.0, maxval=1.0) * jnp.array([e0, v0])
+    scale = 1.0 + cfg.mass_mismatch * jax.random.uniform(k_m, (3,), minval=-1.0, maxval=1.0)
+    arm = replace(model.arm_nom, mass=model.arm_nom.mass * scale, inertia=model.arm_nom.inertia * scale)
+    return sim.Sample(arm=arm, kc=kc, rho=rho, key=k_noise, x0=x0)
+
+
+def reduce_rollout(out, track_tol=1e-9):
+    """Per-sample worst figures (all (...,) or (..., 3)) from a rollout's per-step arrays."""
+    finite = jnp.all(out["finite"], axis=-1)
+    e = jnp.abs(out["e"])
+    ratio = out["cost"] / out["cost_bound"]
+    return dict(
+        finite=finite,
+        max_e=jnp.max(e, axis=-2),  # (3,)
+        track_bound=jnp.max(out["track_bound"], axis=-2),
+        max_tip_err=jnp.max(out["tip_err"], axis=-1),
+        max_cost_ratio=jnp.max(ratio, axis=(-2, -1)),
+        cost_violations=jnp.sum(out["cost"] > out["cost_bound"] * (1 + 1e-9) + 1e-15, axis=(-2, -1)),
+        containment_violations=jnp.sum(~out["contained"], axis=(-2, -1)),
+        eta_violations=jnp.sum(~out["w_in"], axis=(-2, -1)),
+        empty_sets=jnp.sum(out["empty"], axis=(-2, -1)),
+        peak_tau=jnp.max(out["tau_peak"], axis=-2),
+        final_payload=out["payload"][..., -1],
+    )
+
+
+def scenario_epsilon(n: int, beta: float) -> float:
+    """eps with (1 - eps)^N = beta: violation probability bound at confidence 1 - beta."""
+    return float(1.0 - beta ** (1.0 / n)) if n > 0 else float("nan")

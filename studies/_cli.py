@@ -1,0 +1,40 @@
+"""Shared command-line plumbing: one-line errors with exit status 2, device set-up."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own errors: one line, status 2
+        raise CliError(message)
+
+
+def positive_int(text):
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def setup_host_devices():
+    """On CPU, expose one XLA host device per core so the batch can be sharded (before jax import)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+
+
+def run_cli(main, argv=None):
+    try:
+        return main(argv)
+    except CliError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2

@@ -1,0 +1,171 @@
+"""Remake a worst-case report from its saved results, without rerunning.
+
+    python -m studies.report DIR
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import sys
+
+import numpy as np
+
+from studies._cli import CliError, Parser, run_cli
+
+JOINTS = ("boom", "stick", "bucket")
+CUT_DEPTH_M = 0.34  # the paper's 1.2 cm = 3.5 % implies percentages of the cut depth
+
+
+def _stats(x):
+    return dict(max=float(np.max(x)), p99=float(np.percentile(x, 99)), mean=float(np.mean(x)))
+
+
+def summarise(a, cfg, args, model, timing):
+    """summary.json contents from the per-sample arrays."""
+    from exjax.montecarlo import scenario_epsilon
+
+    n = int(a["index"].shape[0])
+    ok = a["finite"].astype(bool)
+    failed = int((~ok).sum())
+    steps = int(model.eta_lo.shape[0])
+    sets_on = cfg.controller != "pd"
+    sel = ok if ok.any() else np.ones_like(ok)
+    track = {j: _stats(np.rad2deg(a["max_e"][sel, i])) for i, j in enumerate(JOINTS)}
+    bound = {j: (float(np.rad2deg(np.nanmax(a["track_bound"][sel, i]))) if sets_on else None)
+             for i, j in enumerate(JOINTS)}
+    checks = n * steps * 3
+    cont_v = int(a["containment_violations"].sum()) if sets_on else 0
+    cost_v = int(a["cost_violations"].sum()) if sets_on else 0
+    eta_v = int(a["eta_violations"].sum()) if sets_on else 0
+    held = sets_on and failed == 0 and cont_v == 0 and cost_v == 0 and eta_v == 0
+    if not sets_on:
+        verdict = "no guarantee claimed (pd controller has no information sets)"
+    elif held:
+        verdict = "guarantee held: no containment, cost or eta-bound violation"
+    else:
+        verdict = (f"guarantee NOT held: {cont_v} containment, {cost_v} cost, {eta_v} eta-bound violations, "
+                   f"{failed} failed samples")
+    return dict(
+        samples=n, seed=args.seed, controller=cfg.controller, structure=cfg.structure, dtype=args.dtype,
+        verdict=verdict, guarantee_held=bool(held),
+        tracking_error_deg=track, tracking_bound_deg=bound,
+        digging_error=dict(max_cm=float(100 * a["max_tip_err"][sel].max()),
+                           max_percent=float(100 * a["max_tip_err"][sel].max() / CUT_DEPTH_M)),
+        cost=dict(max_realised_over_bound=float(np.nanmax(a["max_cost_ratio"][sel])) if sets_on else None,
+                  violations=cost_v, checks=checks if sets_on else 0),
+        containment=dict(checks=checks if sets_on else 0, violations=cont_v),
+        eta_bound=dict(checks=checks if sets_on else 0, violations=eta_v),
+        empty_sets=int(a["empty_sets"].sum()),
+        failed_samples=failed,
+        peak_torque_kNm={j: float(a["peak_tau"][sel, i].max() / 1e3) for i, j in enumerate(JOINTS)},
+        scenario=dict(beta=1e-3, epsilon=scenario_epsilon(n, 1e-3), beta_6=1e-6, epsilon_6=scenario_epsilon(n, 1e-6)),
+        timing=timing,
+        config=dataclasses.asdict(cfg),
+    )
+
+
+def write_report(out_dir: pathlib.Path):
+    import matplotlib.pyplot as plt
+
+    from exjax.report import fig_to_img, page, table
+
+    s = json.loads((out_dir / "summary.json").read_text())
+    a = dict(np.load(out_dir / "samples.npz"))
+    w = dict(np.load(out_dir / "worst.npz"))
+    ok = a["finite"].astype(bool)
+    cls = "good" if s["guarantee_held"] else "bad"
+    sec = [("Verdict", f'<p class="{cls}">{s["verdict"]}</p><p>{s["samples"]} samples, controller '
+                       f'<b>{s["controller"]}</b>, structure <b>{s["structure"]}</b>, seed {s["seed"]}; '
+                       f'{s["failed_samples"]} failed (NaN or diverged) samples, counted and shown, never dropped; '
+                       f'{s["empty_sets"]} empty information sets (data contradicting the bounds).</p>'
+                       + table([["containment", s["containment"]["checks"], s["containment"]["violations"]],
+                                ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
+                                ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]]],
+                               ["check", "checks", "violations"]))]
+    rows = [[j, f'{s["tracking_error_deg"][j]["max"]:.3f}', f'{s["tracking_error_deg"][j]["p99"]:.3f}',
+             f'{s["tracking_error_deg"][j]["mean"]:.3f}',
+             "-" if s["tracking_bound_deg"][j] is None else f'{s["tracking_bound_deg"][j]:.3f}',
+             {"boom": 0.1, "stick": 0.2, "bucket": 1.0}[j]] for j in JOINTS]
+    sec.append(("Tracking error against the guaranteed bound",
+                table(rows, ["joint", "max [deg]", "p99 [deg]", "mean [deg]", "set bound [deg]", "paper [deg]"])
+                + f'<p>Digging error: max {s["digging_error"]["max_cm"]:.2f} cm = {s["digging_error"]["max_percent"]:.1f} % '
+                  f'of the 0.34 m cut (paper: below 1.2 cm, 3.5 %).</p>'))
+    fig, axs = plt.subplots(1, 3, figsize=(11, 3))
+    for i, j in enumerate(JOINTS):
+        axs[i].hist(np.rad2deg(a["max_e"][ok, i]), bins=40)
+        if s["tracking_bound_deg"][j] is not None:
+            axs[i].axvline(s["tracking_bound_deg"][j], color="r", label="guaranteed bound")
+        axs[i].set_title(f"{j}: per-sample max |e| [deg]"), axs[i].legend(fontsize=7)
+    sec.append(("Distributions", fig_to_img(fig)))
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3))
+    if s["cost"]["max_realised_over_bound"] is not None:
+        axs[0].hist(a["max_cost_ratio"][ok], bins=40)
+        axs[0].axvline(1.0, color="r")
+    axs[0].set_title("max realised cost / guaranteed bound")
+    axs[1].hist(100 * a["max_tip_err"][ok], bins=40)
+    axs[1].set_title("digging error [cm]")
+    sec.append(("Cost and digging error", fig_to_img(fig)))
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3))
+    axs[0].scatter(a["kc_mean"][ok] / 1e3, np.rad2deg(a["max_e"][ok, 2]), s=3)
+    axs[0].set_xlabel("mean k_c along the cut [kN/m^2]"), axs[0].set_ylabel("bucket max |e| [deg]")
+    axs[1].scatter(a["rho_mean"][ok], np.rad2deg(a["max_e"][ok, 2]), s=3)
+    axs[1].set_xlabel("mean rho_s [kg/m^3]")
+    corr = [float(np.corrcoef(a[k][ok], a["max_e"][ok, 2])[0, 1]) if ok.sum() > 2 else float("nan")
+            for k in ("kc_mean", "rho_mean")]
+    sec.append(("What drives the worst cases", fig_to_img(fig) +
+                f"<p>Correlation with the bucket's max error: mean k_c {corr[0]:+.2f}, mean rho_s {corr[1]:+.2f}.</p>"))
+    t = w["t"]
+    fig, axs = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
+    for i, j in enumerate(JOINTS):
+        axs[i].plot(t, np.rad2deg(w["e"][:, i]), label="true e")
+        axs[i].plot(t, np.rad2deg(w["track_bound"][:, i]), "r--", lw=0.8, label="set extent")
+        axs[i].plot(t, -np.rad2deg(w["track_bound"][:, i]), "r--", lw=0.8)
+        axs[i].set_ylabel(f"{j} [deg]")
+    axs[0].legend(fontsize=7), axs[0].set_title(f"worst sample #{int(w['worst_index'])} (bucket error)")
+    sec.append(("Worst sample: traces", fig_to_img(fig)))
+    if np.isfinite(w["set_support"]).all():
+        from exjax import sets
+
+        k = int(np.nanargmax(np.abs(w["e"][:, 2])))
+        tmpl = sets.Template(w["normals"], None)
+        fig, axs = plt.subplots(1, 3, figsize=(11, 3))
+        for i, j in enumerate(JOINTS):
+            hh = w["set_support"][k, i]
+            pairs = np.stack([w["normals"], np.roll(w["normals"], -1, 0)], 1)
+            v = np.einsum("mij,mj->mi", np.linalg.inv(pairs), np.stack([hh, np.roll(hh, -1)], -1))
+            v = np.vstack([v, v[:1]])
+            axs[i].plot(np.rad2deg(v[:, 0]), np.rad2deg(v[:, 1]), label="Omega_r")
+            axs[i].plot(np.rad2deg(w["e"][k, i]), np.rad2deg(w["e_dot"][k, i]), "rx", label="true state")
+            axs[i].set_title(f"{j}, t = {t[k]:.1f} s"), axs[i].set_xlabel("e [deg]"), axs[i].set_ylabel("e_dot [deg/s]")
+        axs[0].legend(fontsize=7)
+        del tmpl
+        sec.append(("Worst sample: information sets against the true state (cf. paper Fig. 7)", fig_to_img(fig)))
+    sc = s["scenario"]
+    sec.append(("Scenario reading", table([[s["samples"], sc["beta"], f'{sc["epsilon"]:.3g}'],
+                                           [s["samples"], sc["beta_6"], f'{sc["epsilon_6"]:.3g}']],
+                                          ["N", "beta", "eps"])
+                + "<p>With no violation in N independent samples, P(violation) &gt; eps has confidence at most beta. "
+                  "The set bounds are the guarantee, valid while eta and the noise stay inside their bounds.</p>"))
+    sec.append(("Configuration", "<pre>" + json.dumps(s["config"], indent=1) + "</pre>"))
+    tm = s["timing"]
+    sec.append(("Timing", table([[tm["device"], f'{tm["compile_s"]:.1f}', f'{tm["run_s"]:.1f}',
+                                  f'{tm["samples_per_s"]:.0f}', f'{(tm["total_s"] or 0):.1f}']],
+                                ["device", "compile [s]", "run [s]", "samples/s", "total [s]"])))
+    (out_dir / "report.html").write_text(page("exjax worst-case analysis", sec))
+
+
+def main(argv=None):
+    ap = Parser(prog="python -m studies.report", description=__doc__.splitlines()[0])
+    ap.add_argument("dir", type=pathlib.Path)
+    args = ap.parse_args(argv)
+    for f in ("summary.json", "samples.npz", "worst.npz"):
+        if not (args.dir / f).exists():
+            raise CliError(f"{args.dir / f} is missing: not a worst_case output folder")
+    write_report(args.dir)
+    print(f"wrote {args.dir / 'report.html'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

@@ -1,0 +1,183 @@
+"""Batch Monte-Carlo robustness analysis: does the controller keep its guarantees?
+
+    python -m studies.worst_case [--samples 10000] [--seed 0] [--controller paper|ctc|pd]
+        [--config FILE.toml] [--out reports/worst_case] [--chunk 1000]
+        [--dtype float64|float32] [--resume]
+
+Writes DIR/summary.json, DIR/samples.npz (per-sample worst figures and the
+uncertainty behind them), DIR/worst.npz (traces of the worst sample) and
+DIR/report.html; ``python -m studies.report DIR`` remakes the report.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import pathlib
+import sys
+import time
+
+from studies._cli import CliError, Parser, positive_int, run_cli, setup_host_devices
+
+setup_host_devices()
+
+import jax  # noqa: E402
+
+
+def parse(argv):
+    ap = Parser(prog="python -m studies.worst_case", description=__doc__.splitlines()[0])
+    ap.add_argument("--samples", type=positive_int, default=10000, help="number of Monte-Carlo samples N")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default=None,
+                    help="controller variant (default: the config's, 'paper')")
+    ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML file of exjax.Config keys")
+    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/worst_case"))
+    ap.add_argument("--chunk", type=positive_int, default=1000, help="samples per compiled batch")
+    ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    ap.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run")
+    return ap.parse_args(argv)
+
+
+def load_config(args):
+    from exjax.config import Config, from_dict
+
+    d = {}
+    if args.config is not None:
+        import tomllib
+
+        try:
+            d = tomllib.loads(args.config.read_text())
+        except FileNotFoundError:
+            raise CliError(f"config file not found: {args.config}") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise CliError(f"malformed config file {args.config}: {e}") from None
+        d = d.get("config", d)
+    try:
+        cfg = from_dict(d) if d else Config().validate()
+        if args.controller:
+            cfg = dataclasses.replace(cfg, controller=args.controller).validate()
+    except (ValueError, TypeError) as e:
+        raise CliError(f"bad configuration: {e}") from None
+    return cfg
+
+
+def config_hash(cfg, args):
+    blob = json.dumps([dataclasses.asdict(cfg), args.seed, args.dtype, args.chunk], sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def main(argv=None):
+    args = parse(argv)
+    t_start = time.perf_counter()
+    jax.config.update("jax_enable_x64", args.dtype == "float64")
+    import jax.numpy as jnp
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from exjax import montecarlo as mc
+    from exjax import simulate as sim
+
+    cfg = load_config(args)
+    out_dir = args.out
+    chunk_dir = out_dir / "chunks"
+    h = config_hash(cfg, args)
+    meta_path = chunk_dir / "meta.json"
+    if args.resume:
+        if not meta_path.exists():
+            raise CliError(f"--resume: no interrupted run in {out_dir}")
+        meta = json.loads(meta_path.read_text())
+        if meta.get("hash") != h:
+            raise CliError("--resume: the finished chunks belong to another configuration, seed, dtype or chunk")
+    chunk_dir.mkdir(parents=True, exist_ok=True)
+    if not args.resume:
+        for f in chunk_dir.glob("chunk_*.npz"):
+            f.unlink()
+    meta_path.write_text(json.dumps({"hash": h, "config": dataclasses.asdict(cfg)}, default=str))
+
+    model = sim.build_model(cfg)
+    spec = sim.spec_of(cfg)
+    devices = jax.devices()
+    mesh = Mesh(np.array(devices), ("batch",))
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    seed_key = jax.random.key(args.seed)
+
+    def run_indices(model, idx):
+        def one(i):
+            s = mc.sample_one(model, cfg, seed_key, i)
+            red = mc.reduce_rollout(sim.rollout(model, s, spec))
+            red.update(kc_mean=jnp.mean(s.kc), kc_min=jnp.min(s.kc), rho_mean=jnp.mean(s.rho),
+                       mass_scale=s.arm.mass / model.arm_nom.mass)
+            return red
+
+        return jax.vmap(one)(idx)
+
+    n, chunk = args.samples, min(args.chunk, args.samples)
+    nd = len(devices)
+    padded = int(math.ceil(chunk / nd) * nd)
+    jitted = jax.jit(run_indices)
+    t0 = time.perf_counter()
+    proto = jax.device_put(jnp.arange(padded), sharding)
+    compiled = jitted.lower(model, proto).compile()
+    compile_s = time.perf_counter() - t0
+    starts = list(range(0, n, chunk))
+    run_s = 0.0
+    done = 0
+    try:
+        for ci, s0 in enumerate(starts):
+            s1 = min(s0 + chunk, n)
+            path = chunk_dir / f"chunk_{s0:08d}_{s1:08d}.npz"
+            if path.exists():
+                done += s1 - s0
+                continue
+            idx = np.arange(s0, s0 + padded)
+            idx = np.minimum(idx, s1 - 1)  # pad with the chunk's last sample, dropped below
+            t1 = time.perf_counter()
+            res = compiled(model, jax.device_put(jnp.asarray(idx), sharding))
+            res = {k: np.asarray(v)[: s1 - s0] for k, v in res.items()}
+            run_s += time.perf_counter() - t1
+            np.savez(path, index=np.arange(s0, s1), **res)
+            done += s1 - s0
+            rate = done / max(run_s, 1e-9)
+            print(f"[worst_case] {done}/{n} samples ({ci + 1}/{len(starts)} chunks), "
+                  f"{rate:.0f} samples/s", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun with --resume", file=sys.stderr)
+        return 130
+
+    parts = [dict(np.load(f)) for f in sorted(chunk_dir.glob("chunk_*.npz"))]
+    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    order = np.argsort(arrays["index"])
+    arrays = {k: v[order] for k, v in arrays.items()}
+    if len(arrays["index"]) != n or np.any(arrays["index"] != np.arange(n)):
+        raise CliError("finished chunks do not cover the samples exactly (stale chunk files?)")
+
+    # worst sample's traces (reproducible from seed and index)
+    ok = arrays["finite"]
+    score = np.where(ok, arrays["max_e"][:, 2], -np.inf)
+    worst = int(np.argmax(score)) if ok.any() else 0
+    trace = jax.jit(sim.rollout, static_argnums=2)(model, mc.sample_one(model, cfg, seed_key, worst), spec)
+    trace = {k: np.asarray(v) for k, v in trace.items()}
+
+    timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=n / run_s if run_s > 0 else float("nan"),
+                  device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})",
+                  total_s=None)
+    from studies.report import summarise, write_report
+
+    summary = summarise(arrays, cfg, args, model, timing)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    np.savez(out_dir / "samples.npz", **arrays)
+    np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.eta_lo),
+             eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), **trace)
+    summary["timing"]["total_s"] = time.perf_counter() - t_start
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_report(out_dir)
+    summary["timing"]["total_s"] = time.perf_counter() - t_start
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    v = summary["verdict"]
+    print(f"[worst_case] {v}; report: {out_dir / 'report.html'} ({summary['timing']['total_s']:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))

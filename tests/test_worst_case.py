@@ -1,0 +1,99 @@
+"""The analyser's command line: summary, report, chunking, resume, bad input."""
+import html.parser
+import json
+
+import numpy as np
+import pytest
+
+from studies import report, worst_case
+from studies._cli import run_cli
+
+KEYS = {"samples", "seed", "controller", "tracking_error_deg", "tracking_bound_deg", "digging_error", "cost",
+        "containment", "eta_bound", "failed_samples", "scenario", "timing"}
+
+
+def run(args):
+    return run_cli(worst_case.main, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def four(tmp_path_factory):
+    d = tmp_path_factory.mktemp("wc4")
+    assert run(["--samples", 4, "--chunk", 4, "--out", d, "--seed", 3]) == 0
+    return d
+
+
+def test_summary_keys_and_values(four):
+    s = json.loads((four / "summary.json").read_text())
+    assert KEYS <= set(s)
+    assert s["samples"] == 4 and s["controller"] == "paper"
+    for j in ("boom", "stick", "bucket"):
+        assert set(s["tracking_error_deg"][j]) == {"max", "p99", "mean"}
+    assert s["containment"]["checks"] == 4 * 100 * 3
+    assert 0 < s["scenario"]["epsilon"] < 1
+    assert {"compile_s", "run_s", "samples_per_s", "device"} <= set(s["timing"])
+    a = np.load(four / "samples.npz")
+    assert a["max_e"].shape == (4, 3) and a["kc_mean"].shape == (4,)
+    # failed samples are counted, not dropped
+    assert s["failed_samples"] == int((~a["finite"].astype(bool)).sum())
+    # the literal configuration is reported as not holding when anything was violated
+    if s["containment"]["violations"] or s["eta_bound"]["violations"] or s["failed_samples"]:
+        assert not s["guarantee_held"] and "NOT" in s["verdict"]
+
+
+def test_report_self_contained_html(four):
+    text = (four / "report.html").read_text()
+    assert text.startswith("<!DOCTYPE html>")
+    html.parser.HTMLParser().feed(text)
+    assert "http://" not in text and "https://" not in text
+    assert text.count("data:image/png;base64,") >= 4
+    assert run_cli(report.main, [str(four)]) == 0
+
+
+def test_chunking_gives_the_same_samples_and_summary(tmp_path):
+    # The two-rate loop tracks; the literal 10 Hz loop diverges, and a diverging run
+    # amplifies the round-off differences between batch shapes.
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('structure = "two_rate"\nn_sub = 100\nkp = [400.0, 400.0, 400.0]\nkv = [40.0, 40.0, 40.0]\n')
+    for chunk in (4, 2):
+        assert run(["--samples", 4, "--chunk", chunk, "--out", tmp_path / str(chunk), "--config", cfg]) == 0
+    a, b = np.load(tmp_path / "4" / "samples.npz"), np.load(tmp_path / "2" / "samples.npz")
+    np.testing.assert_array_equal(a["kc_mean"], b["kc_mean"])  # same samples, by seed and index
+    for k in ("max_e", "max_tip_err", "max_cost_ratio"):
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-6)
+    for k in ("containment_violations", "cost_violations", "eta_violations", "finite"):
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_resume_recomputes_only_missing_chunks(tmp_path):
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3]) == 0
+    first = json.loads((tmp_path / "summary.json").read_text())
+    # an interrupted run: one chunk gone; --resume recomputes only that one
+    chunks = sorted((tmp_path / "chunks").glob("chunk_*.npz"))
+    assert len(chunks) == 2
+    chunks[1].unlink()
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--resume"]) == 0
+    again = json.loads((tmp_path / "summary.json").read_text())
+    assert again["tracking_error_deg"] == first["tracking_error_deg"]
+    # resume refuses another configuration
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 4, "--resume"]) == 2
+
+
+@pytest.mark.parametrize("args", [
+    ["--samples", "0"], ["--samples", "-5"], ["--samples", "abc"], ["--controller", "lqr"],
+    ["--config", "/nonexistent.toml"], ["--dtype", "float16"], ["--chunk", "0"],
+])
+def test_bad_input_one_line_exit_2(args, capsys, tmp_path):
+    assert run(args + ["--out", tmp_path]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("body", ["kc_range = [245000.0, 117600.0]", "this is not toml = =",
+                                  "controller = 'nope'", "unknown_key = 1", "ts = nan", "kp = [1.0, -1.0, 1.0]"])
+def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
+    f = tmp_path / "c.toml"
+    f.write_text(body)
+    assert run(["--config", f, "--out", tmp_path / "o"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err
