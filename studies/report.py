@@ -128,18 +128,15 @@ def write_report(out_dir: pathlib.Path):
         from exjax import sets
 
         k = int(np.nanargmax(np.abs(w["e"][:, 2])))
-        tmpl = sets.Template(w["normals"], None)
+        tmpl = sets.Template(w["normals"], w["vertex_maps"])
         fig, axs = plt.subplots(1, 3, figsize=(11, 3))
         for i, j in enumerate(JOINTS):
-            hh = w["set_support"][k, i]
-            pairs = np.stack([w["normals"], np.roll(w["normals"], -1, 0)], 1)
-            v = np.einsum("mij,mj->mi", np.linalg.inv(pairs), np.stack([hh, np.roll(hh, -1)], -1))
+            v = np.asarray(sets.vertices(tmpl, w["set_support"][k, i]))
             v = np.vstack([v, v[:1]])
             axs[i].plot(np.rad2deg(v[:, 0]), np.rad2deg(v[:, 1]), label="Omega_r")
             axs[i].plot(np.rad2deg(w["e"][k, i]), np.rad2deg(w["e_dot"][k, i]), "rx", label="true state")
             axs[i].set_title(f"{j}, t = {t[k]:.1f} s"), axs[i].set_xlabel("e [deg]"), axs[i].set_ylabel("e_dot [deg/s]")
         axs[0].legend(fontsize=7)
-        del tmpl
         sec.append(("Worst sample: information sets against the true state (cf. paper Fig. 7)", fig_to_img(fig)))
     sc = s["scenario"]
     sec.append(("Scenario reading", table([[s["samples"], sc["beta"], f'{sc["epsilon"]:.3g}'],

@@ -168,7 +168,7 @@ def main(argv=None):
     out_dir.mkdir(parents=True, exist_ok=True)
     np.savez(out_dir / "samples.npz", **arrays)
     np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.eta_lo),
-             eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), **trace)
+             eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), vertex_maps=np.asarray(model.vertex_maps), **trace)
     summary["timing"]["total_s"] = time.perf_counter() - t_start
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     write_report(out_dir)

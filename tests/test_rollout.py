@@ -61,9 +61,8 @@ def test_soundness_implication_literal_config(model, spec, batched_rollout):
     premise = np.cumprod(np.concatenate([np.ones((8, 1), bool), w[:, :-1]], 1), axis=1).astype(bool)
     assert premise.sum() > 8 * 5  # non-trivial: several steps per sample satisfy it
     assert np.all(out["contained"].all(-1)[premise])
-    ok = premise & w
-    assert np.all(out["cost"].max(-1)[ok] <= out["cost_bound"].max(-1)[ok] * (1 + 1e-9) + 1e-15) or np.all(
-        (out["cost"] <= out["cost_bound"] * (1 + 1e-9) + 1e-15)[ok])
+    ok = premise & w  # the state was in its set and this step's disturbance in its bound
+    assert np.all((out["cost"] <= out["cost_bound"] * (1 + 1e-9) + 1e-15).all(-1)[ok])
 
 
 def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
