@@ -57,7 +57,7 @@ def zoh_model(ts: float):
 
     With the commanded acceleration held over Ts, e_{k+1} = F x_k + G (qdd_d(t_k) - a_k)
     + d_k + w_k: F = [[1, Ts], [0, 1]], G = [Ts^2/2, Ts], w_k the response to
-    eta(s) = a_k - qdd(s). Returns (F (2, 2), G (2,), b(s) on the quadrature grid).
+    eta(s) = a_k - qdd(s). Returns (F (2, 2), G (2,)).
     """
     f = np.array([[1.0, ts], [0.0, 1.0]])
     g = np.array([ts**2 / 2, ts])

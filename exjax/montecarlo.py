@@ -38,7 +38,7 @@ def sample_one(model: sim.Model, cfg: Config, seed_key, index):
     return sim.Sample(arm=arm, kc=kc, rho=rho, key=k_noise, x0=x0)
 
 
-def reduce_rollout(out, track_tol=1e-9):
+def reduce_rollout(out):
     """Per-sample worst figures (all (...,) or (..., 3)) from a rollout's per-step arrays."""
     finite = jnp.all(out["finite"], axis=-1)
     e = jnp.abs(out["e"])

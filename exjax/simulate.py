@@ -227,11 +227,7 @@ def nominal_sample(model: Model, key=None) -> Sample:
     """Mid-range soil everywhere, zero initial error, the nominal arm."""
     k = model.knots_x.shape[0]
     return Sample(arm=model.arm_nom, kc=jnp.full(k, model.kc_nom), rho=jnp.full(k, model.rho_nom),
-                  key=jr_key(0) if key is None else key, x0=jnp.zeros((3, 2)))
-
-
-def jr_key(seed: int):
-    return jax.random.key(seed)
+                  key=jax.random.key(0) if key is None else key, x0=jnp.zeros((3, 2)))
 
 
 # ---------------------------------------------------------------- plant
@@ -330,7 +326,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         if spec.two_rate:
             c0 = jnp.zeros((3, 2))
         else:
-            c0 = -model.gam * feedback[:, None] + model.d_shift[jnp.minimum(k, spec.n_steps - 1)]
+            c0 = -model.gam * feedback[:, None] + model.d_shift[k]
         w_sup = model.w_support[k]
 
         if use_sets:

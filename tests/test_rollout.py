@@ -1,6 +1,5 @@
 """The closed loop: batching, recompilation, soundness of the sets and of the cost bound."""
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import make_batch
