@@ -91,20 +91,24 @@ def input_response(kp, kv, ts: float, two_rate: bool, n_quad: int = 400):
     return np.stack(out)
 
 
-def min_max_correction(verts, g_vec, p, r, iters: int = 60, limit=jnp.inf):
+def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     """Solve min_da max_{z in Z} (z - G da)^T P (z - G da) + r da^2 for one joint, (17).
 
     Z is a convex polygon given by its vertices (K, 2) (the max of a convex function
     over Z is at a vertex). All K quadratics share the leading coefficient
-    a = G^T P G + r, so the objective is a da^2 + max_i (c_i - 2 s_i da), convex; its
-    subgradient is monotone and bisection on it converges to the minimiser.
+    a = G^T P G + r, so the objective f(da) = a da^2 + max_i (c_i - 2 s_i da) is convex,
+    its minimiser lies in [min s_i / a, max s_i / a] and its subgradient is monotone:
+    bisection on the subgradient shrinks that interval by 2^-iters.
 
     Returns:
-        (da, bound): the correction and the exact max of the objective over Z at da.
+        (da, bound): the correction and the exact max of the objective over Z at da,
+        an upper bound of the cost whatever the accuracy of da.
     """
-    a = g_vec @ p @ g_vec + r
-    s = verts @ (p @ g_vec)  # (K,)
-    c = jnp.einsum("ki,ij,kj->k", verts, p, verts)
+    pg = p @ g_vec
+    a = g_vec @ pg + r
+    x, v = verts[:, 0], verts[:, 1]
+    s = x * pg[0] + v * pg[1]  # (K,)
+    c = p[0, 0] * x * x + 2 * p[0, 1] * x * v + p[1, 1] * v * v
 
     def objective(da):
         return a * da**2 + jnp.max(c - 2 * s * da)

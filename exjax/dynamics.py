@@ -35,8 +35,22 @@ def christoffel_matrix(arm: Arm, q, qd, payload=0.0):
 
 
 def coriolis(arm: Arm, q, qd, payload=0.0):
-    """(3,) the vector C(q, qd) qd [N m]."""
-    return christoffel_matrix(arm, q, qd, payload) @ qd
+    """(3,) the vector C(q, qd) qd [N m], in Newton-Euler form.
+
+    With qdd = 0 each centre of mass has the centripetal acceleration
+    a_i = -sum_{j<i} l_j w_j^2 u(alpha_j) - d_i w_i^2 u(alpha_i + offset_i), w = cumsum(qd),
+    and planar links have no gyroscopic torque, so C qd = sum_i m_i Jv_i^T a_i. This
+    closed form is several times cheaper than differentiating D; tests check it
+    against the Christoffel matrix (``christoffel_matrix(...) @ qd``).
+    """
+    a = kin.link_angles(q)
+    w2 = jnp.cumsum(qd) ** 2
+    unit = lambda ang: jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)  # noqa: E731
+    seg = -(arm.length * w2)[:, None] * unit(a)
+    base = jnp.cumsum(seg, axis=0) - seg  # acceleration of each link's proximal joint
+    acc = base - (arm.com_dist * w2)[:, None] * unit(a + arm.com_angle)
+    m = arm.mass.at[2].add(payload)
+    return jnp.einsum("i,iak,ia->k", m, kin.com_jacobians(arm, q), acc)
 
 
 def potential_energy(arm: Arm, q, payload=0.0):

@@ -71,5 +71,6 @@ def convex_polygon(x, normals, offsets):
         x: (..., 2) points. normals: (m, 2). offsets: (m,).
     """
     norms = jnp.linalg.norm(normals, axis=-1)
-    d = (offsets - x @ normals.T) / norms  # (..., m)
+    proj = x[..., 0:1] * normals[:, 0] + x[..., 1:2] * normals[:, 1]  # length-2 dot, fused on CPU
+    d = (offsets - proj) / norms  # (..., m)
     return r_and_all(d, axis=-1)

@@ -46,15 +46,25 @@ def axis_index(template: Template):
     return 0, m // 4, m // 2, 3 * m // 4
 
 
+def _dot2(points, normals):
+    """(..., K, M) = points (..., K, 2) . normals (M, 2) with the 2-term sum written out.
+
+    Contractions of length 2 as multiply-adds fuse into one loop on CPU; as batched
+    dot products (what vmap makes of a matmul) they cost several times more.
+    """
+    return points[..., :, 0:1] * normals[:, 0] + points[..., :, 1:2] * normals[:, 1]
+
+
 def vertices(template: Template, h):
     """(M, 2) polygon vertices of tight supports h (M,)."""
-    rhs = jnp.stack([h, jnp.roll(h, -1)], axis=-1)
-    return jnp.einsum("mij,mj->mi", template.vertex_maps, rhs)
+    hn = jnp.roll(h, -1)
+    vm = template.vertex_maps
+    return jnp.stack([vm[:, 0, 0] * h + vm[:, 0, 1] * hn, vm[:, 1, 0] * h + vm[:, 1, 1] * hn], axis=-1)
 
 
 def support_of_points(template: Template, points, mask=None):
     """(M,) supports of the convex hull of points (K, 2); masked-out points are ignored."""
-    proj = points @ template.normals.T  # (K, M)
+    proj = _dot2(points, template.normals)  # (K, M)
     if mask is not None:
         proj = jnp.where(mask[:, None], proj, -jnp.inf)
     return jnp.max(proj, axis=0)
@@ -68,14 +78,18 @@ def box_supports(template: Template, lo, hi):
 
 def linear_map(template: Template, h, a, shift):
     """(M,) supports of A X + shift for a tight set X; A: (2, 2), shift: (2,)."""
-    return support_of_points(template, vertices(template, h) @ a.T + shift)
+    v = vertices(template, h)
+    mapped = jnp.stack([a[0, 0] * v[:, 0] + a[0, 1] * v[:, 1], a[1, 0] * v[:, 0] + a[1, 1] * v[:, 1]], -1)
+    return support_of_points(template, mapped + shift)
 
 
 def intersect_strip(template: Template, h, lo, hi):
     """Exact X AND {lo <= e <= hi}, paper (20): supports (M,) and an emptiness flag.
 
     The vertices of a convex polygon cut by a strip are its vertices inside the strip
-    and the crossings of its edges with the strip's two lines.
+    and the crossings of its edges with the strip's two lines; a line crosses a convex
+    polygon's boundary at most twice (once going up in e, once going down), so each
+    line adds two candidate points.
     """
     v = vertices(template, h)
     w = jnp.roll(v, -1, axis=0)
@@ -83,10 +97,12 @@ def intersect_strip(template: Template, h, lo, hi):
     inside = (ev >= lo) & (ev <= hi)
     cands, masks = [v], [inside]
     for line in (lo, hi):
-        straddle = (ev - line) * (ew - line) < 0
-        t = jnp.where(straddle, (line - ev) / jnp.where(straddle, ew - ev, 1.0), 0.0)
-        cands.append(v + t[:, None] * (w - v))
-        masks.append(straddle)
+        t = (line - ev) / jnp.where(ew != ev, ew - ev, 1.0)
+        pts = v + t[:, None] * (w - v)
+        for cross in ((ev < line) & (ew >= line), (ev > line) & (ew <= line)):
+            # at most one edge is selected: a masked sum instead of a (slow) gather
+            cands.append(jnp.sum(jnp.where(cross[:, None], pts, 0.0), axis=0)[None])
+            masks.append(jnp.any(cross)[None])
     pts = jnp.concatenate(cands)
     mask = jnp.concatenate(masks)
     empty = ~jnp.any(mask)

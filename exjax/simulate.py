@@ -7,6 +7,7 @@ returns per-control-step arrays; it ``vmap``s over samples unchanged.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -177,6 +178,18 @@ def eta_bounds(corner_vals, cfg: Config, gains_kp, gains_kv, noise):
     return lo_w - pad, hi_w + pad
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _set_arrays(cfg: Config, arm: Arm, q0, lo, hi):
+    """B_d Omega_eta supports (n, 3, M), the initial set (M,) and D(q0), in one compiled call."""
+    template = _template(cfg)
+    b_s = ctl.input_response(cfg.kp, cfg.kv, cfg.ts, cfg.structure == "two_rate")  # (3, Q, 2) NumPy
+    w_sup = jnp.stack([sets.segment_integral_supports(template, b_s[j], cfg.ts, lo[:, j], hi[:, j])
+                       for j in range(3)], axis=1)
+    e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
+    init = sets.box_supports(template, jnp.array([-e0, -v0]), jnp.array([e0, v0]))
+    return w_sup, init, dyn.mass_matrix(arm, q0, 0.0)
+
+
 def build_model(cfg: Config) -> Model:
     """Everything a rollout needs that does not change per sample (IK, Omega_eta, sets)."""
     cfg.validate()
@@ -184,7 +197,7 @@ def build_model(cfg: Config) -> Model:
     soil = soil_of(cfg)
     ref, idx, _ = reference(cfg, arm)
     q, qd, qdd = ref.q[idx], ref.qd[idx], ref.qdd[idx]
-    kc_nom, rho_nom = jnp.mean(soil.kc_range), jnp.mean(soil.rho_range)
+    kc_nom, rho_nom = jnp.asarray(np.mean(cfg.kc_range)), jnp.asarray(np.mean(cfg.rho_range))
     m_nom = jax.jit(nominal_payload)(arm, soil, rho_nom, ref.q, ref.qd, 1e-3)[idx]
     gains = ctl.Gains(*(jnp.asarray(getattr(cfg, k), float) for k in ("kp", "kv", "p11", "p12", "p22", "r")))
     noise = jnp.full(3, np.deg2rad(cfg.noise_deg))
@@ -203,12 +216,7 @@ def build_model(cfg: Config) -> Model:
         d_shift = np.stack([d_e, d_v], axis=-1)
     corner = jax.jit(eta_corner_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
     lo, hi = eta_bounds(corner, cfg, cfg.kp, cfg.kv, noise)
-    b_s = ctl.input_response(cfg.kp, cfg.kv, ts, two_rate)  # (3, Q, 2)
-    w_sup = jnp.stack([sets.segment_integral_supports(template, b_s[j], ts, lo[:, j], hi[:, j])
-                       for j in range(3)], axis=1)  # (n, 3, M)
-    e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
-    init = sets.box_supports(template, jnp.array([-e0, -v0]), jnp.array([e0, v0]))
-    d0 = dyn.mass_matrix(arm, q[0], 0.0)
+    w_sup, init, d0 = _set_arrays(cfg, arm, q[0], lo, hi)
     wn = cfg.pd_wn
     return Model(
         arm_nom=arm, soil=soil, gains=gains, noise=noise, kc_nom=kc_nom, rho_nom=rho_nom,
@@ -292,7 +300,8 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         y, h_pred, q_meas_prev, obs = carry
         i0 = k * ns
         key_k = jax.random.fold_in(sample.key, k)
-        noise = jax.random.uniform(key_k, (ns, 3), minval=-1.0, maxval=1.0) * model.noise
+        n_noise = ns if spec.two_rate else 1  # single-rate measures once per period
+        noise = jax.random.uniform(key_k, (n_noise, 3), minval=-1.0, maxval=1.0) * model.noise
         q_meas = y.q + noise[0]
         qdes, qddes, qdddes = model.ref_q[i0], model.ref_qd[i0], model.ref_qdd[i0]
         x_true = jnp.stack([qdes - y.q, qddes - y.qd], axis=-1)  # (3, 2)
@@ -334,7 +343,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             verts = jax.vmap(sets.vertices, (None, 0))(tmpl, h0)
             if spec.controller == "paper":
                 da, bound_x = jax.vmap(ctl.min_max_correction, (0, 0, 0, 0, None, None))(
-                    verts, model.gam, p, g.r, 32, model.da_limit)
+                    verts, model.gam, p, g.r, 24, model.da_limit)
             else:
                 da = jnp.zeros(3)
                 bound_x = jnp.max(jnp.einsum("jki,jil,jkl->jk", verts, p, verts), axis=-1)

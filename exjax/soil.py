@@ -28,8 +28,16 @@ def soil_profile_value(knots_x, values, x):
     """Soil property at horizontal tip position x [m], piecewise linear in (knots_x, values).
 
     Holding the end values outside the knots. This is how k_c and rho_s vary along the cut.
+    Written as a sum of hat functions (same values as ``jnp.interp``): with few knots
+    this avoids the search and gather that are slow inside a vmapped plant on CPU.
     """
-    return jnp.interp(x, knots_x, values)
+    x = jnp.clip(x, knots_x[0], knots_x[-1])
+    left = jnp.concatenate([knots_x[:1] - 1.0, knots_x[:-1]])
+    right = jnp.concatenate([knots_x[1:], knots_x[-1:] + 1.0])
+    up = (x - left) / (knots_x - left)
+    down = (right - x) / (right - knots_x)
+    hat = jnp.clip(jnp.minimum(up, down), 0.0, 1.0)
+    return hat @ values
 
 
 def soil_force(soil: Soil, tip, tip_vel, kc):

@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.optimize
 
 from exjax import kinematics as kin
 from exjax.params import Arm
@@ -147,7 +148,7 @@ def mode_gamma(arm: Arm, path: DigPath, mode: str, lam: float = 1e-2, dt: float 
     """(3,) Gamma diagonal for a digging mode (paper 3.1).
 
     "bucket": gamma3 >> gamma4; "stick": gamma4 >> gamma3; "combined": the ratio
-    gamma3/gamma4 is chosen by bisection (in log space) so that the peak angular
+    gamma3/gamma4 is chosen by root finding (Brent, in log space) so that the peak angular
     accelerations (13) of stick and bucket are equal.
     """
     if mode == "bucket":
@@ -165,17 +166,10 @@ def mode_gamma(arm: Arm, path: DigPath, mode: str, lam: float = 1e-2, dt: float 
         return np.log(peak[1] / peak[2])  # stick over bucket
 
     lo, hi = -4.0, 4.0
-    f_lo, f_hi = imbalance(lo), imbalance(hi)
-    if np.sign(f_lo) == np.sign(f_hi):
+    if np.sign(imbalance(lo)) == np.sign(imbalance(hi)):
         raise ValueError("combined mode: no gamma3/gamma4 in [1e-4, 1e4] equalises the peaks")
-    for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        f_mid = imbalance(mid)
-        if np.sign(f_mid) == np.sign(f_lo):
-            lo, f_lo = mid, f_mid
-        else:
-            hi = mid
-    return _combined_gamma(0.5 * (lo + hi))
+    # Brent's method (scipy) needs far fewer IK runs than bisection for the same accuracy.
+    return _combined_gamma(scipy.optimize.brentq(imbalance, lo, hi, xtol=1e-6))
 
 
 def _combined_gamma(log_ratio):

@@ -61,6 +61,14 @@ def test_ddot_minus_2c_skew(arm):
     np.testing.assert_allclose(s, -jnp.swapaxes(s, 1, 2), atol=1e-9 * scale)
 
 
+def test_coriolis_newton_euler_equals_christoffel(arm):
+    q, qd = random_states(50, 5)
+    for payload in (0.0, 1200.0):
+        ne = jax.vmap(exjax.coriolis, (None, 0, 0, None))(arm, q, qd, payload)
+        ch = jax.vmap(lambda a, b: dyn.christoffel_matrix(arm, a, b, payload) @ b)(q, qd)
+        np.testing.assert_allclose(ne, ch, rtol=1e-9, atol=1e-9 * float(jnp.abs(ch).max()))
+
+
 def test_gravity_is_gradient_of_potential(arm):
     q, _ = random_states(20, 2)
     for payload in (0.0, 900.0):
@@ -124,6 +132,14 @@ def test_load_torque_equals_paper_triangular_form(arm):
         ref = soil_mod.paper_load_torque(arm, q, ft, 0.25 * ft, theta_b)
         np.testing.assert_allclose(tl, ref, rtol=1e-10)
         assert float(jnp.abs(tl).max()) > 1e4
+
+
+def test_soil_profile_matches_interp():
+    knots = jnp.array([3.5, 4.25, 5.0, 5.75, 6.5, 7.25])
+    vals = jnp.array([1.2, 2.0, 1.5, 2.4, 1.1, 1.9])
+    x = jnp.linspace(2.0, 9.0, 301)
+    got = jax.vmap(soil_mod.soil_profile_value, (None, None, 0))(knots, vals, x)
+    np.testing.assert_allclose(got, jnp.interp(x, knots, vals), rtol=1e-12)
 
 
 def test_friction_opposes_motion(arm):

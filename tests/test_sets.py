@@ -115,7 +115,7 @@ def test_min_max_against_brute_force():
     for _ in range(5):
         verts = rng.normal(size=(9, 2)) * [0.05, 0.5]
         r = rng.uniform(0.001, 0.7)
-        da, bound = ctl.min_max_correction(jnp.asarray(verts), jnp.asarray(g), jnp.asarray(p), r, 60)
+        da, bound = ctl.min_max_correction(jnp.asarray(verts), jnp.asarray(g), jnp.asarray(p), r)
         grid_da = np.linspace(-20, 20, 400001)
         z = verts[None] - grid_da[:, None, None] * g
         obj = np.max(np.einsum("nki,ij,nkj->nk", z, p, z), axis=1) + r * grid_da**2
