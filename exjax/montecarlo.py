@@ -58,6 +58,45 @@ def reduce_rollout(out):
     )
 
 
+class BatchRunner:
+    """A compiled, sharded batch: samples [s0, s1) of a seed -> per-sample worst figures.
+
+    The batch axis is spread over ``jax.devices()`` (on CPU, one host device per core
+    when the entry point asks XLA for them); one compilation serves every chunk of the
+    same size, padded to a multiple of the device count with the chunk's last sample.
+    """
+
+    def __init__(self, model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, chunk: int):
+        import time
+
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        devices = jax.devices()
+        self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+        self.model = model
+        self.padded = -(-chunk // len(devices)) * len(devices)
+
+        def run(model, idx):
+            def one(i):
+                s = sample_one(model, cfg, seed_key, i)
+                red = reduce_rollout(sim.rollout(model, s, spec))
+                red.update(kc_mean=jnp.mean(s.kc), kc_min=jnp.min(s.kc), rho_mean=jnp.mean(s.rho),
+                           mass_scale=s.arm.mass / model.arm_nom.mass)
+                return red
+
+            return jax.vmap(one)(idx)
+
+        t0 = time.perf_counter()
+        proto = jax.device_put(jnp.arange(self.padded), self.sharding)
+        self.compiled = jax.jit(run).lower(model, proto).compile()
+        self.compile_s = time.perf_counter() - t0
+
+    def __call__(self, s0: int, s1: int):
+        idx = np.minimum(np.arange(s0, s0 + self.padded), s1 - 1)
+        res = self.compiled(self.model, jax.device_put(jnp.asarray(idx), self.sharding))
+        return {k: np.asarray(v)[: s1 - s0] for k, v in res.items()}
+
+
 def scenario_epsilon(n: int, beta: float) -> float:
     """eps with (1 - eps)^N = beta: violation probability bound at confidence 1 - beta."""
     return float(1.0 - beta ** (1.0 / n)) if n > 0 else float("nan")

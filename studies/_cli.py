@@ -32,6 +32,17 @@ def setup_host_devices():
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
 
 
+def enable_compile_cache():
+    """JAX's persistent compilation cache: a second run of the same study skips XLA
+    compilation. EXJAX_CACHE sets the folder; EXJAX_CACHE=off disables it."""
+    import jax
+
+    where = os.environ.get("EXJAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "exjax", "xla"))
+    if where != "off":
+        jax.config.update("jax_compilation_cache_dir", where)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
 def run_cli(main, argv=None):
     try:
         return main(argv)

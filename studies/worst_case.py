@@ -13,12 +13,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import pathlib
 import sys
 import time
 
-from studies._cli import CliError, Parser, positive_int, run_cli, setup_host_devices
+from studies._cli import CliError, Parser, enable_compile_cache, positive_int, run_cli, setup_host_devices
 
 setup_host_devices()
 
@@ -71,9 +70,8 @@ def main(argv=None):
     args = parse(argv)
     t_start = time.perf_counter()
     jax.config.update("jax_enable_x64", args.dtype == "float64")
-    import jax.numpy as jnp
+    enable_compile_cache()
     import numpy as np
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from exjax import montecarlo as mc
     from exjax import simulate as sim
@@ -98,28 +96,10 @@ def main(argv=None):
     model = sim.build_model(cfg)
     spec = sim.spec_of(cfg)
     devices = jax.devices()
-    mesh = Mesh(np.array(devices), ("batch",))
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
     seed_key = jax.random.key(args.seed)
-
-    def run_indices(model, idx):
-        def one(i):
-            s = mc.sample_one(model, cfg, seed_key, i)
-            red = mc.reduce_rollout(sim.rollout(model, s, spec))
-            red.update(kc_mean=jnp.mean(s.kc), kc_min=jnp.min(s.kc), rho_mean=jnp.mean(s.rho),
-                       mass_scale=s.arm.mass / model.arm_nom.mass)
-            return red
-
-        return jax.vmap(one)(idx)
-
     n, chunk = args.samples, min(args.chunk, args.samples)
-    nd = len(devices)
-    padded = int(math.ceil(chunk / nd) * nd)
-    jitted = jax.jit(run_indices)
-    t0 = time.perf_counter()
-    proto = jax.device_put(jnp.arange(padded), sharding)
-    compiled = jitted.lower(model, proto).compile()
-    compile_s = time.perf_counter() - t0
+    runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk)
+    compile_s = runner.compile_s
     starts = list(range(0, n, chunk))
     run_s = 0.0
     done = 0
@@ -130,11 +110,8 @@ def main(argv=None):
             if path.exists():
                 done += s1 - s0
                 continue
-            idx = np.arange(s0, s0 + padded)
-            idx = np.minimum(idx, s1 - 1)  # pad with the chunk's last sample, dropped below
             t1 = time.perf_counter()
-            res = compiled(model, jax.device_put(jnp.asarray(idx), sharding))
-            res = {k: np.asarray(v)[: s1 - s0] for k, v in res.items()}
+            res = runner(s0, s1)
             run_s += time.perf_counter() - t1
             np.savez(path, index=np.arange(s0, s1), **res)
             done += s1 - s0

@@ -1,0 +1,180 @@
+"""The straightforward per-sample NumPy loop a user would otherwise write: the same
+plant (RK4 substeps), measurement, information sets, min-max and computed torque as
+``exjax.simulate.rollout`` (single-rate), one sample at a time, written independently.
+
+It reads only data from the exjax model (desired path, Omega_eta supports, template
+directions); every formula is re-derived here. ``tests/test_numpy_reference.py`` checks
+that both agree over the first steps of a dig, so the speed-up is between two
+implementations of the same computation.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def unit(a):
+    return np.stack([np.cos(a), np.sin(a)], axis=-1)
+
+
+def perp(v):
+    return np.stack([-v[..., 1], v[..., 0]], axis=-1)
+
+
+class Plant:
+    def __init__(self, arm, soil, knots_x):
+        g = lambda a: np.asarray(a, float)  # noqa: E731
+        self.l, self.m, self.inertia = g(arm.length), g(arm.mass), g(arm.inertia)
+        self.d, self.off = g(arm.com_dist), g(arm.com_angle)
+        self.bv, self.bc, self.bs, self.grav = g(arm.viscous), g(arm.coulomb), float(arm.coulomb_speed), float(arm.gravity)
+        self.zg, self.b, self.psi = float(soil.ground_z), float(soil.width), float(soil.psi)
+        self.hw, self.veps = float(soil.depth_smoothing), float(soil.speed_eps)
+        self.kx = g(knots_x)
+
+    def geometry(self, q):
+        a = np.cumsum(q)
+        joints = np.vstack([np.zeros(2), np.cumsum(self.l[:, None] * unit(a), axis=0)])
+        com = joints[:3] + self.d[:, None] * unit(a + self.off)
+        jv = np.zeros((3, 2, 3))
+        for i in range(3):
+            for k in range(i + 1):
+                jv[i, :, k] = perp(com[i] - joints[k])
+        jtip = np.stack([perp(joints[3] - joints[k]) for k in range(3)], axis=1)
+        return a, joints, com, jv, jtip
+
+    def derivative(self, q, qd, ms, tau, kc_k, rho_k):
+        a, joints, com, jv, jtip = self.geometry(q)
+        m = self.m.copy()
+        m[2] += ms
+        dmat = sum(m[i] * jv[i].T @ jv[i] for i in range(3))
+        for i in range(3):
+            w = np.zeros(3)
+            w[: i + 1] = 1.0
+            dmat += self.inertia[i] * np.outer(w, w)
+        om2 = np.cumsum(qd) ** 2
+        seg = -(self.l * om2)[:, None] * unit(a)
+        acc = np.cumsum(seg, axis=0) - seg - (self.d * om2)[:, None] * unit(a + self.off)
+        cor = sum(m[i] * jv[i].T @ acc[i] for i in range(3))
+        grav = self.grav * sum(m[i] * jv[i][1] for i in range(3))
+        fric = self.bv * qd + self.bc * np.tanh(qd / self.bs)
+        tip, v = joints[3], jtip @ qd
+        x = self.hw * np.logaddexp(0.0, (self.zg - tip[1]) / self.hw)  # cut depth h
+        kc = np.interp(tip[0], self.kx, kc_k)
+        rho = np.interp(tip[0], self.kx, rho_k)
+        dvec = -v / np.sqrt(v @ v + self.veps**2)
+        ft = kc * self.b * x
+        f_soil = ft * dvec + self.psi * ft * np.array([-dvec[1], dvec[0]])
+        tl = -jtip.T @ f_soil
+        qdd = np.linalg.solve(dmat, tau - tl - cor - grav - fric)
+        ms_dot = rho * self.b * x * (np.sqrt(v @ v + self.veps**2) - self.veps)
+        return qdd, ms_dot, tl, dmat, cor + grav + fric, x
+
+    def soil_torque(self, q, qd, kc):
+        _, joints, _, _, jtip = self.geometry(q)
+        tip, v = joints[3], jtip @ qd
+        h = self.hw * np.logaddexp(0.0, (self.zg - tip[1]) / self.hw)
+        dvec = -v / np.sqrt(v @ v + self.veps**2)
+        ft = kc * self.b * h
+        return -jtip.T @ (ft * dvec + self.psi * ft * np.array([-dvec[1], dvec[0]]))
+
+
+def template_vertices(normals, h):
+    n2 = np.roll(normals, -1, axis=0)
+    det = normals[:, 0] * n2[:, 1] - normals[:, 1] * n2[:, 0]
+    h2 = np.roll(h, -1)
+    return np.stack([(h * n2[:, 1] - h2 * normals[:, 1]) / det, (normals[:, 0] * h2 - n2[:, 0] * h) / det], -1)
+
+
+def clip_strip(normals, h, lo, hi):
+    """Sutherland-Hodgman clip of the template polygon by lo <= e <= hi, then supports."""
+    poly = list(template_vertices(normals, h))
+    for sign, bound in ((1.0, hi), (-1.0, -lo)):
+        out = []
+        for i in range(len(poly)):
+            p, r = poly[i], poly[(i + 1) % len(poly)]
+            fp, fr = sign * p[0] - bound, sign * r[0] - bound
+            if fp <= 0:
+                out.append(p)
+            if fp * fr < 0:
+                out.append(p + fp / (fp - fr) * (r - p))
+        poly = out
+        if not poly:
+            return None
+    return (np.asarray(poly) @ normals.T).max(axis=0)
+
+
+def min_max(verts, g, p, r, iters=24):
+    a = g @ p @ g + r
+    s = verts @ (p @ g)
+    c = np.einsum("ki,ij,kj->k", verts, p, verts)
+    lo, hi = s.min() / a, s.max() / a
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        i = np.argmax(c - 2 * s * mid)
+        if 2 * a * mid - 2 * s[i] > 0:
+            hi = mid
+        else:
+            lo = mid
+    da = 0.5 * (lo + hi)
+    return da, a * da**2 + np.max(c - 2 * s * da)
+
+
+def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1):
+    """Single-rate 'paper' controller, one sample. noise: (n_steps, 3) [rad].
+
+    Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
+    """
+    g = lambda a: np.asarray(a, float)  # noqa: E731
+    true = Plant(model.arm_nom, model.soil, model.knots_x)
+    nom = true
+    ref_q, ref_qd, ref_qdd = g(model.ref_q), g(model.ref_qd), g(model.ref_qdd)
+    m_nom, d_shift, w_sup = g(model.payload_nom), g(model.d_shift), g(model.w_support)
+    normals, gam = g(model.normals), g(model.gam)
+    kp, kv, r = g(model.gains.kp), g(model.gains.kv), g(model.gains.r)
+    pb = [np.array([[a, b], [b, c]]) for a, b, c in zip(g(model.gains.p11), g(model.gains.p12), g(model.gains.p22))]
+    nz = g(model.noise)
+    kc_nom = float(model.kc_nom)
+    f_mat = np.array([[1.0, ts], [0.0, 1.0]])
+    n_steps = n_steps or d_shift.shape[0]
+    q, qd, ms = ref_q[0] - x0[:, 0], ref_qd[0] - x0[:, 1], 0.0
+    h_pred = [g(model.init_support[j]) for j in range(3)]
+    dt = ts / n_sub
+    qs, das, bounds, sups = [], [], [], []
+    for k in range(n_steps):
+        i0 = k * n_sub
+        q_meas = q + noise[k]
+        e_meas = ref_q[i0] - q_meas
+        x_hat, h_r = np.zeros((3, 2)), []
+        for j in range(3):
+            hr = clip_strip(normals, h_pred[j], e_meas[j] - nz[j], e_meas[j] + nz[j])
+            h_r.append(hr)
+            m4 = len(normals) // 4
+            ext = (-hr[2 * m4], hr[0], -hr[3 * m4] * ts, hr[m4] * ts)  # normals (+-1, 0), (0, +-1/ts)
+            x_hat[j] = 0.5 * (ext[0] + ext[1]), 0.5 * (ext[2] + ext[3])
+        fb = kp * x_hat[:, 0] + kv * x_hat[:, 1]
+        da, bnd = np.zeros(3), np.zeros(3)
+        for j in range(3):
+            c0 = -gam[j] * fb[j] + d_shift[k, j]
+            h0 = (template_vertices(normals, h_r[j]) @ f_mat.T + c0) @ normals.T
+            h0 = h0.max(axis=0) + w_sup[k, j]
+            da[j], bnd[j] = min_max(template_vertices(normals, h0), gam[j], pb[j], r[j])
+            h_pred[j] = h0 - (normals @ gam[j]) * da[j]
+        q_hat, qd_hat = ref_q[i0] - x_hat[:, 0], ref_qd[i0] - x_hat[:, 1]
+        acc = ref_qdd[i0] + fb + da
+        _, _, _, dmat, bias, _ = nom.derivative(q_hat, qd_hat, m_nom[i0], np.zeros(3), kc_k, rho_k)
+        tau = dmat @ acc + bias + nom.soil_torque(q_hat, qd_hat, kc_nom)
+        qs.append(q.copy())
+        das.append(da)
+        bounds.append(bnd)
+        sups.append(np.stack(h_r))
+        for _ in range(n_sub):
+            def f(qq, vv, mm):
+                qdd, mdot, *_ = true.derivative(qq, vv, mm, tau, kc_k, rho_k)
+                return vv, qdd, mdot
+            k1 = f(q, qd, ms)
+            k2 = f(q + dt / 2 * k1[0], qd + dt / 2 * k1[1], ms + dt / 2 * k1[2])
+            k3 = f(q + dt / 2 * k2[0], qd + dt / 2 * k2[1], ms + dt / 2 * k2[2])
+            k4 = f(q + dt * k3[0], qd + dt * k3[1], ms + dt * k3[2])
+            q = q + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            qd = qd + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+            ms = ms + dt / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+    return dict(q=np.array(qs), delta_a=np.array(das), cost_bound=np.array(bounds), set_support=np.array(sups))

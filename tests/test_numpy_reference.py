@@ -1,0 +1,21 @@
+"""An independent NumPy implementation of the single-rate loop agrees with the JAX rollout
+over the approach and the start of the cut (the literal loop later diverges, which
+amplifies round-off)."""
+import jax
+import numpy as np
+from conftest import make_batch
+
+from benchmarks.numpy_baseline import numpy_rollout
+from exjax import simulate as sim
+
+
+def test_numpy_loop_agrees_with_jax_rollout(model, spec):
+    s = jax.tree_util.tree_map(lambda a: a[0], make_batch(model, 1, seed=7))
+    out = {k: np.asarray(v) for k, v in jax.jit(sim.rollout, static_argnums=2)(model, s, spec).items()}
+    noise = out["q_meas"] - out["q"]
+    n = 20
+    ref = numpy_rollout(model, np.asarray(s.kc), np.asarray(s.rho), noise, np.asarray(s.x0), n_steps=n)
+    np.testing.assert_allclose(ref["q"], out["q"][:n], rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(ref["set_support"], out["set_support"][:n], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(ref["cost_bound"], out["cost_bound"][:n], rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(ref["delta_a"], out["delta_a"][:n], rtol=1e-4, atol=1e-9)
