@@ -102,19 +102,18 @@ def clip_strip(normals, h, lo, hi):
     return (np.asarray(poly) @ normals.T).max(axis=0)
 
 
-def min_max(verts, g, p, r, iters=24):
+def min_max(verts, g, p, r):
+    """Exact minimiser by enumeration: the optimum of a da^2 + max_i(c_i - 2 s_i da) is a
+    piece's vertex s_i / a or a crossing of two lines; evaluate all of them."""
     a = g @ p @ g + r
     s = verts @ (p @ g)
     c = np.einsum("ki,ij,kj->k", verts, p, verts)
-    lo, hi = s.min() / a, s.max() / a
-    for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        i = np.argmax(c - 2 * s * mid)
-        if 2 * a * mid - 2 * s[i] > 0:
-            hi = mid
-        else:
-            lo = mid
-    da = 0.5 * (lo + hi)
+    ds = s[:, None] - s[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kinks = ((c[:, None] - c[None, :]) / (2 * ds))[ds != 0]
+    cand = np.concatenate([s / a, kinks])
+    f = a * cand**2 + np.max(c[None, :] - 2 * s[None, :] * cand[:, None], axis=1)
+    da = cand[np.argmin(f)]
     return da, a * da**2 + np.max(c - 2 * s * da)
 
 

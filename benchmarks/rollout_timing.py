@@ -16,7 +16,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
-from exjax.config import Config  # noqa: E402
+from exjax.config import TWO_RATE, Config  # noqa: E402
 
 
 def timed(f, *a):
@@ -31,7 +31,7 @@ def main():
     ap.add_argument("--structure", default="single")
     ap.add_argument("--controller", default="paper")
     args = ap.parse_args()
-    kw = dict(structure="two_rate", n_sub=100, kp=(400.0,) * 3, kv=(40.0,) * 3) if args.structure == "two_rate" else {}
+    kw = TWO_RATE if args.structure == "two_rate" else {}
     cfg = Config(controller=args.controller, **kw)
     model = sim.build_model(cfg)
     spec = sim.spec_of(cfg)

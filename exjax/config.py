@@ -110,6 +110,19 @@ class Config:
         return int(round(10.0 / self.ts))
 
 
+TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_margin=3.0,
+                observer_vel_bound=0.2)
+"""The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13 and A17: CTC on its
+own 1 ms angle samples with a 30 rad/s critically damped loop; the Omega_eta margin and
+the observer's velocity-error bound chosen on a 16-sample pilot (seed 0) so that no
+disturbance left its bound there, then validated on fresh samples (README)."""
+
+
+def two_rate_config(**changes) -> Config:
+    """Config of the two-rate structure with its documented defaults (TWO_RATE)."""
+    return dataclasses.replace(Config(**TWO_RATE), **changes).validate()
+
+
 def from_dict(d: dict) -> Config:
     """Config from a flat mapping (e.g. a TOML table); unknown keys are an error."""
     fields = {f.name: f for f in dataclasses.fields(Config)}

@@ -64,31 +64,33 @@ def zoh_model(ts: float):
     return f, g
 
 
-def paper_model(kp, kv, ts: float):
-    """A_d = expm(A Ts), B_d = int_0^Ts expm(A s) B ds of (8) -> (14), per joint (3, 2, 2), (3, 2)."""
-    ads, bds = [], []
-    for p, v in zip(np.asarray(kp, float), np.asarray(kv, float)):
-        a = np.array([[0.0, 1.0], [-p, -v]])
-        big = np.zeros((3, 3))
-        big[:2, :2] = a * ts
-        big[1, 2] = ts
-        e = scipy.linalg.expm(big)
-        ads.append(e[:2, :2])
-        bds.append(e[:2, 2])
-    return np.stack(ads), np.stack(bds)
+def design_model(kp, kv, ts: float, two_rate: bool, n_quad: int = 400):
+    """Per-joint design model x_{k+1} = Phi x_k + ... - Gam delta_a + w_k and the input
+    response b(s) that maps eta(s) into w_k. Differentiable in (kp, kv).
 
+    Single-rate: Phi = F, Gam = G of ``zoh_model`` and b(s) = (Ts - s, 1).
+    Two-rate: the paper's A_d = expm(A Ts), B_d = int_0^Ts expm(A s) B ds of (8) -> (14),
+    and b(s) = expm(A (Ts - s)) B.
 
-def input_response(kp, kv, ts: float, two_rate: bool, n_quad: int = 400):
-    """(3, Q, 2) b(s) at quadrature midpoints: response at Ts to a unit input at time s."""
-    s = (np.arange(n_quad) + 0.5) * ts / n_quad
-    out = []
-    for p, v in zip(np.asarray(kp, float), np.asarray(kv, float)):
-        if two_rate:
-            a = np.array([[0.0, 1.0], [-p, -v]])
-            out.append(np.stack([scipy.linalg.expm(a * (ts - si)) @ np.array([0.0, 1.0]) for si in s]))
-        else:
-            out.append(np.stack([ts - s, np.ones_like(s)], axis=-1))
-    return np.stack(out)
+    Returns:
+        phi (3, 2, 2), gam (3, 2), b_s (3, Q, 2) at the Q = n_quad quadrature midpoints.
+    """
+    s = (jnp.arange(n_quad) + 0.5) * ts / n_quad
+    if not two_rate:
+        f, g = zoh_model(ts)
+        b = jnp.stack([ts - s, jnp.ones_like(s)], axis=-1)
+        return (jnp.broadcast_to(jnp.asarray(f), (3, 2, 2)), jnp.broadcast_to(jnp.asarray(g), (3, 2)),
+                jnp.broadcast_to(b, (3, n_quad, 2)))
+    kp, kv = jnp.asarray(kp, float), jnp.asarray(kv, float)
+
+    def one(p, v):
+        a = jnp.array([[0.0, 1.0], [-p, -v]])
+        big = jnp.zeros((3, 3)).at[:2, :2].set(a * ts).at[1, 2].set(ts)
+        e = jax.scipy.linalg.expm(big)
+        b = jax.vmap(lambda si: jax.scipy.linalg.expm(a * (ts - si))[:, 1])(s)
+        return e[:2, :2], e[:2, 2], b
+
+    return jax.vmap(one)(kp, kv)
 
 
 def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
@@ -124,7 +126,21 @@ def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
         return jnp.where(grad > 0, lo, mid), jnp.where(grad > 0, mid, hi)
 
     lo, hi = jax.lax.fori_loop(0, iters, body, (lo, hi))
-    da = 0.5 * (lo + hi)
+    # Polish: the minimiser is the vertex of an active piece (da = s_i / a) or the kink
+    # of two lines (c_i - c_j) / (2 (s_i - s_j)). Recomputing it from the active indices
+    # found at the bracket's ends makes da exact and gives it a useful gradient
+    # (implicit differentiation of the optimality condition; the bisection's own
+    # iterates carry none).
+    i_hi = jax.lax.stop_gradient(jnp.argmax(c - 2 * s * hi))
+    i_lo = jax.lax.stop_gradient(jnp.argmax(c - 2 * s * lo))
+    ds = s[i_hi] - s[i_lo]
+    kink = (c[i_hi] - c[i_lo]) / (2 * jnp.where(ds != 0, ds, 1.0))
+    same = (i_hi == i_lo) | (ds == 0)
+    da = jnp.where(same, s[i_hi] / a, kink)
+    # guard: fall back to the bracket midpoint if round-off put the formula outside it
+    mid = 0.5 * (lo + hi)
+    da = jnp.where((da >= lo - 1e-12 * (1 + jnp.abs(lo))) & (da <= hi + 1e-12 * (1 + jnp.abs(hi))), da, mid)
+    da = jnp.clip(da, -limit, limit)
     return da, objective(da)
 
 

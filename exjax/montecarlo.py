@@ -41,6 +41,10 @@ def sample_one(model: sim.Model, cfg: Config, seed_key, index):
 def reduce_rollout(out):
     """Per-sample worst figures (all (...,) or (..., 3)) from a rollout's per-step arrays."""
     finite = jnp.all(out["finite"], axis=-1)
+    # premise of the guarantee at step k: every earlier disturbance inside its bound
+    w_all = jnp.all(out["w_in"], axis=-1)
+    premise = jnp.cumprod(jnp.concatenate([jnp.ones_like(w_all[..., :1]), w_all[..., :-1]], axis=-1), axis=-1) > 0
+    cost_bad = out["cost"] > out["cost_bound"] * (1 + 1e-9) + 1e-15
     e = jnp.abs(out["e"])
     ratio = out["cost"] / out["cost_bound"]
     return dict(
@@ -49,8 +53,12 @@ def reduce_rollout(out):
         track_bound=jnp.max(out["track_bound"], axis=-2),
         max_tip_err=jnp.max(out["tip_err"], axis=-1),
         max_cost_ratio=jnp.max(ratio, axis=(-2, -1)),
-        cost_violations=jnp.sum(out["cost"] > out["cost_bound"] * (1 + 1e-9) + 1e-15, axis=(-2, -1)),
+        cost_violations=jnp.sum(cost_bad, axis=(-2, -1)),
         containment_violations=jnp.sum(~out["contained"], axis=(-2, -1)),
+        # soundness proper: violations while the assumptions had held (must be zero)
+        containment_violations_premise=jnp.sum(~out["contained"] & premise[..., None], axis=(-2, -1)),
+        cost_violations_premise=jnp.sum(cost_bad & (premise & w_all)[..., None], axis=(-2, -1)),
+        premise_steps=jnp.sum(premise, axis=-1),
         eta_violations=jnp.sum(~out["w_in"], axis=(-2, -1)),
         empty_sets=jnp.sum(out["empty"], axis=(-2, -1)),
         peak_tau=jnp.max(out["tau_peak"], axis=-2),

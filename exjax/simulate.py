@@ -57,6 +57,8 @@ class Model:
     gam: jnp.ndarray  # (3, 2) design-model input vector per joint
     eta_lo: jnp.ndarray  # (n_steps, 3) Omega_eta per period [rad/s^2]
     eta_hi: jnp.ndarray
+    eta_lo_base: jnp.ndarray  # (n_steps, 3) the same before the gain-dependent inflation
+    eta_hi_base: jnp.ndarray
     w_support: jnp.ndarray  # (n_steps, 3, M) supports of B_d Omega_eta
     init_support: jnp.ndarray  # (3, M) initial information set
     normals: jnp.ndarray  # (M, 2) template
@@ -156,13 +158,13 @@ def eta_corner_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
     return jnp.moveaxis(vals.reshape(4, n, ns, 3), 0, 2)
 
 
-def eta_bounds(corner_vals, cfg: Config, gains_kp, gains_kv, noise):
+def eta_bounds(corner_vals, cfg: Config):
     """Omega_eta per period and joint, (n_steps, 3) lo and hi [rad/s^2] (docs/estimator.md).
 
     [min, max] of the corner values over the period and +- eta_window periods around it
     (so a lag of the real dig behind the plan stays covered), widened to contain 0,
-    then inflated by eta_margin * max(|lo|, |hi|) + eta_floor. Two-rate adds what the
-    inner loop's noise can command: Kp * noise + Kv * observer_vel_bound.
+    then inflated by eta_margin * max(|lo|, |hi|) + eta_floor. The gain-dependent part
+    (two-rate) is added by ``with_gains``.
     """
     v = np.asarray(corner_vals)
     lo = v.min(axis=(1, 2))
@@ -173,21 +175,31 @@ def eta_bounds(corner_vals, cfg: Config, gains_kp, gains_kv, noise):
     hi_w = np.stack([hi[max(0, k - w): k + w + 1].max(0) for k in range(n)])
     lo_w, hi_w = np.minimum(lo_w, 0.0), np.maximum(hi_w, 0.0)
     pad = cfg.eta_margin * np.maximum(-lo_w, hi_w) + cfg.eta_floor
-    if cfg.structure == "two_rate":
-        pad = pad + np.asarray(gains_kp) * np.asarray(noise) + np.asarray(gains_kv) * cfg.observer_vel_bound
     return lo_w - pad, hi_w + pad
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _set_arrays(cfg: Config, arm: Arm, q0, lo, hi):
-    """B_d Omega_eta supports (n, 3, M), the initial set (M,) and D(q0), in one compiled call."""
-    template = _template(cfg)
-    b_s = ctl.input_response(cfg.kp, cfg.kv, cfg.ts, cfg.structure == "two_rate")  # (3, Q, 2) NumPy
-    w_sup = jnp.stack([sets.segment_integral_supports(template, b_s[j], cfg.ts, lo[:, j], hi[:, j])
+def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
+    """The model with new gains and everything that depends on them recomputed, in JAX
+    (differentiable): the design model (Phi, Gam), two-rate's noise inflation of
+    Omega_eta (Kp * noise + Kv * observer_vel_bound) and B_d Omega_eta. Keeps the sets
+    consistent with the loop when gains are tuned."""
+    two_rate = cfg.structure == "two_rate"
+    phi, gam, b_s = ctl.design_model(gains.kp, gains.kv, cfg.ts, two_rate)
+    pad = (gains.kp * model.noise + gains.kv * cfg.observer_vel_bound) if two_rate else jnp.zeros(3)
+    lo, hi = model.eta_lo_base - pad, model.eta_hi_base + pad
+    tmpl = sets.Template(model.normals, model.vertex_maps)
+    w_sup = jnp.stack([sets.segment_integral_supports(tmpl, b_s[j], cfg.ts, lo[:, j], hi[:, j])
                        for j in range(3)], axis=1)
+    return replace(model, gains=gains, phi=phi, gam=gam, eta_lo=lo, eta_hi=hi, w_support=w_sup)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _set_arrays(cfg: Config, arm: Arm, q0):
+    """The initial set (M,) and D(q0), in one compiled call."""
+    template = _template(cfg)
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     init = sets.box_supports(template, jnp.array([-e0, -v0]), jnp.array([e0, v0]))
-    return w_sup, init, dyn.mass_matrix(arm, q0, 0.0)
+    return init, dyn.mass_matrix(arm, q0, 0.0)
 
 
 def build_model(cfg: Config) -> Model:
@@ -205,30 +217,29 @@ def build_model(cfg: Config) -> Model:
     two_rate = cfg.structure == "two_rate"
     ts, ns, n = cfg.ts, cfg.n_sub, cfg.n_steps
     if two_rate:
-        phi, gam = ctl.paper_model(cfg.kp, cfg.kv, ts)
         d_shift = np.zeros((n, 3, 2))
     else:
-        f, g = ctl.zoh_model(ts)
-        phi, gam = np.broadcast_to(f, (3, 2, 2)), np.broadcast_to(g, (3, 2))
         qk, qdk, qddk = (np.asarray(a[::ns]) for a in (q, qd, qdd))
         d_e = qk[1:] - qk[:-1] - ts * qdk[:-1] - ts**2 / 2 * qddk[:-1]
         d_v = qdk[1:] - qdk[:-1] - ts * qddk[:-1]
         d_shift = np.stack([d_e, d_v], axis=-1)
     corner = jax.jit(eta_corner_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
-    lo, hi = eta_bounds(corner, cfg, cfg.kp, cfg.kv, noise)
-    w_sup, init, d0 = _set_arrays(cfg, arm, q[0], lo, hi)
+    lo, hi = eta_bounds(corner, cfg)
+    init, d0 = _set_arrays(cfg, arm, q[0])
     wn = cfg.pd_wn
-    return Model(
+    model = Model(
         arm_nom=arm, soil=soil, gains=gains, noise=noise, kc_nom=kc_nom, rho_nom=rho_nom,
         knots_x=jnp.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
-        d_shift=jnp.asarray(d_shift), phi=jnp.asarray(phi), gam=jnp.asarray(gam),
-        eta_lo=jnp.asarray(lo), eta_hi=jnp.asarray(hi), w_support=w_sup,
+        d_shift=jnp.asarray(d_shift), phi=jnp.zeros((3, 2, 2)), gam=jnp.zeros((3, 2)),
+        eta_lo=jnp.asarray(lo), eta_hi=jnp.asarray(hi), eta_lo_base=jnp.asarray(lo), eta_hi_base=jnp.asarray(hi),
+        w_support=jnp.zeros((n, 3, cfg.n_dirs)),
         init_support=jnp.broadcast_to(init, (3, init.shape[0])),
         normals=template.normals, vertex_maps=template.vertex_maps,
         pd_kp=jnp.diag(d0) * wn**2, pd_kd=jnp.diag(d0) * 2 * wn,
         obs_alpha=jnp.full(3, cfg.observer_alpha), obs_beta=jnp.full(3, cfg.observer_beta),
         torque_limit=jnp.asarray(cfg.torque_limit, float), da_limit=jnp.asarray(cfg.da_limit, float),
     )
+    return jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
 
 
 def nominal_sample(model: Model, key=None) -> Sample:

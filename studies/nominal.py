@@ -16,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from exjax import simulate as sim  # noqa: E402
-from exjax.config import Config  # noqa: E402
+from exjax.config import Config, two_rate_config  # noqa: E402
 from exjax.report import fig_to_img, page, table  # noqa: E402
 
 JOINTS = ("boom", "stick", "bucket")
@@ -74,7 +74,7 @@ def main(argv=None):
     ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default="paper")
     args = ap.parse_args(argv)
     if args.structure == "two_rate":
-        cfg = Config(controller=args.controller, structure="two_rate", n_sub=100, kp=(400.0,) * 3, kv=(40.0,) * 3)
+        cfg = two_rate_config(controller=args.controller)
     else:
         cfg = Config(controller=args.controller)
     model = sim.build_model(cfg)

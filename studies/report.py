@@ -53,8 +53,11 @@ def summarise(a, cfg, args, model, timing):
         digging_error=dict(max_cm=float(100 * a["max_tip_err"][sel].max()),
                            max_percent=float(100 * a["max_tip_err"][sel].max() / CUT_DEPTH_M)),
         cost=dict(max_realised_over_bound=float(np.nanmax(a["max_cost_ratio"][sel])) if sets_on else None,
-                  violations=cost_v, checks=checks if sets_on else 0),
-        containment=dict(checks=checks if sets_on else 0, violations=cont_v),
+                  violations=cost_v, checks=checks if sets_on else 0,
+                  violations_while_assumptions_held=int(a["cost_violations_premise"].sum()) if sets_on else 0),
+        containment=dict(checks=checks if sets_on else 0, violations=cont_v,
+                         violations_while_assumptions_held=int(a["containment_violations_premise"].sum()) if sets_on else 0,
+                         steps_with_assumptions_held=int(a["premise_steps"].sum()) * 3 if sets_on else 0),
         eta_bound=dict(checks=checks if sets_on else 0, violations=eta_v),
         empty_sets=int(a["empty_sets"].sum()),
         failed_samples=failed,
@@ -81,8 +84,16 @@ def write_report(out_dir: pathlib.Path):
                        f'{s["empty_sets"]} empty information sets (data contradicting the bounds).</p>'
                        + table([["containment", s["containment"]["checks"], s["containment"]["violations"]],
                                 ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
-                                ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]]],
-                               ["check", "checks", "violations"]))]
+                                ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]],
+                                ["containment while every earlier eta was in its bound",
+                                 s["containment"]["steps_with_assumptions_held"],
+                                 s["containment"]["violations_while_assumptions_held"]],
+                                ["cost <= bound while the assumptions held", "-",
+                                 s["cost"]["violations_while_assumptions_held"]]],
+                               ["check", "checks", "violations"])
+                       + "<p>The last two rows test the set arithmetic itself: a violation there is a bug. "
+                         "Violations in the first rows with none in the last two mean a broken assumption "
+                         "(eta outside Omega_eta), which voids the guarantee.</p>")]
     rows = [[j, f'{s["tracking_error_deg"][j]["max"]:.3f}', f'{s["tracking_error_deg"][j]["p99"]:.3f}',
              f'{s["tracking_error_deg"][j]["mean"]:.3f}',
              "-" if s["tracking_bound_deg"][j] is None else f'{s["tracking_bound_deg"][j]:.3f}',

@@ -31,12 +31,11 @@ import numpy as np  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import sets  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
-from exjax.config import Config  # noqa: E402
+from exjax.config import TWO_RATE, Config  # noqa: E402
 from exjax.report import fig_to_img, page, table  # noqa: E402
 
 JOINTS = ("boom", "stick", "bucket")
 PAPER = dict(boom=0.1, stick=0.2, bucket=1.0, dig_cm=1.2, dig_pct=3.5)
-TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(400.0,) * 3, kv=(40.0,) * 3)
 
 
 def variants():
@@ -167,7 +166,7 @@ def main(argv=None):
     sections = [
         ("Side by side", f"<p>Maximum over {args.samples} sampled digs (soil varying along the cut inside the "
                          "paper's ranges, uniform 0.5 deg noise). Violations are counted over all steps and joints. "
-                         "The two-rate rows use Kp = 400, Kv = 40 at 1 ms (docs/assumptions.md A13).</p>"
+                         "The two-rate rows use exjax.config.TWO_RATE: Kp = 900, Kv = 60 at 1 ms (docs/assumptions.md A13).</p>"
                          + table(rows, HEADER)),
         ("Which assumption moves the numbers", "<p>Two-rate paper controller, one assumption changed per row.</p>"
          + table(srows, HEADER)),

@@ -26,7 +26,7 @@ from benchmarks.numpy_baseline import template_vertices  # noqa: E402
 from exjax import control as ctl  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
-from exjax.config import Config  # noqa: E402
+from exjax.config import TWO_RATE, Config  # noqa: E402
 from studies._cli import CliError, Parser, positive_int, run_cli  # noqa: E402
 
 
@@ -71,8 +71,8 @@ def main(argv=None):
     ap.add_argument("--n-dirs", type=positive_int, default=32, help="template directions (multiple of 4)")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/tightness"))
     args = ap.parse_args(argv)
-    kw = dict(structure="two_rate", n_sub=100, kp=(400.0,) * 3, kv=(40.0,) * 3) if args.structure == "two_rate" else {}
-    cfg = Config(n_dirs=args.n_dirs, **kw)
+    kw = TWO_RATE if args.structure == "two_rate" else {}
+    cfg = Config(**{**kw, "n_dirs": args.n_dirs})
     try:
         cfg.validate()
     except ValueError as e:
@@ -85,7 +85,7 @@ def main(argv=None):
     phi, gam = np.asarray(model.phi[j]), np.asarray(model.gam[j])
     normals = np.asarray(model.normals)
     noise = float(model.noise[j])
-    b_s = ctl.input_response(cfg.kp, cfg.kv, ts, cfg.structure == "two_rate")[j]
+    b_s = np.asarray(ctl.design_model(cfg.kp, cfg.kv, ts, cfg.structure == "two_rate")[2][j])
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     poly = np.array([[-e0, -v0], [e0, -v0], [e0, v0], [-e0, v0]])
     rows = []

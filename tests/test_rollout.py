@@ -5,7 +5,7 @@ import pytest
 from conftest import make_batch
 
 from exjax import simulate as sim
-from exjax.config import Config
+from exjax.config import Config, two_rate_config
 from exjax.params import replace
 
 
@@ -15,7 +15,7 @@ def as_np(out):
 
 @pytest.fixture(scope="module")
 def two_rate():
-    cfg = Config(mode="bucket", structure="two_rate", n_sub=100, kp=(400.0,) * 3, kv=(40.0,) * 3)
+    cfg = two_rate_config(mode="bucket")
     return sim.build_model(cfg), sim.spec_of(cfg)
 
 

@@ -130,7 +130,7 @@ def test_disturbance_set_contains_bang_bang_responses():
     """W = {int b(s) u(s) ds}: extreme (bang-bang) and random inputs land inside its supports."""
     tmpl = sets.make_template(32, 0.1)
     ts, nq = 0.1, 400
-    b = ctl.input_response([1.0] * 3, [1.2] * 3, ts, two_rate=False, n_quad=nq)[0]
+    b = np.asarray(ctl.design_model([1.0] * 3, [1.2] * 3, ts, two_rate=False, n_quad=nq)[2][0])
     lo, hi = -3.0, 5.0
     h = sets.segment_integral_supports(tmpl, b, ts, lo, hi, nq)
     rng = np.random.default_rng(0)
@@ -140,3 +140,17 @@ def test_disturbance_set_contains_bang_bang_responses():
     us += list(rng.uniform(lo, hi, size=(50, nq)))
     w = np.stack([(u[:, None] * b).sum(0) * ds for u in us])
     assert np.all(np.asarray(sets.rfunction(tmpl, h, jnp.asarray(w))) >= -1e-15)
+
+
+def test_design_model_matches_scipy():
+    import scipy.linalg
+
+    kp, kv, ts = [400.0, 25.0, 1.0], [40.0, 8.0, 1.2], 0.1
+    phi, gam, b = ctl.design_model(kp, kv, ts, two_rate=True, n_quad=50)
+    for j in range(3):
+        a = np.array([[0.0, 1.0], [-kp[j], -kv[j]]])
+        np.testing.assert_allclose(phi[j], scipy.linalg.expm(a * ts), rtol=1e-10, atol=1e-14)
+        quad = sum(scipy.linalg.expm(a * s)[:, 1] for s in (np.arange(20000) + 0.5) * ts / 20000) * ts / 20000
+        np.testing.assert_allclose(gam[j], quad, rtol=1e-6)
+        s = (24 + 0.5) * ts / 50
+        np.testing.assert_allclose(b[j, 24], scipy.linalg.expm(a * (ts - s))[:, 1], rtol=1e-10)

@@ -1,6 +1,7 @@
 """The analyser's command line: summary, report, chunking, resume, bad input."""
 import html.parser
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -30,6 +31,9 @@ def test_summary_keys_and_values(four):
     for j in ("boom", "stick", "bucket"):
         assert set(s["tracking_error_deg"][j]) == {"max", "p99", "mean"}
     assert s["containment"]["checks"] == 4 * 100 * 3
+    # the set arithmetic itself: no violation while every earlier disturbance was in bound
+    assert s["containment"]["violations_while_assumptions_held"] == 0
+    assert s["cost"]["violations_while_assumptions_held"] == 0
     assert 0 < s["scenario"]["epsilon"] < 1
     assert {"compile_s", "run_s", "samples_per_s", "device"} <= set(s["timing"])
     a = np.load(four / "samples.npz")
@@ -53,8 +57,7 @@ def test_report_self_contained_html(four):
 def test_chunking_gives_the_same_samples_and_summary(tmp_path):
     # The two-rate loop tracks; the literal 10 Hz loop diverges, and a diverging run
     # amplifies the round-off differences between batch shapes.
-    cfg = tmp_path / "c.toml"
-    cfg.write_text('structure = "two_rate"\nn_sub = 100\nkp = [400.0, 400.0, 400.0]\nkv = [40.0, 40.0, 40.0]\n')
+    cfg = pathlib.Path(__file__).parents[1] / "configs" / "two_rate.toml"
     for chunk in (4, 2):
         assert run(["--samples", 4, "--chunk", chunk, "--out", tmp_path / str(chunk), "--config", cfg]) == 0
     a, b = np.load(tmp_path / "4" / "samples.npz"), np.load(tmp_path / "2" / "samples.npz")
