@@ -35,6 +35,7 @@ class LoopSpec:
     n_sub: int = 10
     ts: float = 0.1
     containment_tol: float = 1e-9  # [rad] of the R-function: round-off allowance only
+    remat: bool = False  # recompute each period's substeps in the backward pass (tuning)
 
 
 @pytree_dataclass
@@ -414,6 +415,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         finite = jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.qd)) & jnp.all(jnp.abs(y1.q) < 1e3)
         out = dict(
             t=k * ts, q=y.q, qd=y.qd, q_des=qdes, q_meas=q_meas, tau=tau_s[0], tau_peak=jnp.max(jnp.abs(tau_s), 0),
+            tau_chatter=jnp.sum(jnp.diff(tau_s, axis=0) ** 2, axis=0),
             tau_load=tl_s[0], depth=soil_mod.cut_depth(soil, tip), payload=y.payload, tip=tip, tip_des=tip_des,
             tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1], x_hat=x_hat,
             delta_a=da, cost_bound=cost_bound, cost=cost, contained=contained, eta_in=eta_in, w_in=w_in,
@@ -424,5 +426,6 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
 
     obs0 = (q0, qd0, model.ref_qdd[0])
     carry0 = (y0, model.init_support, q0, obs0)
-    _, out = jax.lax.scan(step, carry0, jnp.arange(spec.n_steps))
+    body = jax.checkpoint(step) if spec.remat else step
+    _, out = jax.lax.scan(body, carry0, jnp.arange(spec.n_steps))
     return out

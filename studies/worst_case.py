@@ -34,6 +34,8 @@ def parse(argv):
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/worst_case"))
     ap.add_argument("--chunk", type=positive_int, default=1000, help="samples per compiled batch")
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    ap.add_argument("--gains", type=pathlib.Path, default=None,
+                    help="gains.json written by studies.tune (replaces kp, kv, p11, p12, p22, r)")
     ap.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run")
     return ap.parse_args(argv)
 
@@ -52,6 +54,14 @@ def load_config(args):
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise CliError(f"malformed config file {args.config}: {e}") from None
         d = d.get("config", d)
+    if getattr(args, "gains", None) is not None:
+        try:
+            g = json.loads(args.gains.read_text())["gains"]
+            d = {**d, **{k: list(g[k]) for k in ("kp", "kv", "p11", "p12", "p22", "r")}}
+        except FileNotFoundError:
+            raise CliError(f"gains file not found: {args.gains}") from None
+        except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as e:
+            raise CliError(f"malformed gains file {args.gains}: {e!r}") from None
     try:
         cfg = from_dict(d) if d else Config().validate()
         if args.controller:

@@ -1,0 +1,173 @@
+"""Tune K_p, K_v, P and R by gradient descent through the closed loop, then validate.
+
+    python -m studies.tune [--train-samples 8] [--iters 30] [--seed 0]
+        [--optimizer adam:0.05] [--val-samples 1000] [--config FILE.toml] [--out reports/tune]
+
+Writes DIR/gains.json (accepted by ``python -m studies.worst_case --gains``),
+DIR/history.json and DIR/report.html. Training samples come from --seed, validation
+samples from a different seed (--seed + 1000), never the training set.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+from studies._cli import CliError, Parser, enable_compile_cache, positive_int, run_cli, setup_host_devices
+
+setup_host_devices()
+
+import jax  # noqa: E402
+
+OPTIMIZERS = ("adam", "sgd", "adamw", "lion")
+
+
+def parse_optimizer(text):
+    import optax
+
+    name, _, lr = text.partition(":")
+    if name not in OPTIMIZERS:
+        raise CliError(f"unknown optimizer {name!r}; choose from {', '.join(OPTIMIZERS)} (as NAME:LR)")
+    try:
+        rate = float(lr) if lr else 0.05
+    except ValueError:
+        raise CliError(f"learning rate must be a number, got {lr!r}") from None
+    if not (rate > 0 and rate < 10):
+        raise CliError(f"learning rate must be in (0, 10), got {rate}")
+    return getattr(optax, name)(rate), f"{name}:{rate}"
+
+
+def validate(model, cfg, gains, n, seed, chunk=500):
+    """Worst figures of n fresh samples with these gains (a BatchRunner run)."""
+    import numpy as np
+
+    from exjax import montecarlo as mc
+    from exjax import simulate as sim
+
+    m = jax.jit(sim.with_gains, static_argnums=1)(model, cfg, gains)
+    runner = mc.BatchRunner(m, cfg, sim.spec_of(cfg), jax.random.key(seed), min(chunk, n))
+    parts = [runner(s0, min(s0 + runner.padded, n)) for s0 in range(0, n, runner.padded)]
+    a = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    ok = a["finite"].astype(bool)
+    sel = ok if ok.any() else np.ones_like(ok)
+    e = np.rad2deg(a["max_e"][sel])
+    return dict(samples=n, failed=int((~ok).sum()), max_deg=e.max(0).tolist(), p99_deg=np.percentile(e, 99, 0).tolist(),
+                dig_max_cm=float(100 * a["max_tip_err"][sel].max()),
+                peak_torque_kNm=(a["peak_tau"][sel].max(0) / 1e3).tolist(),
+                containment_violations=int(a["containment_violations"].sum()),
+                cost_violations=int(a["cost_violations"].sum()), eta_violations=int(a["eta_violations"].sum()),
+                bound_deg=np.rad2deg(np.nanmax(a["track_bound"][sel], 0)).tolist())
+
+
+def main(argv=None):
+    ap = Parser(prog="python -m studies.tune", description=__doc__.splitlines()[0])
+    ap.add_argument("--train-samples", type=positive_int, default=8)
+    ap.add_argument("--iters", type=positive_int, default=30)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--optimizer", default="adam:0.05", help="optax optimizer NAME:LR (adam, sgd, adamw, lion)")
+    ap.add_argument("--val-samples", type=positive_int, default=1000)
+    ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML of exjax.Config keys (default two-rate)")
+    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/tune"))
+    args = ap.parse_args(argv)
+    optimizer, opt_name = parse_optimizer(args.optimizer)
+    jax.config.update("jax_enable_x64", True)
+    enable_compile_cache()
+    import jax.numpy as jnp
+    import numpy as np
+
+    from exjax import montecarlo as mc
+    from exjax import simulate as sim
+    from exjax import tuning as tu
+    from exjax.config import TWO_RATE
+    from studies.worst_case import load_config
+
+    class A:  # load_config's view of the arguments
+        config = args.config
+        controller = None
+
+    cfg = load_config(A)
+    if args.config is None:
+        cfg = dataclasses.replace(cfg, **TWO_RATE).validate()
+    if cfg.controller == "pd":
+        raise CliError("tuning needs the set estimator: controller must be 'paper' or 'ctc'")
+    t0 = time.perf_counter()
+    model = sim.build_model(cfg)
+    spec = dataclasses.replace(sim.spec_of(cfg), remat=True)
+    train_key = jax.random.key(args.seed)
+    batch = jax.vmap(lambda i: mc.sample_one(model, cfg, train_key, i))(jnp.arange(args.train_samples))
+    params = tu.params_from_gains(model.gains)
+    opt_state = optimizer.init(params)
+    step = tu.make_step(model, cfg, spec, optimizer)
+    history = []
+    best = (np.inf, params)
+    for it in range(args.iters):
+        t1 = time.perf_counter()
+        new, opt_state, terms, gnorm = step(params, opt_state, batch)
+        terms = {k: float(v) for k, v in terms.items()}
+        finite = all(np.isfinite(list(terms.values()))) and np.isfinite(float(gnorm))
+        history.append(dict(iter=it, grad_norm=float(gnorm), seconds=time.perf_counter() - t1, **terms))
+        print(f"[tune] {it + 1}/{args.iters} loss {terms['loss']:.4g} |grad| {float(gnorm):.3g}", file=sys.stderr,
+              flush=True)
+        if not finite:
+            print("[tune] non-finite loss or gradient: stopping, keeping the best gains so far", file=sys.stderr)
+            break
+        if terms["loss"] < best[0]:
+            best = (terms["loss"], params)  # the loss reported is that of `params`, before the update
+        params = new
+    train_s = time.perf_counter() - t0
+    tuned = tu.gains_from_params(best[1])
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "gains.json").write_text(json.dumps(dict(gains=tu.gains_to_json(tuned), structure=cfg.structure,
+                                                         n_sub=cfg.n_sub, trained_on_seed=args.seed), indent=1))
+    (args.out / "history.json").write_text(json.dumps(history, indent=1))
+    from exjax.control import paper_gains
+
+    val_seed = args.seed + 1000
+    rows = {}
+    for name, g in (("paper gains (Kp=I, Kv=1.2I)", paper_gains()), ("start (config) gains", model.gains),
+                    ("tuned gains", tuned)):
+        rows[name] = validate(model, cfg, g, args.val_samples, val_seed)
+        print(f"[tune] validation {name}: max {np.round(rows[name]['max_deg'], 3)} deg", file=sys.stderr, flush=True)
+    from exjax.montecarlo import scenario_epsilon
+
+    summary = dict(train_samples=args.train_samples, iters=args.iters, optimizer=opt_name, seed=args.seed,
+                   validation_seed=val_seed, train_s=train_s, validation=rows,
+                   epsilon_beta_1e3=scenario_epsilon(args.val_samples, 1e-3),
+                   start=tu.gains_to_json(model.gains), tuned=tu.gains_to_json(tuned))
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_report(args.out, summary, history)
+    print(f"[tune] wrote {args.out / 'gains.json'} and {args.out / 'report.html'} ({train_s:.0f} s training)")
+    return 0
+
+
+def write_report(out, summary, history):
+    import matplotlib.pyplot as plt
+
+    from exjax.report import fig_to_img, page, table
+
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3))
+    axs[0].plot([h["loss"] for h in history]), axs[0].set_title("objective"), axs[0].set_xlabel("iteration")
+    axs[1].semilogy([h["grad_norm"] for h in history]), axs[1].set_title("gradient norm")
+    g_rows = [[k, ", ".join(f"{v:.4g}" for v in summary["start"][k]), ", ".join(f"{v:.4g}" for v in summary["tuned"][k])]
+              for k in summary["start"]]
+    v_rows = []
+    for name, r in summary["validation"].items():
+        v_rows.append([name, *(f"{x:.3g}" for x in r["max_deg"]), *(f"{x:.3g}" for x in r["p99_deg"]),
+                       f"{r['dig_max_cm']:.3g}", ", ".join(f"{x:.0f}" for x in r["peak_torque_kNm"]),
+                       r["containment_violations"], r["cost_violations"], r["eta_violations"], r["failed"]])
+    head = ["gains", "max boom", "max stick", "max bucket", "p99 boom", "p99 stick", "p99 bucket", "dig max [cm]",
+            "peak torque [kN m]", "containment viol.", "cost viol.", "eta viol.", "failed"]
+    sections = [("Training", f"<p>{summary['train_samples']} training samples (seed {summary['seed']}), "
+                             f"{summary['iters']} iterations of {summary['optimizer']}, {summary['train_s']:.0f} s.</p>"
+                 + fig_to_img(fig)),
+                ("Gains before and after", table(g_rows, ["", "start", "tuned"])),
+                ("Validation on fresh samples", f"<p>Seed {summary['validation_seed']}, never used in training; "
+                 f"errors in degrees; eps at beta = 1e-3: {summary['epsilon_beta_1e3']:.3g}.</p>"
+                 + table(v_rows, head))]
+    (out / "report.html").write_text(page("exjax gain tuning", sections))
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))
