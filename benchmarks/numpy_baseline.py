@@ -144,7 +144,12 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1)
         e_meas = ref_q[i0] - q_meas
         x_hat, h_r = np.zeros((3, 2)), []
         for j in range(3):
-            hr = clip_strip(normals, h_pred[j], e_meas[j] - nz[j], e_meas[j] + nz[j])
+            lo_j, hi_j = e_meas[j] - nz[j], e_meas[j] + nz[j]
+            hr = clip_strip(normals, h_pred[j], lo_j, hi_j)
+            if hr is None:  # data contradict the bounds: restart from strip x predicted e_dot range
+                v = template_vertices(normals, h_pred[j])[:, 1]
+                box = np.array([[lo_j, v.min()], [hi_j, v.min()], [hi_j, v.max()], [lo_j, v.max()]])
+                hr = (box @ normals.T).max(axis=0)
             h_r.append(hr)
             m4 = len(normals) // 4
             ext = (-hr[2 * m4], hr[0], -hr[3 * m4] * ts, hr[m4] * ts)  # normals (+-1, 0), (0, +-1/ts)

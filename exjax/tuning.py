@@ -59,7 +59,10 @@ class Objective:
     cvar_fraction: float = 0.25  # mean of this worst fraction of the samples
     w_track: float = 1.0
     w_bound: float = 0.5
-    w_dig: float = 1.0
+    # The digging error's gradient through the full horizon is dominated by rough,
+    # locally wrong-signed components (measured: ~1e3-1e4 times the tracking term's,
+    # opposite to the secant slope); it is validated, not trained on, by default.
+    w_dig: float = 0.0
     w_torque: float = 10.0
     w_chatter: float = 1e-3
 
@@ -95,8 +98,15 @@ def loss_terms(model: sim.Model, cfg: Config, spec: sim.LoopSpec, params: TunePa
 
 
 def make_step(model, cfg, spec, optimizer, obj: Objective = Objective()):
-    """A jitted optax step: (params, opt_state, batch) -> (params, opt_state, terms, grad_norm)."""
+    """(step, init): a jitted optax step (params, opt_state, batch) -> (params, opt_state,
+    terms, grad_norm), and ``init(params)`` for its optimizer state.
+
+    The gradient is clipped to global norm 10 first (``optax.clip_by_global_norm``):
+    rare spikes from the long rollout would otherwise dominate Adam's scale estimate.
+    """
     import optax
+
+    optimizer = optax.chain(optax.clip_by_global_norm(10.0), optimizer)
 
     def loss(p, batch):
         terms = loss_terms(model, cfg, spec, p, batch, obj)
@@ -106,9 +116,9 @@ def make_step(model, cfg, spec, optimizer, obj: Objective = Objective()):
     def step(params, opt_state, batch):
         (_, terms), grads = jax.value_and_grad(loss, has_aux=True)(params, batch)
         updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, terms, optax.global_norm(grads)
+        return optax.apply_updates(params, updates), opt_state, terms, optax.tree.norm(grads)
 
-    return step
+    return step, optimizer.init
 
 
 def gains_to_json(g: ctl.Gains) -> dict:

@@ -83,13 +83,7 @@ def main(argv=None):
     from exjax.config import TWO_RATE
     from studies.worst_case import load_config
 
-    class A:  # load_config's view of the arguments
-        config = args.config
-        controller = None
-
-    cfg = load_config(A)
-    if args.config is None:
-        cfg = dataclasses.replace(cfg, **TWO_RATE).validate()
+    cfg = load_config(args.config, base=None if args.config else TWO_RATE)
     if cfg.controller == "pd":
         raise CliError("tuning needs the set estimator: controller must be 'paper' or 'ctc'")
     t0 = time.perf_counter()
@@ -98,8 +92,8 @@ def main(argv=None):
     train_key = jax.random.key(args.seed)
     batch = jax.vmap(lambda i: mc.sample_one(model, cfg, train_key, i))(jnp.arange(args.train_samples))
     params = tu.params_from_gains(model.gains)
-    opt_state = optimizer.init(params)
-    step = tu.make_step(model, cfg, spec, optimizer)
+    step, init = tu.make_step(model, cfg, spec, optimizer)
+    opt_state = init(params)
     history = []
     best = (np.inf, params)
     for it in range(args.iters):

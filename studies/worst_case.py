@@ -40,32 +40,37 @@ def parse(argv):
     return ap.parse_args(argv)
 
 
-def load_config(args):
-    from exjax.config import Config, from_dict
+def load_config(config_path=None, controller=None, gains_path=None, base=None):
+    """Config from an optional TOML file and gains.json; one-line CliError on any problem.
+
+    ``base`` (a dict of Config keys) is applied first, the file's keys on top of it.
+    """
+    from exjax.config import from_dict
 
     d = {}
-    if args.config is not None:
+    if config_path is not None:
         import tomllib
 
         try:
-            d = tomllib.loads(args.config.read_text())
+            d = tomllib.loads(config_path.read_text())
         except FileNotFoundError:
-            raise CliError(f"config file not found: {args.config}") from None
+            raise CliError(f"config file not found: {config_path}") from None
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise CliError(f"malformed config file {args.config}: {e}") from None
+            raise CliError(f"malformed config file {config_path}: {e}") from None
         d = d.get("config", d)
-    if getattr(args, "gains", None) is not None:
+    d = {**(base or {}), **d}
+    if gains_path is not None:
         try:
-            g = json.loads(args.gains.read_text())["gains"]
+            g = json.loads(gains_path.read_text())["gains"]
             d = {**d, **{k: list(g[k]) for k in ("kp", "kv", "p11", "p12", "p22", "r")}}
         except FileNotFoundError:
-            raise CliError(f"gains file not found: {args.gains}") from None
+            raise CliError(f"gains file not found: {gains_path}") from None
         except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as e:
-            raise CliError(f"malformed gains file {args.gains}: {e!r}") from None
+            raise CliError(f"malformed gains file {gains_path}: {e!r}") from None
     try:
-        cfg = from_dict(d) if d else Config().validate()
-        if args.controller:
-            cfg = dataclasses.replace(cfg, controller=args.controller).validate()
+        cfg = from_dict(d)
+        if controller:
+            cfg = dataclasses.replace(cfg, controller=controller).validate()
     except (ValueError, TypeError) as e:
         raise CliError(f"bad configuration: {e}") from None
     return cfg
@@ -86,7 +91,7 @@ def main(argv=None):
     from exjax import montecarlo as mc
     from exjax import simulate as sim
 
-    cfg = load_config(args)
+    cfg = load_config(args.config, args.controller, args.gains)
     out_dir = args.out
     chunk_dir = out_dir / "chunks"
     h = config_hash(cfg, args)

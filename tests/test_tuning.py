@@ -53,8 +53,8 @@ def test_few_iterations_lower_the_objective(cfg, model, short):
     spec, batch = short
     opt = optax.adam(0.05)
     p = tu.params_from_gains(model.gains)
-    state = opt.init(p)
-    step = tu.make_step(model, cfg, spec, opt)
+    step, init = tu.make_step(model, cfg, spec, opt)
+    state = init(p)
     losses = []
     for _ in range(6):
         p, state, terms, _ = step(p, state, batch)
