@@ -85,8 +85,14 @@ def template_vertices(normals, h):
 
 
 def clip_strip(normals, h, lo, hi):
-    """Sutherland-Hodgman clip of the template polygon by lo <= e <= hi, then supports."""
-    poly = list(template_vertices(normals, h))
+    """Clip of the template polygon by lo <= e <= hi, then supports (None if empty)."""
+    poly = clip_polygon(template_vertices(normals, h), lo, hi)
+    return None if len(poly) == 0 else (poly @ normals.T).max(axis=0)
+
+
+def clip_polygon(poly, lo, hi):
+    """Sutherland-Hodgman clip of a convex polygon (ordered vertices (K, 2)) by lo <= e <= hi."""
+    poly = list(poly)
     for sign, bound in ((1.0, hi), (-1.0, -lo)):
         out = []
         for i in range(len(poly)):
@@ -98,8 +104,8 @@ def clip_strip(normals, h, lo, hi):
                 out.append(p + fp / (fp - fr) * (r - p))
         poly = out
         if not poly:
-            return None
-    return (np.asarray(poly) @ normals.T).max(axis=0)
+            break
+    return np.asarray(poly).reshape(-1, 2)
 
 
 def min_max(verts, g, p, r):

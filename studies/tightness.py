@@ -22,7 +22,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 from scipy.spatial import ConvexHull  # noqa: E402
 
-from benchmarks.numpy_baseline import template_vertices  # noqa: E402
+from benchmarks.numpy_baseline import clip_polygon, template_vertices  # noqa: E402
 from exjax import control as ctl  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
@@ -33,21 +33,6 @@ from studies._cli import CliError, Parser, positive_int, run_cli  # noqa: E402
 def hull_points(points):
     h = ConvexHull(points)
     return points[h.vertices], h.volume  # 2-D: volume is the area
-
-
-def clip(poly, lo, hi):
-    """Exact clip of a convex polygon (ordered vertices) by lo <= e <= hi."""
-    for sign, bound in ((1.0, hi), (-1.0, -lo)):
-        out = []
-        for i in range(len(poly)):
-            p, r = poly[i], poly[(i + 1) % len(poly)]
-            fp, fr = sign * p[0] - bound, sign * r[0] - bound
-            if fp <= 0:
-                out.append(p)
-            if fp * fr < 0:
-                out.append(p + fp / (fp - fr) * (r - p))
-        poly = np.asarray(out)
-    return poly
 
 
 def bang_bang_points(b_s, ts, lo, hi, n_switch=200):
@@ -91,7 +76,7 @@ def main(argv=None):
     rows = []
     for k in range(args.steps):
         e_meas = out["q_des"][k, j] - out["q_meas"][k, j]
-        exact = clip(poly, e_meas - noise, e_meas + noise)
+        exact = clip_polygon(poly, e_meas - noise, e_meas + noise)
         exact, area_exact = hull_points(exact)
         ours, area_ours = hull_points(template_vertices(normals, out["set_support"][k, j]))
         rows.append(dict(step=k, area_ratio=area_ours / area_exact,
