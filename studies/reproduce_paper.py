@@ -123,9 +123,11 @@ def fig7(model, out, t_s=4.0):
         axs[j].contourf(np.rad2deg(ge), np.rad2deg(gv), phi, levels=[0, np.inf], colors=["#9cc3e6"])
         axs[j].contour(np.rad2deg(ge), np.rad2deg(gv), phi, levels=[0], colors="b", linewidths=1)
         axs[j].plot(np.rad2deg(out["e"][0, k, j]), np.rad2deg(out["e_dot"][0, k, j]), "rx", ms=9, label="true state")
-        axs[j].set_title(f"{n}: Omega_r at t = {t_s} s (R-function >= 0)")
+        axs[j].set_title(f"{n}, t = {t_s} s")
         axs[j].set_xlabel("e [deg]"), axs[j].set_ylabel("e_dot [deg/s]")
     axs[0].legend(fontsize=7)
+    fig.suptitle("Omega_r (filled: R-function >= 0) and the true state, first sample")
+    fig.tight_layout()
     return fig_to_img(fig)
 
 
