@@ -1,7 +1,7 @@
 """Tune K_p, K_v, P and R by gradient descent through the closed loop, then validate.
 
-    python -m studies.tune [--train-samples 8] [--iters 30] [--seed 0]
-        [--optimizer adam:0.05] [--val-samples 1000] [--config FILE.toml] [--out reports/tune]
+    python -m studies.tune [--train-samples 16] [--iters 60] [--seed 0]
+        [--optimizer adam:0.03] [--val-samples 1000] [--config FILE.toml] [--out reports/tune]
 
 Writes DIR/gains.json (accepted by ``python -m studies.worst_case --gains``),
 DIR/history.json and DIR/report.html. Training samples come from --seed, validation
@@ -63,10 +63,10 @@ def validate(model, cfg, gains, n, seed, chunk=500):
 
 def main(argv=None):
     ap = Parser(prog="python -m studies.tune", description=__doc__.splitlines()[0])
-    ap.add_argument("--train-samples", type=positive_int, default=8)
-    ap.add_argument("--iters", type=positive_int, default=30)
+    ap.add_argument("--train-samples", type=positive_int, default=16)
+    ap.add_argument("--iters", type=positive_int, default=60)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--optimizer", default="adam:0.05", help="optax optimizer NAME:LR (adam, sgd, adamw, lion)")
+    ap.add_argument("--optimizer", default="adam:0.03", help="optax optimizer NAME:LR (adam, sgd, adamw, lion)")
     ap.add_argument("--val-samples", type=positive_int, default=1000)
     ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML of exjax.Config keys (default two-rate)")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/tune"))
