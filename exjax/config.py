@@ -57,6 +57,8 @@ class Config:
     eta_margin: float = 0.5  # relative inflation of the corner evaluation
     eta_floor: float = 0.05  # absolute inflation [rad/s^2]
     eta_window: int = 5  # +- periods over which the corner evaluation is maximised
+    eta_method: str = "corner"  # corner | envelope (adds the worst-case soil-torque mismatch)
+    eta_depth_margin: float = 0.05  # envelope: cut depth allowed beyond the planned one [m]
     # what the Monte-Carlo samples (may break the controller's assumptions on purpose)
     sample_range_scale: float = 1.0  # true k_c, rho_s ranges widened about their middle by this factor
     mass_mismatch: float = 0.0  # true link masses drawn in (1 +- mass_mismatch) x nominal
@@ -100,6 +102,10 @@ class Config:
             raise ValueError("sample_range_scale must be a finite positive number")
         if not (math.isfinite(self.mass_mismatch) and 0 <= self.mass_mismatch < 1):
             raise ValueError("mass_mismatch must be in [0, 1)")
+        if self.eta_method not in ("corner", "envelope"):
+            raise ValueError(f"unknown eta_method {self.eta_method!r}; choose from corner, envelope")
+        if not (math.isfinite(self.eta_depth_margin) and self.eta_depth_margin >= 0):
+            raise ValueError("eta_depth_margin must be finite and >= 0")
         k = list(self.knots_x)
         if len(k) < 2 or any(b <= a for a, b in zip(k, k[1:])):
             raise ValueError("knots_x must be at least two increasing positions")

@@ -159,7 +159,33 @@ def eta_corner_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
     return jnp.moveaxis(vals.reshape(4, n, ns, 3), 0, 2)
 
 
-def eta_bounds(corner_vals, cfg: Config):
+def eta_envelope_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
+    """(n_steps, n_sub, 3) worst-case soil-torque mismatch through D^-1 along the path.
+
+    The controller's soil estimate is made at the *estimated* state, so its force
+    direction can be wrong (near-zero tip speed, observer error): the mismatch
+    tau_L - tau_L^ is bounded per joint by |r_i| |F| + |r_i| |F^|, r_i the lever from
+    joint i to the teeth and |F| = k_c b h sqrt(1 + psi^2) (k_c at its maximum for the
+    plant, nominal for the controller), with the cut depth of the plan deepened by
+    eta_depth_margin. Mapped to accelerations by |D^-1| (heaviest payload).
+    """
+    q, _, _, m_nom = model_parts
+    kc_hi, kc_nom = cfg.kc_range[1], 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])
+    m_max = m_nom * cfg.rho_range[1] / (0.5 * (cfg.rho_range[0] + cfg.rho_range[1]))
+
+    def env(qi, mi):
+        p = kin.joint_positions(arm, qi)
+        lever = jnp.linalg.norm(p[-1] - p[:3], axis=-1)
+        h = soil_mod.smooth_relu(soil.ground_z - p[-1, 1] + cfg.eta_depth_margin, soil.depth_smoothing)
+        force = (kc_hi + kc_nom) * soil.width * h * jnp.sqrt(1 + soil.psi**2)
+        d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi))
+        return jnp.abs(d_inv) @ (lever * force)
+
+    n, ns = cfg.n_steps, cfg.n_sub
+    return jax.vmap(env)(q[: n * ns], m_max[: n * ns]).reshape(n, ns, 3)
+
+
+def eta_bounds(corner_vals, cfg: Config, envelope=None):
     """Omega_eta per period and joint, (n_steps, 3) lo and hi [rad/s^2] (docs/estimator.md).
 
     [min, max] of the corner values over the period and +- eta_window periods around it
@@ -175,6 +201,10 @@ def eta_bounds(corner_vals, cfg: Config):
     lo_w = np.stack([lo[max(0, k - w): k + w + 1].min(0) for k in range(n)])
     hi_w = np.stack([hi[max(0, k - w): k + w + 1].max(0) for k in range(n)])
     lo_w, hi_w = np.minimum(lo_w, 0.0), np.maximum(hi_w, 0.0)
+    if envelope is not None:
+        e = np.asarray(envelope).max(axis=1)
+        e_w = np.stack([e[max(0, k - w): k + w + 1].max(0) for k in range(n)])
+        lo_w, hi_w = lo_w - e_w, hi_w + e_w
     pad = cfg.eta_margin * np.maximum(-lo_w, hi_w) + cfg.eta_floor
     return lo_w - pad, hi_w + pad
 
@@ -225,7 +255,10 @@ def build_model(cfg: Config) -> Model:
         d_v = qdk[1:] - qdk[:-1] - ts * qddk[:-1]
         d_shift = np.stack([d_e, d_v], axis=-1)
     corner = jax.jit(eta_corner_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
-    lo, hi = eta_bounds(corner, cfg)
+    envelope = None
+    if cfg.eta_method == "envelope":
+        envelope = jax.jit(eta_envelope_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
+    lo, hi = eta_bounds(corner, cfg, envelope)
     init, d0 = _set_arrays(cfg, arm, q[0])
     wn = cfg.pd_wn
     model = Model(

@@ -93,7 +93,8 @@ def test_bad_input_one_line_exit_2(args, capsys, tmp_path):
 
 
 @pytest.mark.parametrize("body", ["kc_range = [245000.0, 117600.0]", "this is not toml = =",
-                                  "controller = 'nope'", "unknown_key = 1", "ts = nan", "kp = [1.0, -1.0, 1.0]"])
+                                  "controller = 'nope'", "unknown_key = 1", "ts = nan", "kp = [1.0, -1.0, 1.0]",
+                                  "eta_method = 'guess'"])
 def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
     f = tmp_path / "c.toml"
     f.write_text(body)
