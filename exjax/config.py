@@ -14,6 +14,7 @@ from exjax.control import CONTROLLERS
 from exjax.trajectory import MODES
 
 STRUCTURES = ("single", "two_rate")
+ETA_METHODS = ("corner", "envelope", "derived")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +40,10 @@ class Config:
     pd_wn: float = 2.0  # PD: natural frequency [rad/s] scaled by D(q0) into torque gains
     observer_alpha: float = 0.05  # two-rate inner alpha-beta observer
     observer_beta: float = 0.002
-    observer_vel_bound: float = 0.05  # assumed bound on its velocity error [rad/s]
+    observer_vel_bound: float = 0.05  # assumed bound on its velocity error [rad/s] (corner, envelope)
+    comp_speed_eps: float = 0.01  # speed below which the controller's soil estimate fades [m/s]
+    payload_estimate: str = "plan"  # plan: integrated along the desired path; estimated: along
+    # the inner observer's estimated path, at the substep rate (two-rate only)
     # arm and soil
     com_fraction: float = 0.5
     inertia_about: str = "com"
@@ -57,8 +61,11 @@ class Config:
     eta_margin: float = 0.5  # relative inflation of the corner evaluation
     eta_floor: float = 0.05  # absolute inflation [rad/s^2]
     eta_window: int = 5  # +- periods over which the corner evaluation is maximised
-    eta_method: str = "corner"  # corner | envelope (adds the worst-case soil-torque mismatch)
+    eta_method: str = "corner"  # corner | envelope | derived (docs/estimator.md)
     eta_depth_margin: float = 0.05  # envelope: cut depth allowed beyond the planned one [m]
+    payload_factor: float = 1.0  # derived: |D^-1| bounded over payloads up to this x the plan's
+    payload_error: float = 0.0  # derived: assumed bound on |true - estimated payload| [kg]
+    accel_bound: tuple = (math.inf, math.inf, math.inf)  # derived: assumed bound on |a| [rad/s^2]
     # what the Monte-Carlo samples (may break the controller's assumptions on purpose)
     sample_range_scale: float = 1.0  # true k_c, rho_s ranges widened about their middle by this factor
     mass_mismatch: float = 0.0  # true link masses drawn in (1 +- mass_mismatch) x nominal
@@ -77,7 +84,7 @@ class Config:
             raise ValueError(f"unknown structure {self.structure!r}; choose from {', '.join(STRUCTURES)}")
         if self.mode not in MODES:
             raise ValueError(f"unknown digging mode {self.mode!r}; choose from {', '.join(MODES)}")
-        for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn"):
+        for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn", "comp_speed_eps"):
             finite_pos(name, getattr(self, name))
         if not isinstance(self.n_sub, int) or self.n_sub < 1:
             raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
@@ -102,8 +109,26 @@ class Config:
             raise ValueError("sample_range_scale must be a finite positive number")
         if not (math.isfinite(self.mass_mismatch) and 0 <= self.mass_mismatch < 1):
             raise ValueError("mass_mismatch must be in [0, 1)")
-        if self.eta_method not in ("corner", "envelope"):
-            raise ValueError(f"unknown eta_method {self.eta_method!r}; choose from corner, envelope")
+        if self.eta_method not in ETA_METHODS:
+            raise ValueError(f"unknown eta_method {self.eta_method!r}; choose from {', '.join(ETA_METHODS)}")
+        if self.payload_estimate not in ("plan", "estimated"):
+            raise ValueError(f"unknown payload_estimate {self.payload_estimate!r}; choose from plan, estimated")
+        if self.payload_estimate == "estimated" and self.structure != "two_rate":
+            raise ValueError("payload_estimate = 'estimated' needs structure = 'two_rate'")
+        if self.eta_method == "derived" and self.structure != "two_rate":
+            raise ValueError("eta_method = 'derived' needs structure = 'two_rate'")
+        if not (0 < self.observer_alpha < 2 and 0 < self.observer_beta < 4 - 2 * self.observer_alpha):
+            raise ValueError("the inner observer needs 0 < observer_alpha < 2 and 0 < observer_beta < 4 - 2 alpha "
+                             "(stability of the alpha-beta filter)")
+        if not (math.isfinite(self.payload_error) and self.payload_error >= 0):
+            raise ValueError("payload_error must be finite and >= 0")
+        if len(self.accel_bound) != 3 or not all(v > 0 for v in self.accel_bound):
+            raise ValueError("accel_bound must be three positive numbers")
+        if self.eta_method == "derived" and self.payload_error > 0 and not all(
+                math.isfinite(v) for v in self.accel_bound):
+            raise ValueError("eta_method = 'derived' with a payload_error needs a finite accel_bound")
+        if not (math.isfinite(self.payload_factor) and self.payload_factor >= 1):
+            raise ValueError("payload_factor must be finite and >= 1")
         if not (math.isfinite(self.eta_depth_margin) and self.eta_depth_margin >= 0):
             raise ValueError("eta_depth_margin must be finite and >= 0")
         k = list(self.knots_x)
@@ -116,12 +141,20 @@ class Config:
         return int(round(10.0 / self.ts))
 
 
-TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_margin=3.0,
-                observer_vel_bound=0.2)
-"""The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13 and A17: CTC on its
-own 1 ms angle samples with a 30 rad/s critically damped loop; the Omega_eta margin and
-the observer's velocity-error bound chosen on a 16-sample pilot (seed 0) so that no
-disturbance left its bound there, then validated on fresh samples (README)."""
+TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="derived",
+                eta_margin=0.5, payload_estimate="estimated", payload_error=2500.0, payload_factor=2.5,
+                accel_bound=(40.0, 40.0, 150.0))
+"""The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13 and A25-A28: CTC on its
+own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
+along the observer's path, and the derived Omega_eta (docs/estimator.md): the inner
+observer's part from its own error dynamics, the mismatch bound from the corner and
+envelope evaluation, friction at the estimated rate and a stated payload error (2500 kg)
+under a stated |a| bound, both checked by the analyser at every step."""
+
+TWO_RATE_CORNER = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_margin=3.0,
+                       observer_vel_bound=0.2)
+"""The earlier two-rate defaults (A17): the stated corner method with margin 3 and an assumed
+observer velocity-error bound; insufficient (README, docs/estimator.md), kept to show it."""
 
 
 def two_rate_config(**changes) -> Config:

@@ -60,6 +60,10 @@ def reduce_rollout(out):
         cost_violations_premise=jnp.sum(cost_bad & (premise & w_all)[..., None], axis=(-2, -1)),
         premise_steps=jnp.sum(premise, axis=-1),
         eta_violations=jnp.sum(~out["w_in"], axis=(-2, -1)),
+        # the premise of the derived Omega_eta: |a - qdd| inside the stated mismatch bound
+        mismatch_violations=jnp.sum(~out["mismatch_in"], axis=(-2, -1)),
+        max_payload_err=jnp.max(jnp.abs(out["payload_err"]), axis=-1),
+        peak_accel=jnp.max(out["accel_peak"], axis=-2),
         empty_sets=jnp.sum(out["empty"], axis=(-2, -1)),
         peak_tau=jnp.max(out["tau_peak"], axis=-2),
         final_payload=out["payload"][..., -1],

@@ -17,6 +17,7 @@ import numpy as np
 from exjax import control as ctl
 from exjax import dynamics as dyn
 from exjax import kinematics as kin
+from exjax import observer as obs_mod
 from exjax import rfunctions as rf
 from exjax import sets
 from exjax import soil as soil_mod
@@ -36,6 +37,7 @@ class LoopSpec:
     ts: float = 0.1
     containment_tol: float = 1e-9  # [rad] of the R-function: round-off allowance only
     remat: bool = False  # recompute each period's substeps in the backward pass (tuning)
+    payload_estimate: str = "plan"  # plan | estimated (two-rate: along the observer's path)
 
 
 @pytree_dataclass
@@ -44,6 +46,7 @@ class Model:
 
     arm_nom: Arm
     soil: Soil
+    soil_ctl: Soil  # the controller's soil model (its own force-fade speed, comp_speed_eps)
     gains: ctl.Gains
     noise: jnp.ndarray  # (3,) half-width of the angle noise [rad]
     kc_nom: jnp.ndarray
@@ -61,6 +64,10 @@ class Model:
     eta_lo_base: jnp.ndarray  # (n_steps, 3) the same before the gain-dependent inflation
     eta_hi_base: jnp.ndarray
     w_support: jnp.ndarray  # (n_steps, 3, M) supports of B_d Omega_eta
+    dinv_abs: jnp.ndarray  # (n_steps, 3, 3) bound on |D^-1| elementwise (derived method)
+    mismatch_bound: jnp.ndarray  # (n_steps, 3) bound on |a - qdd| the method assumes (diagnostic)
+    obs_resp: obs_mod.Responses  # impulse responses of the inner observer's error (derived)
+    eps0: jnp.ndarray  # (3, 2) bound on the observer's first predicted error
     init_support: jnp.ndarray  # (3, M) initial information set
     normals: jnp.ndarray  # (M, 2) template
     vertex_maps: jnp.ndarray  # (M, 2, 2)
@@ -85,7 +92,7 @@ class Sample:
 
 def spec_of(cfg: Config) -> LoopSpec:
     return LoopSpec(controller=cfg.controller, two_rate=cfg.structure == "two_rate",
-                    n_steps=cfg.n_steps, n_sub=cfg.n_sub, ts=cfg.ts)
+                    n_steps=cfg.n_steps, n_sub=cfg.n_sub, ts=cfg.ts, payload_estimate=cfg.payload_estimate)
 
 
 def arms_of(cfg: Config):
@@ -141,7 +148,8 @@ def eta_corner_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
     n, ns = cfg.n_steps, cfg.n_sub
 
     def torque(i):
-        return ctl.computed_torque(arm, soil, kc_nom, q[i], qd[i], qdd[i], m_nom[i])
+        return ctl.computed_torque(arm, replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps)), kc_nom,
+                                   q[i], qd[i], qdd[i], m_nom[i])
 
     def eta_at(i_sub, i_ctrl, kc, rho):
         i_u = i_sub if two_rate else i_ctrl
@@ -185,6 +193,54 @@ def eta_envelope_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
     return jax.vmap(env)(q[: n * ns], m_max[: n * ns]).reshape(n, ns, 3)
 
 
+def dinv_bound(arm: Arm, q, m_nom, cfg: Config):
+    """(n_steps, 3, 3) elementwise bound of |D^-1| per period along the plan: the max
+    over the period and +- eta_window periods, and over payloads from 0 to
+    payload_factor x the plan's (rho at its maximum)."""
+    n, ns = cfg.n_steps, cfg.n_sub
+    m_max = jnp.max(m_nom) * cfg.rho_range[1] / (0.5 * (cfg.rho_range[0] + cfg.rho_range[1])) * cfg.payload_factor
+    grid = jnp.linspace(0.0, 1.0, 5) * m_max
+    vals = jax.vmap(lambda qi: jnp.max(jax.vmap(lambda mm: jnp.abs(jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm))))(grid),
+                                       axis=0))(q[: n * ns])
+    per = vals.reshape(n, ns, 3, 3).max(axis=1)
+    w = cfg.eta_window
+    return jnp.stack([per[max(0, k - w): k + w + 1].max(0) for k in range(n)])
+
+
+def payload_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
+    """(n_steps, 3) what a payload error does to a - qdd, along the plan.
+
+    With the true payload m = m^ + dm, D = D^ + dm P and N = N^ + dm n_1 (P, n_1 the
+    payload's inertia and bias per kg at the bucket COM): a - qdd = dm D(m)^-1 (P a + n_1),
+    bounded by |dm| |D(m)^-1| (|P| accel_bound + |n_1|), maximised over dm on a grid of
+    [-m^, payload_error] (the effect saturates: a large payload error moves the arm
+    little more than the payload itself), inflated by 10 % for the grid, and maximised
+    over the period and +- eta_window periods. Zero while the plan has no payload yet
+    within the window (nothing can be in the bucket before the teeth reach the ground).
+    """
+    n, ns = cfg.n_steps, cfg.n_sub
+    a_max = jnp.asarray(cfg.accel_bound)
+    frac = jnp.linspace(0.0, 1.0, 9)
+
+    def at(qi, qdi, mi):
+        p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
+        b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
+        v = jnp.abs(p) @ a_max + jnp.abs(b)
+        dms = jnp.concatenate([-mi * frac, cfg.payload_error * frac])
+
+        def one(dm):
+            return jnp.abs(dm) * jnp.abs(jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi + dm))) @ v
+
+        return jnp.max(jax.vmap(one)(dms), axis=0)
+
+    v = jax.vmap(at)(q[: n * ns], qd[: n * ns], m_nom[: n * ns]).reshape(n, ns, 3).max(axis=1) * 1.1
+    has = m_nom[: n * ns].reshape(n, ns).max(axis=1) > 1.0  # [kg]: the softplus depth is never exactly 0
+    w = cfg.eta_window
+    v = jnp.stack([v[max(0, k - w): k + w + 1].max(0) for k in range(n)])
+    has = jnp.stack([has[max(0, k - w): k + w + 1].any() for k in range(n)])
+    return jnp.where(has[:, None], v, 0.0)
+
+
 def eta_bounds(corner_vals, cfg: Config, envelope=None):
     """Omega_eta per period and joint, (n_steps, 3) lo and hi [rad/s^2] (docs/estimator.md).
 
@@ -209,19 +265,67 @@ def eta_bounds(corner_vals, cfg: Config, envelope=None):
     return lo_w - pad, hi_w + pad
 
 
+def derived_eta_parts(model: "Model", cfg: Config, kp, kv):
+    """(M, P), each (n_steps, 3): the mismatch bound and the observer part of Omega_eta
+    by the derived method, so that |eta| <= M + P.
+
+    eta = m + Kp eps0 + Kv eps1 (``exjax.observer``). The bound M on the mismatch m is
+    the corner + envelope evaluation of the base bound plus what the observer's rate
+    error does through the friction the controller compensates at the estimated rate:
+    |D^-1| (2 b_c + b_v E1), E1 the bound on |eps1|, which depends on M
+    in turn: the fixed point of that small loop (gain rho < 1) is computed by iteration
+    and its remainder bounded by rho^k / (1 - rho). The observer part is the l1 bound
+    of its error dynamics driven by M and the angle noise, from the first substep on.
+    """
+    resp, ns, dt = model.obs_resp, cfg.n_sub, cfg.ts / cfg.n_sub
+    base = jnp.maximum(-model.eta_lo_base, model.eta_hi_base)  # (n, 3)
+    arm = model.arm_nom
+    zero, one = jnp.zeros(3), jnp.ones(3)
+
+    def per_period(x_sub):
+        return x_sub.reshape(-1, ns, 3).max(axis=1)
+
+    def e1_bound(m_per):
+        m_sub = jnp.repeat(m_per, ns, axis=0)
+        return per_period(obs_mod.observer_pad(resp, zero, one, m_sub, model.noise, model.eps0, dt))
+
+    def friction_term(e1):  # |tanh(a) - tanh(b)| <= 2: the Coulomb part, affine in E1
+        return jnp.einsum("kjl,kl->kj", model.dinv_abs, 2 * arm.coulomb + arm.viscous * e1)
+
+    _, g_m1 = obs_mod.l1_gains(resp, zero, one, dt)
+    rho = jnp.max(jnp.einsum("kjl,l->kj", model.dinv_abs, arm.viscous * g_m1))
+    m0 = base + friction_term(e1_bound(base))
+    m = m0
+    for _ in range(3):
+        m = base + friction_term(e1_bound(m))
+    # remainder of the fixed-point iteration (geometric, contraction factor rho)
+    m = m + rho**3 / (1 - rho) * jnp.max(m0 - base)
+    pad_sub = obs_mod.observer_pad(resp, kp, kv, jnp.repeat(m, ns, axis=0), model.noise, model.eps0, dt)
+    return m, per_period(pad_sub)
+
+
 def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
     """The model with new gains and everything that depends on them recomputed, in JAX
-    (differentiable): the design model (Phi, Gam), two-rate's noise inflation of
-    Omega_eta (Kp * noise + Kv * observer_vel_bound) and B_d Omega_eta. Keeps the sets
-    consistent with the loop when gains are tuned."""
+    (differentiable): the design model (Phi, Gam), two-rate's inflation of Omega_eta by
+    what the inner observer's error commands (stated: Kp * noise + Kv * observer_vel_bound;
+    derived: ``derived_eta_pad``) and B_d Omega_eta. Keeps the sets consistent with the
+    loop when gains are tuned."""
     two_rate = cfg.structure == "two_rate"
     phi, gam, b_s = ctl.design_model(gains.kp, gains.kv, cfg.ts, two_rate)
-    pad = (gains.kp * model.noise + gains.kv * cfg.observer_vel_bound) if two_rate else jnp.zeros(3)
+    mis_bound = jnp.maximum(-model.eta_lo_base, model.eta_hi_base)
+    if cfg.eta_method == "derived":
+        mis_bound, obs_pad = derived_eta_parts(model, cfg, gains.kp, gains.kv)
+        pad = obs_pad + mis_bound - jnp.maximum(-model.eta_lo_base, model.eta_hi_base)
+    elif two_rate:
+        pad = gains.kp * model.noise + gains.kv * cfg.observer_vel_bound
+    else:
+        pad = jnp.zeros(3)
     lo, hi = model.eta_lo_base - pad, model.eta_hi_base + pad
     tmpl = sets.Template(model.normals, model.vertex_maps)
     w_sup = jnp.stack([sets.segment_integral_supports(tmpl, b_s[j], cfg.ts, lo[:, j], hi[:, j])
                        for j in range(3)], axis=1)
-    return replace(model, gains=gains, phi=phi, gam=gam, eta_lo=lo, eta_hi=hi, w_support=w_sup)
+    return replace(model, gains=gains, phi=phi, gam=gam, eta_lo=lo, eta_hi=hi, w_support=w_sup,
+                   mismatch_bound=mis_bound)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -256,17 +360,27 @@ def build_model(cfg: Config) -> Model:
         d_shift = np.stack([d_e, d_v], axis=-1)
     corner = jax.jit(eta_corner_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
     envelope = None
-    if cfg.eta_method == "envelope":
+    if cfg.eta_method in ("envelope", "derived"):
         envelope = jax.jit(eta_envelope_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
     lo, hi = eta_bounds(corner, cfg, envelope)
+    dinv = jnp.zeros((n, 3, 3))
+    if cfg.eta_method == "derived":
+        dinv = jax.jit(dinv_bound, static_argnums=3)(arm, q, m_nom, cfg)
+        pay = np.asarray(jax.jit(payload_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
+        lo, hi = lo - pay, hi + pay
+    resp = obs_mod.responses(cfg.observer_alpha, cfg.observer_beta, ts / ns)
+    dt_sub = ts / ns
+    e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
+    eps0 = np.stack([np.full(3, e0) + 0.5 * dt_sub**2 * np.abs(np.asarray(qdd[0])), np.full(3, v0)], axis=-1)
     init, d0 = _set_arrays(cfg, arm, q[0])
     wn = cfg.pd_wn
     model = Model(
-        arm_nom=arm, soil=soil, gains=gains, noise=noise, kc_nom=kc_nom, rho_nom=rho_nom,
+        arm_nom=arm, soil=soil, soil_ctl=replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps)), gains=gains, noise=noise, kc_nom=kc_nom, rho_nom=rho_nom,
         knots_x=jnp.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
         d_shift=jnp.asarray(d_shift), phi=jnp.zeros((3, 2, 2)), gam=jnp.zeros((3, 2)),
         eta_lo=jnp.asarray(lo), eta_hi=jnp.asarray(hi), eta_lo_base=jnp.asarray(lo), eta_hi_base=jnp.asarray(hi),
-        w_support=jnp.zeros((n, 3, cfg.n_dirs)),
+        w_support=jnp.zeros((n, 3, cfg.n_dirs)), dinv_abs=dinv, mismatch_bound=jnp.zeros((n, 3)),
+        obs_resp=obs_mod.Responses(*(jnp.asarray(r) for r in resp)), eps0=jnp.asarray(eps0),
         init_support=jnp.broadcast_to(init, (3, init.shape[0])),
         normals=template.normals, vertex_maps=template.vertex_maps,
         pd_kp=jnp.diag(d0) * wn**2, pd_kd=jnp.diag(d0) * 2 * wn,
@@ -403,7 +517,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         lim = model.torque_limit
 
         def ctc(qh, qdh, a, i):
-            return ctl.computed_torque(model.arm_nom, soil, kc_nom, qh, qdh, a, model.payload_nom[i])
+            return ctl.computed_torque(model.arm_nom, model.soil_ctl, kc_nom, qh, qdh, a, model.payload_nom[i])
 
         if spec.controller == "pd":
             tau0 = ctl.pd_torque(model.arm_nom, q_meas, e_meas, qddes - qd_fd, model.pd_kp, model.pd_kd,
@@ -416,27 +530,37 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             y, obs = sc
             i = i0 + j
             if spec.two_rate and spec.controller != "pd":
-                th, thd, a_prev = obs
+                th, thd, a_prev, m_hat = obs
                 th = th + dt * thd + 0.5 * dt**2 * a_prev
                 thd = thd + dt * a_prev
                 resid = (y.q + noise[j]) - th
                 th = th + model.obs_alpha * resid
                 thd = thd + model.obs_beta / dt * resid
                 a = model.ref_qdd[i] + g.kp * (model.ref_q[i] - th) + g.kv * (model.ref_qd[i] - thd) + da
-                tau = jnp.clip(ctc(th, thd, a, i), -lim, lim)
-                obs = (th, thd, a)
+                if spec.payload_estimate == "estimated":
+                    # payload swept along the estimated tip path, nominal rho (explicit Euler)
+                    tip_h = kin.tip_position(model.arm_nom, th)
+                    v_h = kin.tip_jacobian(model.arm_nom, th) @ thd
+                    m_use = m_hat
+                    m_hat = m_hat + dt * soil_mod.payload_rate(soil, tip_h, v_h, model.rho_nom)
+                else:
+                    m_use = model.payload_nom[i]
+                tau = jnp.clip(ctl.computed_torque(model.arm_nom, model.soil_ctl, kc_nom, th, thd, a, m_use), -lim, lim)
+                obs = (th, thd, a, m_hat)
             else:
                 a, tau = acc, tau0
             y_next, (qdd, tl) = rk4_step(lambda yy: deriv(tau, yy), y, dt)
+            mismatch = a - qdd  # commanded minus realised acceleration
             if spec.two_rate:
-                # eta of the continuous design model (8): e_dd = -Kp e - Kv e_dot - da + eta
+                # eta of the continuous design model (8): e_dd = -Kp e - Kv e_dot - da + eta,
+                # = mismatch + the inner observer's error seen through (Kp, Kv)
                 e_i, v_i = model.ref_q[i] - y.q, model.ref_qd[i] - y.qd
                 eta = model.ref_qdd[i] - qdd + g.kp * e_i + g.kv * v_i + da
             else:
-                eta = a - qdd  # eta(s) = a_k - qdd(s) of the sampled-data model
-            return (y_next, obs), (eta, tau, tl)
+                eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
+            return (y_next, obs), (eta, mismatch, tau, tl, a)
 
-        (y1, obs), (eta_s, tau_s, tl_s) = jax.lax.scan(sub, (y, obs), jnp.arange(ns))
+        (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s) = jax.lax.scan(sub, (y, obs), jnp.arange(ns))
         x_next = jnp.stack([model.ref_q[i0 + ns] - y1.q, model.ref_qd[i0 + ns] - y1.qd], axis=-1)
         cost = jnp.einsum("ji,jil,jl->j", x_next, p, x_next) + g.r * da**2
         cost_bound = bound_x
@@ -449,15 +573,22 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         out = dict(
             t=k * ts, q=y.q, qd=y.qd, q_des=qdes, q_meas=q_meas, tau=tau_s[0], tau_peak=jnp.max(jnp.abs(tau_s), 0),
             tau_chatter=jnp.sum(jnp.diff(tau_s, axis=0) ** 2, axis=0),
-            tau_load=tl_s[0], depth=soil_mod.cut_depth(soil, tip), payload=y.payload, tip=tip, tip_des=tip_des,
+            payload_hat=obs[3], tau_load=tl_s[0], depth=soil_mod.cut_depth(soil, tip), payload=y.payload, tip=tip, tip_des=tip_des,
             tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1], x_hat=x_hat,
             delta_a=da, cost_bound=cost_bound, cost=cost, contained=contained, eta_in=eta_in, w_in=w_in,
-            eta_peak=jnp.max(jnp.abs(eta_s), 0), set_support=h_r, track_bound=track_bound, empty=empty,
+            eta_peak=jnp.max(jnp.abs(eta_s), 0), mismatch_peak=jnp.max(jnp.abs(mis_s), 0),
+            mismatch_in=jnp.max(jnp.abs(mis_s), 0) <= model.mismatch_bound[k], accel_peak=jnp.max(jnp.abs(a_s), 0),
+            payload_err=y.payload - (obs[3] if spec.payload_estimate == "estimated" else model.payload_nom[i0]),
+            observer_peak=jnp.max(jnp.abs(eta_s - mis_s), 0), set_support=h_r, track_bound=track_bound, empty=empty,
             finite=finite,
         )
         return (y1, h_next, q_meas, obs), out
 
-    obs0 = (q0, qd0, model.ref_qdd[0])
+    # the inner observer starts from the plan (it does not know the initial error),
+    # one substep before t = 0 so that its first prediction lands on t = 0
+    dt0 = ts / ns
+    obs0 = (model.ref_q[0] - dt0 * model.ref_qd[0], model.ref_qd[0] - dt0 * model.ref_qdd[0], model.ref_qdd[0],
+            jnp.zeros((), q0.dtype))
     carry0 = (y0, model.init_support, q0, obs0)
     body = jax.checkpoint(step) if spec.remat else step
     _, out = jax.lax.scan(body, carry0, jnp.arange(spec.n_steps))

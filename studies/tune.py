@@ -58,6 +58,7 @@ def validate(model, cfg, gains, n, seed, chunk=500):
                 peak_torque_kNm=(a["peak_tau"][sel].max(0) / 1e3).tolist(),
                 containment_violations=int(a["containment_violations"].sum()),
                 cost_violations=int(a["cost_violations"].sum()), eta_violations=int(a["eta_violations"].sum()),
+                mismatch_violations=int(a["mismatch_violations"].sum()),
                 bound_deg=np.rad2deg(np.nanmax(a["track_bound"][sel], 0)).tolist())
 
 
@@ -150,9 +151,10 @@ def write_report(out, summary, history):
     for name, r in summary["validation"].items():
         v_rows.append([name, *(f"{x:.3g}" for x in r["max_deg"]), *(f"{x:.3g}" for x in r["p99_deg"]),
                        f"{r['dig_max_cm']:.3g}", ", ".join(f"{x:.0f}" for x in r["peak_torque_kNm"]),
-                       r["containment_violations"], r["cost_violations"], r["eta_violations"], r["failed"]])
+                       r["containment_violations"], r["cost_violations"], r["eta_violations"],
+                       r.get("mismatch_violations", "-"), r["failed"]])
     head = ["gains", "max boom", "max stick", "max bucket", "p99 boom", "p99 stick", "p99 bucket", "dig max [cm]",
-            "peak torque [kN m]", "containment viol.", "cost viol.", "eta viol.", "failed"]
+            "peak torque [kN m]", "containment viol.", "cost viol.", "eta viol.", "|a - qdd| > M", "failed"]
     sections = [("Training", f"<p>{summary['train_samples']} training samples (seed {summary['seed']}), "
                              f"{summary['iters']} iterations of {summary['optimizer']}, {summary['train_s']:.0f} s.</p>"
                  + fig_to_img(fig)),

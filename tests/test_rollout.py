@@ -20,8 +20,9 @@ def two_rate():
 
 
 def test_vmap_equals_loop_of_single_rollouts(two_rate, batched_rollout):
-    # The two-rate loop tracks (the literal 10 Hz loop loses the arm, and a diverging
-    # run amplifies round-off differences between fused batched and single programs).
+    # The two-rate loop tracks (the literal 10 Hz loop loses the arm, and a diverging run
+    # amplifies round-off differences between fused batched and single programs); even the
+    # 1 ms loop through the soil amplifies them to ~1e-9 relative, hence rtol 1e-7.
     model, spec = two_rate
     batch = make_batch(model, 3, seed=1)
     out = as_np(batched_rollout(model, batch, spec))
@@ -30,7 +31,7 @@ def test_vmap_equals_loop_of_single_rollouts(two_rate, batched_rollout):
         s = jax.tree_util.tree_map(lambda a: a[i], batch)
         one = as_np(single(model, s, spec))
         for k in ("q", "tau", "cost_bound", "set_support", "delta_a"):
-            np.testing.assert_allclose(out[k][i], one[k], rtol=1e-9, atol=1e-12, err_msg=k)
+            np.testing.assert_allclose(out[k][i], one[k], rtol=1e-7, atol=1e-10, err_msg=k)
 
 
 def test_rollout_outputs_and_no_recompile(model, spec, batched_rollout):
@@ -73,6 +74,13 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     assert out["contained"].all()
     assert np.all(out["cost"] <= out["cost_bound"] * (1 + 1e-9))
     assert np.rad2deg(np.abs(out["e"]).max()) < 10.0
+    # the derived method's premise held, and the observer's part stayed inside its
+    # derived (l1) bound at every step: eta = m + Kp eps0 + Kv eps1
+    assert out["mismatch_in"].all()
+    base = np.maximum(-np.asarray(model.eta_lo_base), np.asarray(model.eta_hi_base))
+    obs_pad = (np.asarray(model.eta_hi) - np.asarray(model.eta_hi_base)) - (np.asarray(model.mismatch_bound) - base)
+    assert np.all(out["observer_peak"] <= obs_pad) and np.all(obs_pad > 0)
+    assert out["observer_peak"].max() > 0.1 * obs_pad.min()  # a bound of the right order, not vacuous
     # the guarantee check must catch a deliberately too-small Omega_eta
     small = replace(model, w_support=model.w_support * 0.01)
     bad = as_np(batched_rollout(small, batch, spec))
