@@ -69,6 +69,7 @@ class Config:
     # what the Monte-Carlo samples (may break the controller's assumptions on purpose)
     sample_range_scale: float = 1.0  # true k_c, rho_s ranges widened about their middle by this factor
     mass_mismatch: float = 0.0  # true link masses drawn in (1 +- mass_mismatch) x nominal
+    noise_sample_scale: float = 1.0  # true angle noise drawn in +- this x noise_deg
     # soil profile knots along x [m]
     knots_x: tuple = (3.5, 4.25, 5.0, 5.75, 6.5, 7.25)
 
@@ -107,6 +108,8 @@ class Config:
             raise ValueError("initial-set widths and eta margins must be >= 0")
         if not (math.isfinite(self.sample_range_scale) and self.sample_range_scale > 0):
             raise ValueError("sample_range_scale must be a finite positive number")
+        if not (math.isfinite(self.noise_sample_scale) and self.noise_sample_scale > 0):
+            raise ValueError("noise_sample_scale must be a finite positive number")
         if not (math.isfinite(self.mass_mismatch) and 0 <= self.mass_mismatch < 1):
             raise ValueError("mass_mismatch must be in [0, 1)")
         if self.eta_method not in ETA_METHODS:

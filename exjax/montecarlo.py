@@ -64,6 +64,7 @@ def reduce_rollout(out):
         mismatch_violations=jnp.sum(~out["mismatch_in"], axis=(-2, -1)),
         max_payload_err=jnp.max(jnp.abs(out["payload_err"]), axis=-1),
         peak_accel=jnp.max(out["accel_peak"], axis=-2),
+        max_noise=jnp.max(jnp.abs(out["q_meas"] - out["q"]), axis=-2),  # (3,) at the control steps
         empty_sets=jnp.sum(out["empty"], axis=(-2, -1)),
         peak_tau=jnp.max(out["tau_peak"], axis=-2),
         final_payload=out["payload"][..., -1],
@@ -92,7 +93,8 @@ class BatchRunner:
             def one(i):
                 s = sample_one(model, cfg, seed_key, i)
                 red = reduce_rollout(sim.rollout(model, s, spec))
-                red.update(kc_mean=jnp.mean(s.kc), kc_min=jnp.min(s.kc), rho_mean=jnp.mean(s.rho),
+                red.update(kc_mean=jnp.mean(s.kc), kc_min=jnp.min(s.kc), kc_max=jnp.max(s.kc),
+                           rho_mean=jnp.mean(s.rho), rho_min=jnp.min(s.rho), rho_max=jnp.max(s.rho),
                            mass_scale=s.arm.mass / model.arm_nom.mass)
                 return red
 

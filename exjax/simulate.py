@@ -48,7 +48,8 @@ class Model:
     soil: Soil
     soil_ctl: Soil  # the controller's soil model (its own force-fade speed, comp_speed_eps)
     gains: ctl.Gains
-    noise: jnp.ndarray  # (3,) half-width of the angle noise [rad]
+    noise: jnp.ndarray  # (3,) half-width of the angle noise the controller assumes [rad]
+    noise_true: jnp.ndarray  # (3,) half-width of the noise sampled (wider to break the assumption)
     kc_nom: jnp.ndarray
     rho_nom: jnp.ndarray
     knots_x: jnp.ndarray  # (K,)
@@ -375,7 +376,7 @@ def build_model(cfg: Config) -> Model:
     init, d0 = _set_arrays(cfg, arm, q[0])
     wn = cfg.pd_wn
     model = Model(
-        arm_nom=arm, soil=soil, soil_ctl=replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps)), gains=gains, noise=noise, kc_nom=kc_nom, rho_nom=rho_nom,
+        noise_true=noise * cfg.noise_sample_scale, arm_nom=arm, soil=soil, soil_ctl=replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps)), gains=gains, noise=noise, kc_nom=kc_nom, rho_nom=rho_nom,
         knots_x=jnp.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
         d_shift=jnp.asarray(d_shift), phi=jnp.zeros((3, 2, 2)), gam=jnp.zeros((3, 2)),
         eta_lo=jnp.asarray(lo), eta_hi=jnp.asarray(hi), eta_lo_base=jnp.asarray(lo), eta_hi_base=jnp.asarray(hi),
@@ -460,7 +461,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         i0 = k * ns
         key_k = jax.random.fold_in(sample.key, k)
         n_noise = ns if spec.two_rate else 1  # single-rate measures once per period
-        noise = jax.random.uniform(key_k, (n_noise, 3), minval=-1.0, maxval=1.0) * model.noise
+        noise = jax.random.uniform(key_k, (n_noise, 3), minval=-1.0, maxval=1.0) * model.noise_true
         q_meas = y.q + noise[0]
         qdes, qddes, qdddes = model.ref_q[i0], model.ref_qd[i0], model.ref_qdd[i0]
         x_true = jnp.stack([qdes - y.q, qddes - y.qd], axis=-1)  # (3, 2)

@@ -21,6 +21,42 @@ def _stats(x):
     return dict(max=float(np.max(x)), p99=float(np.percentile(x, 99)), mean=float(np.mean(x)))
 
 
+def broken_assumptions(a, cfg):
+    """Per-assumption counts of the samples that broke it (summary.json "assumptions").
+
+    The guarantee is conditional: soil inside the controller's ranges, the true arm
+    equal to the nominal one, and, for the derived Omega_eta, |a - qdd| <= M with the
+    payload error and |a| inside the stated values M was built from."""
+    kc_lo, kc_hi = cfg.kc_range
+    r_lo, r_hi = cfg.rho_range
+    soil = ((a["kc_min"] < kc_lo) | (a["kc_max"] > kc_hi) | (a["rho_min"] < r_lo) | (a["rho_max"] > r_hi)
+            if "kc_max" in a else np.zeros(a["finite"].shape, bool))
+    arm = np.any(np.abs(a["mass_scale"] - 1.0) > 1e-12, axis=-1)
+    derived = cfg.eta_method == "derived" and cfg.controller != "pd"
+    zero = np.zeros_like(arm)
+    payload = a["max_payload_err"] > cfg.payload_error if derived else zero
+    accel = np.any(a["peak_accel"] > np.asarray(cfg.accel_bound), axis=-1) if derived else zero
+    premise = a["mismatch_violations"] > 0 if derived else zero
+    noise = (np.any(a["max_noise"] > np.deg2rad(cfg.noise_deg) * (1 + 1e-12), axis=-1) if "max_noise" in a
+             else zero)
+    anyb = soil | arm | payload | accel | premise | noise
+    return dict(samples_outside_soil_ranges=int(soil.sum()), samples_with_arm_mismatch=int(arm.sum()),
+                samples_noise_above_bound=int(noise.sum()),
+                samples_payload_error_above_stated=int(payload.sum()),
+                samples_accel_above_stated=int(accel.sum()),
+                samples_mismatch_premise_failed=int(premise.sum()), samples_any_broken=int(anyb.sum()))
+
+
+def describe_broken(x):
+    names = dict(samples_outside_soil_ranges="soil outside the assumed ranges",
+                 samples_with_arm_mismatch="true arm differs from the nominal",
+                 samples_noise_above_bound="angle noise above its bound",
+                 samples_payload_error_above_stated="payload error above the stated bound",
+                 samples_accel_above_stated="|a| above the stated bound",
+                 samples_mismatch_premise_failed="|a - qdd| above its bound")
+    return ", ".join(f"{names[k]}: {v}" for k, v in x.items() if k in names and v)
+
+
 def summarise(a, cfg, args, model, timing):
     """summary.json contents from the per-sample arrays."""
     from exjax.montecarlo import scenario_epsilon
@@ -38,17 +74,27 @@ def summarise(a, cfg, args, model, timing):
     cont_v = int(a["containment_violations"].sum()) if sets_on else 0
     cost_v = int(a["cost_violations"].sum()) if sets_on else 0
     eta_v = int(a["eta_violations"].sum()) if sets_on else 0
-    held = sets_on and failed == 0 and cont_v == 0 and cost_v == 0 and eta_v == 0
+    clean = sets_on and failed == 0 and cont_v == 0 and cost_v == 0 and eta_v == 0
+    assumptions = broken_assumptions(a, cfg)
+    mis_v = int(a["mismatch_violations"].sum()) if sets_on and cfg.eta_method == "derived" else 0
+    n_broken = assumptions["samples_any_broken"]
+    held = clean and n_broken == 0
     if not sets_on:
         verdict = "no guarantee claimed (pd controller has no information sets)"
+    elif clean and n_broken:
+        verdict = (f"guarantee not claimed: the assumptions behind it were broken in {n_broken} of {n} samples "
+                   f"({describe_broken(assumptions)}); no containment, cost or eta-bound violation was found, "
+                   f"so the bounds' conservatism absorbed it")
     elif held:
-        verdict = "guarantee held: no containment, cost or eta-bound violation"
+        verdict = "guarantee held: no containment, cost or eta-bound violation, every assumption inside its range"
     else:
         verdict = (f"guarantee NOT held: {cont_v} containment, {cost_v} cost, {eta_v} eta-bound violations, "
-                   f"{failed} failed samples")
+                   f"{failed} failed samples"
+                   + (f"; assumptions broken in {n_broken} samples ({describe_broken(assumptions)})" if n_broken else ""))
     return dict(
         samples=n, seed=args.seed, controller=cfg.controller, structure=cfg.structure, dtype=args.dtype,
-        verdict=verdict, guarantee_held=bool(held),
+        verdict=verdict, guarantee_held=bool(held), violations_found=bool(sets_on and not clean),
+        assumptions=assumptions,
         tracking_error_deg=track, tracking_bound_deg=bound,
         digging_error=dict(max_cm=float(100 * a["max_tip_err"][sel].max()),
                            max_percent=float(100 * a["max_tip_err"][sel].max() / CUT_DEPTH_M)),
@@ -91,6 +137,8 @@ def write_report(out_dir: pathlib.Path):
                                 *([[f"|a - qdd| within the mismatch bound (premise of the derived Omega_eta)",
                                     s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
                                   if s["eta_bound"].get("method") == "derived" else []),
+                                *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}", s["samples"], v]
+                                  for k, v in s.get("assumptions", {}).items()],
                                 ["containment while every earlier eta was in its bound",
                                  s["containment"]["steps_with_assumptions_held"],
                                  s["containment"]["violations_while_assumptions_held"]],

@@ -108,13 +108,17 @@ def main(argv=None):
             f.unlink()
     meta_path.write_text(json.dumps({"hash": h, "config": dataclasses.asdict(cfg)}, default=str))
 
+    t_build = time.perf_counter()
     model = sim.build_model(cfg)
     spec = sim.spec_of(cfg)
+    build_s = time.perf_counter() - t_build
+    print(f"[worst_case] model built in {build_s:.1f} s (IK, Omega_eta)", file=sys.stderr, flush=True)
     devices = jax.devices()
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)
     runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk)
     compile_s = runner.compile_s
+    print(f"[worst_case] batch of {runner.padded} compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
     starts = list(range(0, n, chunk))
     run_s = 0.0
     done = 0
@@ -148,12 +152,14 @@ def main(argv=None):
     ok = arrays["finite"]
     score = np.where(ok, arrays["max_e"][:, 2], -np.inf)
     worst = int(np.argmax(score)) if ok.any() else 0
+    t_trace = time.perf_counter()
     trace = jax.jit(sim.rollout, static_argnums=2)(model, mc.sample_one(model, cfg, seed_key, worst), spec)
     trace = {k: np.asarray(v) for k, v in trace.items()}
+    trace_s = time.perf_counter() - t_trace
 
     timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=n / run_s if run_s > 0 else float("nan"),
                   device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})",
-                  total_s=None)
+                  total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
     from studies.report import summarise, write_report
 
     summary = summarise(arrays, cfg, args, model, timing)
@@ -163,7 +169,9 @@ def main(argv=None):
              eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), vertex_maps=np.asarray(model.vertex_maps), **trace)
     summary["timing"]["total_s"] = time.perf_counter() - t_start
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    t_report = time.perf_counter()
     write_report(out_dir)
+    summary["timing"]["report_s"] = time.perf_counter() - t_report
     summary["timing"]["total_s"] = time.perf_counter() - t_start
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     v = summary["verdict"]

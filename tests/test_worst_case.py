@@ -94,10 +94,37 @@ def test_bad_input_one_line_exit_2(args, capsys, tmp_path):
 
 @pytest.mark.parametrize("body", ["kc_range = [245000.0, 117600.0]", "this is not toml = =",
                                   "controller = 'nope'", "unknown_key = 1", "ts = nan", "kp = [1.0, -1.0, 1.0]",
-                                  "eta_method = 'guess'"])
+                                  "eta_method = 'guess'", "eta_method = 'derived'",  # derived needs two-rate
+                                  "structure = 'two_rate'\npayload_estimate = 'weighed'",
+                                  "structure = 'two_rate'\nobserver_beta = 5.0",
+                                  "structure = 'two_rate'\neta_method = 'derived'\npayload_error = 100.0"])
 def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
     f = tmp_path / "c.toml"
     f.write_text(body)
     assert run(["--config", f, "--out", tmp_path / "o"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "\n" not in err
+
+
+def test_broken_assumptions_are_counted_per_sample():
+    """Soil outside the controller's ranges, arm mismatch and the derived method's stated
+    ingredients each count the samples that broke them; a clean sample counts nowhere."""
+    from exjax.config import two_rate_config
+    from studies.report import broken_assumptions
+
+    cfg = two_rate_config()
+    n = 5
+    a = dict(finite=np.ones(n, bool), kc_min=np.full(n, 150e3), kc_max=np.full(n, 200e3),
+             rho_min=np.full(n, 1700.0), rho_max=np.full(n, 1800.0), mass_scale=np.ones((n, 3)),
+             max_payload_err=np.zeros(n), peak_accel=np.zeros((n, 3)), mismatch_violations=np.zeros(n, int),
+             max_noise=np.zeros((n, 3)))
+    a["max_noise"][4, 1] = np.deg2rad(cfg.noise_deg) * 1.5  # noise beyond its bound
+    a["kc_max"][1] = 300e3  # soil above the assumed k_c range
+    a["mass_scale"][2, 0] = 1.1  # heavier boom than the controller's model
+    a["max_payload_err"][3] = cfg.payload_error + 1
+    a["peak_accel"][3, 2] = cfg.accel_bound[2] + 1  # the same sample breaks two
+    x = broken_assumptions(a, cfg)
+    assert (x["samples_outside_soil_ranges"], x["samples_with_arm_mismatch"]) == (1, 1)
+    assert (x["samples_payload_error_above_stated"], x["samples_accel_above_stated"]) == (1, 1)
+    assert x["samples_noise_above_bound"] == 1
+    assert x["samples_mismatch_premise_failed"] == 0 and x["samples_any_broken"] == 4
