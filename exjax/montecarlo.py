@@ -42,8 +42,10 @@ def reduce_rollout(out):
     """Per-sample worst figures (all (...,) or (..., 3)) from a rollout's per-step arrays."""
     finite = jnp.all(out["finite"], axis=-1)
     # premise of the guarantee at step k: every earlier disturbance inside its bound
+    # and every angle noise sample up to this step inside its bound
     w_all = jnp.all(out["w_in"], axis=-1)
     premise = jnp.cumprod(jnp.concatenate([jnp.ones_like(w_all[..., :1]), w_all[..., :-1]], axis=-1), axis=-1) > 0
+    premise = premise & (jnp.cumprod(out["noise_in"], axis=-1) > 0)
     cost_bad = out["cost"] > out["cost_bound"] * (1 + 1e-9) + 1e-15
     e = jnp.abs(out["e"])
     ratio = out["cost"] / out["cost_bound"]
@@ -64,7 +66,7 @@ def reduce_rollout(out):
         mismatch_violations=jnp.sum(~out["mismatch_in"], axis=(-2, -1)),
         max_payload_err=jnp.max(jnp.abs(out["payload_err"]), axis=-1),
         peak_accel=jnp.max(out["accel_peak"], axis=-2),
-        max_noise=jnp.max(jnp.abs(out["q_meas"] - out["q"]), axis=-2),  # (3,) at the control steps
+        noise_violations=jnp.sum(~out["noise_in"], axis=-1),  # periods with a noise sample beyond its bound
         empty_sets=jnp.sum(out["empty"], axis=(-2, -1)),
         peak_tau=jnp.max(out["tau_peak"], axis=-2),
         final_payload=out["payload"][..., -1],

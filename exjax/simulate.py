@@ -376,7 +376,9 @@ def build_model(cfg: Config) -> Model:
     init, d0 = _set_arrays(cfg, arm, q[0])
     wn = cfg.pd_wn
     model = Model(
-        noise_true=noise * cfg.noise_sample_scale, arm_nom=arm, soil=soil, soil_ctl=replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps)), gains=gains, noise=noise, kc_nom=kc_nom, rho_nom=rho_nom,
+        noise_true=noise * cfg.noise_sample_scale, arm_nom=arm, soil=soil,
+        soil_ctl=replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps)), gains=gains, noise=noise,
+        kc_nom=kc_nom, rho_nom=rho_nom,
         knots_x=jnp.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
         d_shift=jnp.asarray(d_shift), phi=jnp.zeros((3, 2, 2)), gam=jnp.zeros((3, 2)),
         eta_lo=jnp.asarray(lo), eta_hi=jnp.asarray(hi), eta_lo_base=jnp.asarray(lo), eta_hi_base=jnp.asarray(hi),
@@ -463,6 +465,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         n_noise = ns if spec.two_rate else 1  # single-rate measures once per period
         noise = jax.random.uniform(key_k, (n_noise, 3), minval=-1.0, maxval=1.0) * model.noise_true
         q_meas = y.q + noise[0]
+        noise_in = jnp.all(jnp.abs(noise) <= model.noise)  # the strip's premise (all this period's samples)
         qdes, qddes, qdddes = model.ref_q[i0], model.ref_qd[i0], model.ref_qdd[i0]
         x_true = jnp.stack([qdes - y.q, qddes - y.qd], axis=-1)  # (3, 2)
         e_meas = qdes - q_meas
@@ -574,14 +577,15 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         out = dict(
             t=k * ts, q=y.q, qd=y.qd, q_des=qdes, q_meas=q_meas, tau=tau_s[0], tau_peak=jnp.max(jnp.abs(tau_s), 0),
             tau_chatter=jnp.sum(jnp.diff(tau_s, axis=0) ** 2, axis=0),
-            payload_hat=obs[3], tau_load=tl_s[0], depth=soil_mod.cut_depth(soil, tip), payload=y.payload, tip=tip, tip_des=tip_des,
+            payload_hat=obs[3], tau_load=tl_s[0], depth=soil_mod.cut_depth(soil, tip), payload=y.payload, tip=tip,
+            tip_des=tip_des,
             tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1], x_hat=x_hat,
             delta_a=da, cost_bound=cost_bound, cost=cost, contained=contained, eta_in=eta_in, w_in=w_in,
             eta_peak=jnp.max(jnp.abs(eta_s), 0), mismatch_peak=jnp.max(jnp.abs(mis_s), 0),
             mismatch_in=jnp.max(jnp.abs(mis_s), 0) <= model.mismatch_bound[k], accel_peak=jnp.max(jnp.abs(a_s), 0),
             payload_err=y.payload - (obs[3] if spec.payload_estimate == "estimated" else model.payload_nom[i0]),
             observer_peak=jnp.max(jnp.abs(eta_s - mis_s), 0), set_support=h_r, track_bound=track_bound, empty=empty,
-            finite=finite,
+            finite=finite, noise_in=noise_in,
         )
         return (y1, h_next, q_meas, obs), out
 

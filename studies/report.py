@@ -37,8 +37,7 @@ def broken_assumptions(a, cfg):
     payload = a["max_payload_err"] > cfg.payload_error if derived else zero
     accel = np.any(a["peak_accel"] > np.asarray(cfg.accel_bound), axis=-1) if derived else zero
     premise = a["mismatch_violations"] > 0 if derived else zero
-    noise = (np.any(a["max_noise"] > np.deg2rad(cfg.noise_deg) * (1 + 1e-12), axis=-1) if "max_noise" in a
-             else zero)
+    noise = a["noise_violations"] > 0 if "noise_violations" in a else zero
     anyb = soil | arm | payload | accel | premise | noise
     return dict(samples_outside_soil_ranges=int(soil.sum()), samples_with_arm_mismatch=int(arm.sum()),
                 samples_noise_above_bound=int(noise.sum()),
@@ -76,7 +75,6 @@ def summarise(a, cfg, args, model, timing):
     eta_v = int(a["eta_violations"].sum()) if sets_on else 0
     clean = sets_on and failed == 0 and cont_v == 0 and cost_v == 0 and eta_v == 0
     assumptions = broken_assumptions(a, cfg)
-    mis_v = int(a["mismatch_violations"].sum()) if sets_on and cfg.eta_method == "derived" else 0
     n_broken = assumptions["samples_any_broken"]
     held = clean and n_broken == 0
     if not sets_on:
@@ -134,12 +132,12 @@ def write_report(out_dir: pathlib.Path):
                        + table([["containment", s["containment"]["checks"], s["containment"]["violations"]],
                                 ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
                                 ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]],
-                                *([[f"|a - qdd| within the mismatch bound (premise of the derived Omega_eta)",
+                                *([["|a - qdd| within the mismatch bound (premise of the derived Omega_eta)",
                                     s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
                                   if s["eta_bound"].get("method") == "derived" else []),
                                 *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}", s["samples"], v]
                                   for k, v in s.get("assumptions", {}).items()],
-                                ["containment while every earlier eta was in its bound",
+                                ["containment while every earlier eta and all noise were in their bounds",
                                  s["containment"]["steps_with_assumptions_held"],
                                  s["containment"]["violations_while_assumptions_held"]],
                                 ["cost <= bound while the assumptions held", "-",
@@ -147,7 +145,7 @@ def write_report(out_dir: pathlib.Path):
                                ["check", "checks", "violations"])
                        + "<p>The last two rows test the set arithmetic itself: a violation there is a bug. "
                          "Violations in the first rows with none in the last two mean a broken assumption "
-                         "(eta outside Omega_eta), which voids the guarantee.</p>")]
+                         "(eta outside Omega_eta, or noise beyond its bound), which voids the guarantee.</p>")]
     rows = [[j, f'{s["tracking_error_deg"][j]["max"]:.3f}', f'{s["tracking_error_deg"][j]["p99"]:.3f}',
              f'{s["tracking_error_deg"][j]["mean"]:.3f}',
              "-" if s["tracking_bound_deg"][j] is None else f'{s["tracking_bound_deg"][j]:.3f}',

@@ -117,8 +117,8 @@ def test_broken_assumptions_are_counted_per_sample():
     a = dict(finite=np.ones(n, bool), kc_min=np.full(n, 150e3), kc_max=np.full(n, 200e3),
              rho_min=np.full(n, 1700.0), rho_max=np.full(n, 1800.0), mass_scale=np.ones((n, 3)),
              max_payload_err=np.zeros(n), peak_accel=np.zeros((n, 3)), mismatch_violations=np.zeros(n, int),
-             max_noise=np.zeros((n, 3)))
-    a["max_noise"][4, 1] = np.deg2rad(cfg.noise_deg) * 1.5  # noise beyond its bound
+             noise_violations=np.zeros(n, int))
+    a["noise_violations"][4] = 2  # noise beyond its bound in two periods
     a["kc_max"][1] = 300e3  # soil above the assumed k_c range
     a["mass_scale"][2, 0] = 1.1  # heavier boom than the controller's model
     a["max_payload_err"][3] = cfg.payload_error + 1
