@@ -34,7 +34,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--numpy-samples", type=int, default=3)
     ap.add_argument("--sizes", type=int, nargs="+", default=[1000, 10000])
-    ap.add_argument("--chunk", type=int, default=1000)
+    ap.add_argument("--chunk", type=int, default=250)  # the analyser's default
     args = ap.parse_args()
     cfg = Config()
     model = sim.build_model(cfg)

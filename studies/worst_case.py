@@ -1,7 +1,7 @@
 """Batch Monte-Carlo robustness analysis: does the controller keep its guarantees?
 
     python -m studies.worst_case [--samples 10000] [--seed 0] [--controller paper|ctc|pd]
-        [--config FILE.toml] [--out reports/worst_case] [--chunk 1000]
+        [--config FILE.toml] [--out reports/worst_case] [--chunk 250]
         [--dtype float64|float32] [--resume]
 
 Writes DIR/summary.json, DIR/samples.npz (per-sample worst figures and the
@@ -32,7 +32,8 @@ def parse(argv):
                     help="controller variant (default: the config's, 'paper')")
     ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML file of exjax.Config keys")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/worst_case"))
-    ap.add_argument("--chunk", type=positive_int, default=1000, help="samples per compiled batch")
+    ap.add_argument("--chunk", type=positive_int, default=250,
+                    help="samples per compiled batch (250: fastest here of 100-4000, measured; README)")
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     ap.add_argument("--gains", type=pathlib.Path, default=None,
                     help="gains.json written by studies.tune (replaces kp, kv, p11, p12, p22, r)")
