@@ -64,6 +64,17 @@ def _causal_conv(taps, x):
     return jnp.convolve(x, taps, mode="full")[: x.shape[0]]
 
 
+def _tap_gains(resp: Responses, kp, kv, dt):
+    """Per-tap |c . response| for c = (kp, kv) per joint: (noise (L, 3), mismatch (L, 3)).
+
+    For m the tap bounds int_0^dt |c . A^l K (dt - s, 1)| ds from above by
+    |c . A^l K e_0| dt^2 / 2 + |c . A^l K e_1| dt, whatever the sign changes in s."""
+    w = jnp.stack([jnp.asarray(kp), jnp.asarray(kv)], axis=-1)  # (3, 2)
+    g_n = jnp.abs(jnp.asarray(resp.noise) @ w.T)
+    g_m = jnp.abs(jnp.asarray(resp.m_pos) @ w.T) * dt**2 / 2 + jnp.abs(jnp.asarray(resp.m_vel) @ w.T) * dt
+    return w, g_n, g_m
+
+
 def observer_pad(resp: Responses, kp, kv, m_sub, noise, eps0, dt):
     """Per-substep bound on |c . eps_i| for every joint, c = (kp, kv) or any weights.
 
@@ -71,9 +82,7 @@ def observer_pad(resp: Responses, kp, kv, m_sub, noise, eps0, dt):
     noise: (3,) bound on |n|; eps0: (3, 2) bound on the first predicted error |eps_p(0)|.
     Returns (S, 3). Differentiable in kp, kv (and m_sub).
     """
-    w = jnp.stack([jnp.asarray(kp), jnp.asarray(kv)], axis=-1)  # (3, 2)
-    g_n = jnp.abs(jnp.asarray(resp.noise) @ w.T)  # (L, 3)
-    g_m = (jnp.abs(jnp.asarray(resp.m_pos) @ w.T) * dt**2 / 2 + jnp.abs(jnp.asarray(resp.m_vel) @ w.T) * dt)
+    w, g_n, g_m = _tap_gains(resp, kp, kv, dt)
     s = m_sub.shape[0]
     length = g_n.shape[0]
     cum_n = jnp.cumsum(g_n, axis=0)
@@ -90,8 +99,5 @@ def observer_pad(resp: Responses, kp, kv, m_sub, noise, eps0, dt):
 def l1_gains(resp: Responses, kp, kv, dt):
     """(noise gain, mismatch gain) per joint: the steady-state peak of |kp eps0 + kv eps1|
     per unit |n| and per unit |m|."""
-    w = jnp.stack([jnp.asarray(kp), jnp.asarray(kv)], axis=-1)
-    g_n = jnp.sum(jnp.abs(jnp.asarray(resp.noise) @ w.T), axis=0)
-    g_m = jnp.sum(jnp.abs(jnp.asarray(resp.m_pos) @ w.T) * dt**2 / 2 + jnp.abs(jnp.asarray(resp.m_vel) @ w.T) * dt,
-                  axis=0)
-    return g_n, g_m
+    _, g_n, g_m = _tap_gains(resp, kp, kv, dt)
+    return jnp.sum(g_n, axis=0), jnp.sum(g_m, axis=0)

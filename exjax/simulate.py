@@ -107,6 +107,11 @@ def soil_of(cfg: Config) -> Soil:
                    rho_range=jnp.asarray(cfg.rho_range))
 
 
+def controller_soil(soil: Soil, cfg: Config) -> Soil:
+    """The controller's soil model: the plant's, with its own force-fade speed."""
+    return replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps))
+
+
 def _template(cfg: Config):
     return sets.make_template(cfg.n_dirs, cfg.ts)
 
@@ -149,8 +154,7 @@ def eta_corner_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
     n, ns = cfg.n_steps, cfg.n_sub
 
     def torque(i):
-        return ctl.computed_torque(arm, replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps)), kc_nom,
-                                   q[i], qd[i], qdd[i], m_nom[i])
+        return ctl.computed_torque(arm, controller_soil(soil, cfg), kc_nom, q[i], qd[i], qdd[i], m_nom[i])
 
     def eta_at(i_sub, i_ctrl, kc, rho):
         i_u = i_sub if two_rate else i_ctrl
@@ -309,14 +313,15 @@ def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
     """The model with new gains and everything that depends on them recomputed, in JAX
     (differentiable): the design model (Phi, Gam), two-rate's inflation of Omega_eta by
     what the inner observer's error commands (stated: Kp * noise + Kv * observer_vel_bound;
-    derived: ``derived_eta_pad``) and B_d Omega_eta. Keeps the sets consistent with the
+    derived: ``derived_eta_parts``) and B_d Omega_eta. Keeps the sets consistent with the
     loop when gains are tuned."""
     two_rate = cfg.structure == "two_rate"
     phi, gam, b_s = ctl.design_model(gains.kp, gains.kv, cfg.ts, two_rate)
-    mis_bound = jnp.maximum(-model.eta_lo_base, model.eta_hi_base)
+    base = jnp.maximum(-model.eta_lo_base, model.eta_hi_base)
+    mis_bound = base
     if cfg.eta_method == "derived":
         mis_bound, obs_pad = derived_eta_parts(model, cfg, gains.kp, gains.kv)
-        pad = obs_pad + mis_bound - jnp.maximum(-model.eta_lo_base, model.eta_hi_base)
+        pad = obs_pad + mis_bound - base
     elif two_rate:
         pad = gains.kp * model.noise + gains.kv * cfg.observer_vel_bound
     else:
@@ -377,7 +382,7 @@ def build_model(cfg: Config) -> Model:
     wn = cfg.pd_wn
     model = Model(
         noise_true=noise * cfg.noise_sample_scale, arm_nom=arm, soil=soil,
-        soil_ctl=replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps)), gains=gains, noise=noise,
+        soil_ctl=controller_soil(soil, cfg), gains=gains, noise=noise,
         kc_nom=kc_nom, rho_nom=rho_nom,
         knots_x=jnp.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
         d_shift=jnp.asarray(d_shift), phi=jnp.zeros((3, 2, 2)), gam=jnp.zeros((3, 2)),
@@ -520,14 +525,14 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         acc = qdddes + feedback + da
         lim = model.torque_limit
 
-        def ctc(qh, qdh, a, i):
-            return ctl.computed_torque(model.arm_nom, model.soil_ctl, kc_nom, qh, qdh, a, model.payload_nom[i])
+        def ctc(qh, qdh, a, payload_hat):
+            return ctl.computed_torque(model.arm_nom, model.soil_ctl, kc_nom, qh, qdh, a, payload_hat)
 
         if spec.controller == "pd":
             tau0 = ctl.pd_torque(model.arm_nom, q_meas, e_meas, qddes - qd_fd, model.pd_kp, model.pd_kd,
                                  model.payload_nom[i0])
         else:
-            tau0 = ctc(q_hat, qd_hat, acc, i0)
+            tau0 = ctc(q_hat, qd_hat, acc, model.payload_nom[i0])
         tau0 = jnp.clip(tau0, -lim, lim)
 
         def sub(sc, j):
@@ -549,7 +554,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
                     m_hat = m_hat + dt * soil_mod.payload_rate(soil, tip_h, v_h, model.rho_nom)
                 else:
                     m_use = model.payload_nom[i]
-                tau = jnp.clip(ctl.computed_torque(model.arm_nom, model.soil_ctl, kc_nom, th, thd, a, m_use), -lim, lim)
+                tau = jnp.clip(ctc(th, thd, a, m_use), -lim, lim)
                 obs = (th, thd, a, m_hat)
             else:
                 a, tau = acc, tau0

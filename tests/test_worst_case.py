@@ -128,3 +128,12 @@ def test_broken_assumptions_are_counted_per_sample():
     assert (x["samples_payload_error_above_stated"], x["samples_accel_above_stated"]) == (1, 1)
     assert x["samples_noise_above_bound"] == 1
     assert x["samples_mismatch_premise_failed"] == 0 and x["samples_any_broken"] == 4
+
+
+def test_shipped_two_rate_config_is_the_documented_default():
+    """configs/two_rate.toml repeats exjax.config.TWO_RATE (a TOML file cannot import it):
+    they must not drift apart."""
+    from exjax.config import two_rate_config
+
+    cfg = worst_case.load_config(pathlib.Path(__file__).parents[1] / "configs" / "two_rate.toml")
+    assert cfg == two_rate_config()
