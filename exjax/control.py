@@ -93,6 +93,16 @@ def design_model(kp, kv, ts: float, two_rate: bool, n_quad: int = 400):
     return jax.vmap(one)(kp, kv)
 
 
+def _min_max_terms(verts, g_vec, p, r):
+    """a, s (K,), c (K,) of f(da) = a da^2 + max_i (c_i - 2 s_i da), the objective of (17)."""
+    pg = p @ g_vec
+    a = g_vec @ pg + r
+    x, v = verts[:, 0], verts[:, 1]
+    s = x * pg[0] + v * pg[1]
+    c = p[0, 0] * x * x + 2 * p[0, 1] * x * v + p[1, 1] * v * v
+    return a, s, c
+
+
 def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     """Solve min_da max_{z in Z} (z - G da)^T P (z - G da) + r da^2 for one joint, (17).
 
@@ -100,20 +110,24 @@ def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     over Z is at a vertex). All K quadratics share the leading coefficient
     a = G^T P G + r, so the objective f(da) = a da^2 + max_i (c_i - 2 s_i da) is convex,
     its minimiser lies in [min s_i / a, max s_i / a] and its subgradient is monotone:
-    bisection on the subgradient shrinks that interval by 2^-iters.
+    bisection on the subgradient shrinks that interval by 2^-iters. The subgradient's
+    sign needs the slope of one active line only, found by two plain reductions
+    (max of the lines, then the largest s among those attaining it), not an argmax,
+    which is several times slower on CPU.
 
     Returns:
         (da, bound): the correction and the exact max of the objective over Z at da,
-        an upper bound of the cost whatever the accuracy of da.
+        an upper bound of the cost whatever the accuracy of da. Tests hold the bound
+        against ``min_max_dual``, the exact optimum.
     """
-    pg = p @ g_vec
-    a = g_vec @ pg + r
-    x, v = verts[:, 0], verts[:, 1]
-    s = x * pg[0] + v * pg[1]  # (K,)
-    c = p[0, 0] * x * x + 2 * p[0, 1] * x * v + p[1, 1] * v * v
+    a, s, c = _min_max_terms(verts, g_vec, p, r)
 
-    def objective(da):
-        return a * da**2 + jnp.max(c - 2 * s * da)
+    def active(x, pick):
+        """(E(x), s of the active line continuing to the right (min) or left (max))."""
+        val = c - 2 * s * x
+        m = jnp.max(val)
+        on = val >= m
+        return m, (jnp.min(jnp.where(on, s, jnp.inf)) if pick == "min" else jnp.max(jnp.where(on, s, -jnp.inf)))
 
     lo = jnp.clip(jnp.min(s) / a, -limit, limit)
     hi = jnp.clip(jnp.max(s) / a, -limit, limit)
@@ -121,27 +135,50 @@ def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     def body(_, lohi):
         lo, hi = lohi
         mid = 0.5 * (lo + hi)
-        i = jnp.argmax(c - 2 * s * mid)
-        grad = 2 * a * mid - 2 * s[i]
-        return jnp.where(grad > 0, lo, mid), jnp.where(grad > 0, mid, hi)
+        right = a * mid > active(mid, "max")[1]  # every subgradient at mid is positive
+        return jnp.where(right, lo, mid), jnp.where(right, mid, hi)
 
     lo, hi = jax.lax.fori_loop(0, iters, body, (lo, hi))
     # Polish: the minimiser is the vertex of an active piece (da = s_i / a) or the kink
-    # of two lines (c_i - c_j) / (2 (s_i - s_j)). Recomputing it from the active indices
-    # found at the bracket's ends makes da exact and gives it a useful gradient
+    # of the two lines active at the bracket's ends, (c_i - c_j) / (2 (s_i - s_j)).
+    # Recomputing it from those lines makes da exact and gives it a useful gradient
     # (implicit differentiation of the optimality condition; the bisection's own
-    # iterates carry none).
-    i_hi = jax.lax.stop_gradient(jnp.argmax(c - 2 * s * hi))
-    i_lo = jax.lax.stop_gradient(jnp.argmax(c - 2 * s * lo))
-    ds = s[i_hi] - s[i_lo]
-    kink = (c[i_hi] - c[i_lo]) / (2 * jnp.where(ds != 0, ds, 1.0))
-    same = (i_hi == i_lo) | (ds == 0)
-    da = jnp.where(same, s[i_hi] / a, kink)
+    # iterates carry none). c of an active line at x is E(x) + 2 s x.
+    lo, hi = jax.lax.stop_gradient(lo), jax.lax.stop_gradient(hi)
+    e_lo, s_lo = active(lo, "min")
+    e_hi, s_hi = active(hi, "max")
+    ds = s_hi - s_lo
+    kink = (e_hi + 2 * s_hi * hi - e_lo - 2 * s_lo * lo) / (2 * jnp.where(ds != 0, ds, 1.0))
+    da = jnp.where(ds == 0, s_hi / a, kink)
     # guard: fall back to the bracket midpoint if round-off put the formula outside it
     mid = 0.5 * (lo + hi)
     da = jnp.where((da >= lo - 1e-12 * (1 + jnp.abs(lo))) & (da <= hi + 1e-12 * (1 + jnp.abs(hi))), da, mid)
     da = jnp.clip(da, -limit, limit)
-    return da, objective(da)
+    return da, a * da**2 + jnp.max(c - 2 * s * da)
+
+
+def min_max_dual(verts, g_vec, p, r):
+    """The exact optimum of (17), by duality: the reference ``min_max_correction`` is
+    tested against (O(K^2), slower on CPU than the bisection).
+
+    min_da max_i (a da^2 - 2 s_i da + c_i) = max over the simplex of
+    lambda . c - (lambda . s)^2 / a (Sion), a concave function of the point
+    (lambda . s, lambda . c) of the hull of {(s_i, c_i)} that increases with the second
+    coordinate, so its maximum lies on a segment between two of the points. Each
+    segment's maximiser is in closed form.
+
+    Returns:
+        (da, value): the minimiser (lambda . s) / a and the optimal value.
+    """
+    a, s, c = _min_max_terms(verts, g_vec, p, r)
+    ds = s[:, None] - s[None, :]  # segment from point j (lambda = 0) to point i (lambda = 1)
+    dc = c[:, None] - c[None, :]
+    safe = jnp.where(ds != 0, ds, 1.0)
+    lam = jnp.where(ds != 0, jnp.clip((a * dc / (2 * safe) - s[None, :]) / safe, 0.0, 1.0), 0.0)
+    s_bar = s[None, :] + lam * ds
+    dual = c[None, :] + lam * dc - s_bar * s_bar / a
+    best = jnp.max(dual)
+    return jnp.max(jnp.where(dual >= best, s_bar, -jnp.inf)) / a, best
 
 
 def computed_torque(arm_nom: Arm, soil: Soil, kc_nom, q_hat, qd_hat, acc, payload_nom):

@@ -44,10 +44,10 @@ def coriolis(arm: Arm, q, qd, payload=0.0):
     against the Christoffel matrix (``christoffel_matrix(...) @ qd``).
     """
     a = kin.link_angles(q)
-    w2 = jnp.cumsum(qd) ** 2
+    w2 = kin.cumsum3(qd) ** 2
     unit = lambda ang: jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)  # noqa: E731
     seg = -(arm.length * w2)[:, None] * unit(a)
-    base = jnp.cumsum(seg, axis=0) - seg  # acceleration of each link's proximal joint
+    base = kin.cumsum3(seg) - seg  # acceleration of each link's proximal joint
     acc = base - (arm.com_dist * w2)[:, None] * unit(a + arm.com_angle)
     m = arm.mass.at[2].add(payload)
     return jnp.einsum("i,iak,ia->k", m, kin.com_jacobians(arm, q), acc)
@@ -77,9 +77,23 @@ def friction(arm: Arm, qd):
     return arm.viscous * qd + arm.coulomb * jnp.tanh(qd / arm.coulomb_speed)
 
 
+def coriolis_gravity(arm: Arm, q, qd, payload=0.0):
+    """(3,) C(q, qd) qd + G(q) [N m] in one contraction: sum_i m_i Jv_i^T (a_i + g e_z),
+    a_i the centripetal acceleration of ``coriolis``. The same sum as the two apart
+    (tests check it), with one batched dot instead of two in the plant's inner loop."""
+    a = kin.link_angles(q)
+    w2 = kin.cumsum3(qd) ** 2
+    unit = lambda ang: jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)  # noqa: E731
+    seg = -(arm.length * w2)[:, None] * unit(a)
+    acc = kin.cumsum3(seg) - seg - (arm.com_dist * w2)[:, None] * unit(a + arm.com_angle)
+    acc = acc + jnp.stack([jnp.zeros_like(arm.gravity), arm.gravity])
+    m = arm.mass.at[2].add(payload)
+    return jnp.einsum("i,iak,ia->k", m, kin.com_jacobians(arm, q), acc)
+
+
 def bias_forces(arm: Arm, q, qd, payload=0.0):
     """(3,) N(q, qd) = C(q, qd) qd + G(q) + B(qd), paper (2)."""
-    return coriolis(arm, q, qd, payload) + gravity(arm, q, payload) + friction(arm, qd)
+    return coriolis_gravity(arm, q, qd, payload) + friction(arm, qd)
 
 
 def forward_dynamics(arm: Arm, q, qd, tau, tau_load, payload=0.0):

@@ -17,16 +17,26 @@ def _perp(v):
     return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)
 
 
+def cumsum3(x):
+    """Cumulative sum along the first axis of a length-3 array, as two additions.
+
+    ``jnp.cumsum`` lowers to a reduce-window, a kernel of its own on CPU: four of them
+    per plant derivative cost about 10 % of a Monte-Carlo run (benchmarks/README).
+    """
+    s1 = x[0] + x[1]
+    return jnp.stack([x[0], s1, s1 + x[2]])
+
+
 def link_angles(q):
     """(3,) absolute link angles alpha [rad] from relative joint angles q [rad]."""
-    return jnp.cumsum(q)
+    return cumsum3(q)
 
 
 def joint_positions(arm: Arm, q):
     """(4, 2) positions [m] of boom foot, stick joint, bucket joint and teeth."""
     a = link_angles(q)
     seg = arm.length[:, None] * jnp.stack([jnp.cos(a), jnp.sin(a)], axis=-1)
-    return jnp.concatenate([jnp.zeros((1, 2), seg.dtype), jnp.cumsum(seg, axis=0)])
+    return jnp.concatenate([jnp.zeros((1, 2), seg.dtype), cumsum3(seg)])
 
 
 def tip_position(arm: Arm, q):

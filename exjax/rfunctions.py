@@ -10,13 +10,19 @@ import jax.numpy as jnp
 
 
 def r_and(a, b):
-    """R-conjunction, paper (22): a + b - sqrt(a^2 + b^2)."""
-    return a + b - jnp.hypot(a, b)
+    """R-conjunction, paper (22): a + b - sqrt(a^2 + b^2).
+
+    The square root is taken plainly rather than by ``jnp.hypot``, whose rescaling
+    against overflow cost 10 % of a Monte-Carlo run: the arguments here are distances
+    in the (e, e_dot) plane, far from float overflow, and a square that underflows
+    only moves values below the containment tolerance.
+    """
+    return a + b - jnp.sqrt(a * a + b * b)
 
 
 def r_or(a, b):
     """R-disjunction: a + b + sqrt(a^2 + b^2)."""
-    return a + b + jnp.hypot(a, b)
+    return a + b + jnp.sqrt(a * a + b * b)
 
 
 def r_not(a):

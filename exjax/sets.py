@@ -71,9 +71,15 @@ def support_of_points(template: Template, points, mask=None):
 
 
 def box_supports(template: Template, lo, hi):
-    """(M,) supports of the box lo <= x <= hi (lo, hi: (2,))."""
-    corners = jnp.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
-    return support_of_points(template, corners)
+    """(M,) supports of the box lo <= x <= hi (lo, hi: (2,)).
+
+    The support of a box splits by coordinate, max(n_x lo_x, n_x hi_x) +
+    max(n_y lo_y, n_y hi_y): the same number as the best of the four corners (the
+    rounded sum of the two maxima is one of the four rounded corner sums, and rounding
+    is monotone), elementwise instead of a reduction.
+    """
+    n = template.normals
+    return (jnp.maximum(n[:, 0] * lo[0], n[:, 0] * hi[0]) + jnp.maximum(n[:, 1] * lo[1], n[:, 1] * hi[1]))
 
 
 def linear_map(template: Template, h, a, shift):
@@ -86,27 +92,37 @@ def linear_map(template: Template, h, a, shift):
 def intersect_strip(template: Template, h, lo, hi):
     """Exact X AND {lo <= e <= hi}, paper (20): supports (M,) and an emptiness flag.
 
-    The vertices of a convex polygon cut by a strip are its vertices inside the strip
-    and the crossings of its edges with the strip's two lines; a line crosses a convex
-    polygon's boundary at most twice (once going up in e, once going down), so each
-    line adds two candidate points.
+    The largest n_i . x over the cut polygon is h_i if face i (the edge between
+    vertices i-1 and i, where n_i . x = h_i) meets the strip; otherwise the maximiser
+    over X lies beyond one of the strip's lines, and by convexity the maximiser over the
+    cut lies on that line, at one of the two points where X's boundary crosses it (a
+    line crosses a convex polygon's boundary at most twice, once going up in e, once
+    going down). So each support is h_i or the better of two crossing points: O(M),
+    where the hull of all candidate points costs O(M^2). ``tests/test_sets.py`` holds
+    it against a Sutherland-Hodgman clip.
     """
-    v = vertices(template, h)
+    v = vertices(template, h)  # v_i on lines i and i+1
     w = jnp.roll(v, -1, axis=0)
     ev, ew = v[:, 0], w[:, 0]
     inside = (ev >= lo) & (ev <= hi)
-    cands, masks = [v], [inside]
+    n = template.normals
+    line_h, found = [], [jnp.any(inside)]
     for line in (lo, hi):
         t = (line - ev) / jnp.where(ew != ev, ew - ev, 1.0)
         pts = v + t[:, None] * (w - v)
+        best = jnp.full(n.shape[0], -jnp.inf, dtype=h.dtype)
         for cross in ((ev < line) & (ew >= line), (ev > line) & (ew <= line)):
             # at most one edge is selected: a masked sum instead of a (slow) gather
-            cands.append(jnp.sum(jnp.where(cross[:, None], pts, 0.0), axis=0)[None])
-            masks.append(jnp.any(cross)[None])
-    pts = jnp.concatenate(cands)
-    mask = jnp.concatenate(masks)
-    empty = ~jnp.any(mask)
-    return support_of_points(template, pts, mask), empty
+            p = jnp.sum(jnp.where(cross[:, None], pts, 0.0), axis=0)
+            hit = jnp.any(cross)
+            best = jnp.maximum(best, jnp.where(hit, n[:, 0] * p[0] + n[:, 1] * p[1], -jnp.inf))
+            found.append(hit)
+        line_h.append(best)
+    e_prev = jnp.roll(ev, 1)  # face i runs from v_(i-1) to v_i
+    f_lo, f_hi = jnp.minimum(e_prev, ev), jnp.maximum(e_prev, ev)
+    meets = (f_hi >= lo) & (f_lo <= hi)
+    empty = ~jnp.any(jnp.stack(found))
+    return jnp.where(meets, h, jnp.where(f_lo > hi, line_h[1], line_h[0])), empty
 
 
 def rfunction(template: Template, h, x):

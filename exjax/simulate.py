@@ -417,8 +417,7 @@ def plant_derivative(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, 
     tip = kin.tip_position(arm, y.q)
     jac = kin.tip_jacobian(arm, y.q)
     v = jac @ y.qd
-    kc = soil_mod.soil_profile_value(knots_x, kc_k, tip[0])
-    rho = soil_mod.soil_profile_value(knots_x, rho_k, tip[0])
+    kc, rho = soil_mod.soil_profile_value(knots_x, jnp.stack([kc_k, rho_k], axis=-1), tip[0])
     tl = -jac.T @ soil_mod.soil_force(soil, tip, v, kc)
     qdd = dyn.forward_dynamics(arm, y.q, y.qd, tau, tl, y.payload)
     return PlantState(y.qd, qdd, soil_mod.payload_rate(soil, tip, v, rho)), qdd, tl

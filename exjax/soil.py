@@ -28,6 +28,7 @@ def soil_profile_value(knots_x, values, x):
     """Soil property at horizontal tip position x [m], piecewise linear in (knots_x, values).
 
     Holding the end values outside the knots. This is how k_c and rho_s vary along the cut.
+    ``values`` is (K,) or (K, n): n profiles on the same knots in one product.
     Written as a sum of hat functions (same values as ``jnp.interp``): with few knots
     this avoids the search and gather that are slow inside a vmapped plant on CPU.
     """

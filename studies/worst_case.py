@@ -117,7 +117,17 @@ def main(argv=None):
     devices = jax.devices()
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)
-    runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk)
+    # The worst sample's trace program (one rollout, not vmapped) is traced here, then
+    # compiled on a second thread while the batch program is traced and compiled on
+    # this one: XLA compiles single-threaded, so on two cores this hides most of the
+    # trace's compile in a cold start (the worst sample itself is known only later).
+    from concurrent.futures import ThreadPoolExecutor
+
+    lowered = jax.jit(sim.rollout, static_argnums=2).lower(model, mc.sample_one(model, cfg, seed_key, 0), spec)
+    with ThreadPoolExecutor(1) as pool:
+        trace_future = pool.submit(lowered.compile)
+        runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk)
+        trace_fn = trace_future.result()
     compile_s = runner.compile_s
     print(f"[worst_case] batch of {runner.padded} compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
     starts = list(range(0, n, chunk))
@@ -154,7 +164,7 @@ def main(argv=None):
     score = np.where(ok, arrays["max_e"][:, 2], -np.inf)
     worst = int(np.argmax(score)) if ok.any() else 0
     t_trace = time.perf_counter()
-    trace = jax.jit(sim.rollout, static_argnums=2)(model, mc.sample_one(model, cfg, seed_key, worst), spec)
+    trace = trace_fn(model, mc.sample_one(model, cfg, seed_key, worst))
     trace = {k: np.asarray(v) for k, v in trace.items()}
     trace_s = time.perf_counter() - t_trace
 

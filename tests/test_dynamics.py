@@ -76,6 +76,17 @@ def test_gravity_is_gradient_of_potential(arm):
         np.testing.assert_allclose(jax.vmap(exjax.gravity, (None, 0, None))(arm, q, payload), g_ref, rtol=1e-10)
 
 
+def test_bias_forces_from_christoffel_and_potential(arm):
+    """N = C qd + G + B, its C qd + G taken in one contraction, against the Christoffel
+    matrix and the gradient of the potential energy."""
+    q, qd = random_states(30, 7)
+    for payload in (0.0, 1500.0):
+        n = jax.vmap(dyn.bias_forces, (None, 0, 0, None))(arm, q, qd, payload)
+        ref = jax.vmap(lambda a, b: dyn.christoffel_matrix(arm, a, b, payload) @ b
+                       + jax.grad(dyn.potential_energy, 1)(arm, a, payload) + dyn.friction(arm, b))(q, qd)
+        np.testing.assert_allclose(n, ref, rtol=1e-9, atol=1e-9 * float(jnp.abs(ref).max()))
+
+
 def test_one_link_closed_form(arm):
     """Stick and bucket massless (tiny inertia): the boom is a compound pendulum."""
     one = replace(arm, mass=arm.mass.at[1:].set(0.0), inertia=arm.inertia.at[1:].set(1e-9),

@@ -102,6 +102,41 @@ def test_strip_outside_is_empty():
     assert bool(empty)
 
 
+def test_box_supports_equal_the_best_corner_exactly():
+    tmpl = sets.make_template(32, 0.1)
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        lo = rng.normal(size=2)
+        hi = lo + np.abs(rng.normal(size=2))
+        corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+        n = np.asarray(tmpl.normals)
+        ref = np.max(corners[:, :1] * n[:, 0] + corners[:, 1:] * n[:, 1], axis=0)
+        np.testing.assert_array_equal(np.asarray(sets.box_supports(tmpl, jnp.asarray(lo), jnp.asarray(hi))), ref)
+
+
+def test_strip_cut_matches_sutherland_hodgman():
+    """The O(M) strip cut against an independent clip of the polygon (NumPy baseline's)."""
+    from benchmarks.numpy_baseline import clip_strip
+
+    tmpl = sets.make_template(32, 0.1)
+    rng = np.random.default_rng(4)
+    normals = np.asarray(tmpl.normals)
+    n_empty = 0
+    for _ in range(300):
+        pts = rng.normal(size=(int(rng.integers(1, 9)), 2)) * [0.01, 0.2]
+        h = sets.support_of_points(tmpl, jnp.asarray(pts))
+        lo = float(rng.normal() * 0.01)
+        hi = lo + float(abs(rng.normal()) * 0.01)
+        got, empty = sets.intersect_strip(tmpl, h, lo, hi)
+        ref = clip_strip(normals, np.asarray(h), lo, hi)
+        assert bool(empty) == (ref is None)
+        if ref is None:
+            n_empty += 1
+            continue
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    assert 0 < n_empty < 300  # both kinds of case were exercised
+
+
 def test_template_tightness_on_a_box():
     tmpl = sets.make_template(32, 0.1)
     h = sets.box_supports(tmpl, jnp.array([-0.01, -0.1]), jnp.array([0.02, 0.3]))
@@ -124,6 +159,28 @@ def test_min_max_against_brute_force():
         # the reported bound is the exact max over the vertices at the chosen da
         zc = verts - float(da) * g
         np.testing.assert_allclose(float(bound), np.max(np.einsum("ki,ij,kj->k", zc, p, zc)) + r * float(da) ** 2)
+
+
+def test_min_max_bisection_attains_the_dual_optimum():
+    """On polygons shaped as the rollout's (template sets of random point clouds), the
+    bisection's bound equals the exact optimum of the dual, and the dual's own value is
+    attained by the primal at its minimiser (no duality gap)."""
+    rng = np.random.default_rng(5)
+    tmpl = sets.make_template(32, 0.1)
+    p = jnp.array([[3.2, 1.12], [1.12, 1.86]])
+    g = jnp.array([0.005, 0.1])
+    n = 2000
+    pts = rng.normal(size=(n, 6, 2)) * [0.01, 0.2] + rng.normal(size=(n, 1, 2)) * [0.01, 0.1]
+    verts = jax.vmap(lambda q: sets.vertices(tmpl, sets.support_of_points(tmpl, q)))(jnp.asarray(pts))
+    r = jnp.asarray(rng.uniform(0.001, 1.0, n))
+    _, bound = jax.vmap(ctl.min_max_correction, (0, None, None, 0))(verts, g, p, r)
+    da_d, best = jax.vmap(ctl.min_max_dual, (0, None, None, 0))(verts, g, p, r)
+    rel = np.asarray((bound - best) / best)
+    assert rel.min() > -1e-12  # the bisection's bound is a primal value: never below the optimum
+    assert rel.max() < 1e-12
+    z = np.asarray(verts) - np.asarray(da_d)[:, None, None] * np.asarray(g)
+    primal = np.max(np.einsum("nki,ij,nkj->nk", z, np.asarray(p), z), axis=1) + np.asarray(r) * np.asarray(da_d) ** 2
+    np.testing.assert_allclose(primal, np.asarray(best), rtol=1e-12)
 
 
 def test_disturbance_set_contains_bang_bang_responses():
