@@ -81,7 +81,8 @@ class BatchRunner:
     same size, padded to a multiple of the device count with the chunk's last sample.
     """
 
-    def __init__(self, model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, chunk: int):
+    def __init__(self, model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, chunk: int,
+                 compile_now: bool = True):
         import time
 
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -104,13 +105,34 @@ class BatchRunner:
 
         t0 = time.perf_counter()
         proto = jax.device_put(jnp.arange(self.padded), self.sharding)
-        self.compiled = jax.jit(run).lower(model, proto).compile()
+        self._lowered = jax.jit(run).lower(model, proto)
         self.compile_s = time.perf_counter() - t0
+        self.compiled = None
+        if compile_now:
+            self.compile()
+
+    def compile(self):
+        """XLA-compile the lowered batch program (releases the GIL: another thread may
+        trace or compile meanwhile). ``compile_s`` covers tracing and compiling."""
+        import time
+
+        t0 = time.perf_counter()
+        self.compiled = self._lowered.compile()
+        self.compile_s += time.perf_counter() - t0
+        return self
+
+    def dispatch(self, s0: int, s1: int):
+        """Start samples [s0, s1) and return at once (JAX dispatches asynchronously)."""
+        idx = np.minimum(np.arange(s0, s0 + self.padded), s1 - 1)
+        return self.compiled(self.model, jax.device_put(jnp.asarray(idx), self.sharding))
+
+    @staticmethod
+    def fetch(res, s0: int, s1: int):
+        """Wait for a dispatched batch; its per-sample figures as NumPy arrays."""
+        return {k: np.asarray(v)[: s1 - s0] for k, v in res.items()}
 
     def __call__(self, s0: int, s1: int):
-        idx = np.minimum(np.arange(s0, s0 + self.padded), s1 - 1)
-        res = self.compiled(self.model, jax.device_put(jnp.asarray(idx), self.sharding))
-        return {k: np.asarray(v)[: s1 - s0] for k, v in res.items()}
+        return self.fetch(self.dispatch(s0, s1), s0, s1)
 
 
 def scenario_epsilon(n: int, beta: float) -> float:

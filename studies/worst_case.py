@@ -105,7 +105,7 @@ def main(argv=None):
             raise CliError("--resume: the finished chunks belong to another configuration, seed, dtype or chunk")
     chunk_dir.mkdir(parents=True, exist_ok=True)
     if not args.resume:
-        for f in chunk_dir.glob("chunk_*.npz"):
+        for f in [*chunk_dir.glob("chunk_*.npz"), *chunk_dir.glob("chunk_*.part")]:
             f.unlink()
     meta_path.write_text(json.dumps({"hash": h, "config": dataclasses.asdict(cfg)}, default=str))
 
@@ -117,22 +117,39 @@ def main(argv=None):
     devices = jax.devices()
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)
-    # The worst sample's trace program (one rollout, not vmapped) is traced here, then
-    # compiled on a second thread while the batch program is traced and compiled on
-    # this one: XLA compiles single-threaded, so on two cores this hides most of the
-    # trace's compile in a cold start (the worst sample itself is known only later).
+    # The batch program compiles on a second thread while this one traces and compiles
+    # the worst sample's trace program (one rollout, not vmapped; the sample itself is
+    # known only later): XLA compiles single-threaded, so on two cores this hides the
+    # trace's 4 s in a cold start.
     from concurrent.futures import ThreadPoolExecutor
 
-    lowered = jax.jit(sim.rollout, static_argnums=2).lower(model, mc.sample_one(model, cfg, seed_key, 0), spec)
+    runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk, compile_now=False)
     with ThreadPoolExecutor(1) as pool:
-        trace_future = pool.submit(lowered.compile)
-        runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk)
-        trace_fn = trace_future.result()
+        batch_future = pool.submit(runner.compile)
+        proto = mc.sample_one(model, cfg, seed_key, 0)
+        trace_fn = jax.jit(sim.rollout, static_argnums=2).lower(model, proto, spec).compile()
+        batch_future.result()
     compile_s = runner.compile_s
     print(f"[worst_case] batch of {runner.padded} compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
     starts = list(range(0, n, chunk))
-    run_s = 0.0
-    done = 0
+    done = ran = 0
+    t_run = time.perf_counter()
+    pending = None  # the chunk in flight: the next one is dispatched before it is saved
+
+    def finish(job):
+        nonlocal done, ran
+        ci, s0, s1, path, handle = job
+        res = runner.fetch(handle, s0, s1)
+        tmp = path.with_suffix(".part")  # renamed when complete: an interrupt leaves no torn chunk
+        with open(tmp, "wb") as f:
+            np.savez(f, index=np.arange(s0, s1), **res)
+        tmp.replace(path)
+        done += s1 - s0
+        ran += s1 - s0
+        rate = ran / max(time.perf_counter() - t_run, 1e-9)
+        print(f"[worst_case] {done}/{n} samples ({ci + 1}/{len(starts)} chunks), "
+              f"{rate:.0f} samples/s", file=sys.stderr, flush=True)
+
     try:
         for ci, s0 in enumerate(starts):
             s1 = min(s0 + chunk, n)
@@ -140,17 +157,16 @@ def main(argv=None):
             if path.exists():
                 done += s1 - s0
                 continue
-            t1 = time.perf_counter()
-            res = runner(s0, s1)
-            run_s += time.perf_counter() - t1
-            np.savez(path, index=np.arange(s0, s1), **res)
-            done += s1 - s0
-            rate = done / max(run_s, 1e-9)
-            print(f"[worst_case] {done}/{n} samples ({ci + 1}/{len(starts)} chunks), "
-                  f"{rate:.0f} samples/s", file=sys.stderr, flush=True)
+            job = (ci, s0, s1, path, runner.dispatch(s0, s1))
+            if pending is not None:
+                finish(pending)
+            pending = job
+        if pending is not None:
+            finish(pending)
     except KeyboardInterrupt:
         print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun with --resume", file=sys.stderr)
         return 130
+    run_s = time.perf_counter() - t_run  # the chunk loop's wall time, saving included
 
     parts = [dict(np.load(f)) for f in sorted(chunk_dir.glob("chunk_*.npz"))]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -168,7 +184,7 @@ def main(argv=None):
     trace = {k: np.asarray(v) for k, v in trace.items()}
     trace_s = time.perf_counter() - t_trace
 
-    timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=n / run_s if run_s > 0 else float("nan"),
+    timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=ran / run_s if ran > 0 else float("nan"),
                   device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})",
                   total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
     from studies.report import summarise, write_report
