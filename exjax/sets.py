@@ -101,27 +101,30 @@ def intersect_strip(template: Template, h, lo, hi):
     where the hull of all candidate points costs O(M^2). ``tests/test_sets.py`` holds
     it against a Sutherland-Hodgman clip.
     """
-    v = vertices(template, h)  # v_i on lines i and i+1
-    w = jnp.roll(v, -1, axis=0)
-    ev, ew = v[:, 0], w[:, 0]
+    hn = jnp.roll(h, -1)
+    vm = template.vertex_maps  # vertex i (on lines i and i+1), its e and e_dot apart:
+    ev = vm[:, 0, 0] * h + vm[:, 0, 1] * hn  # reductions then run along the last axis
+    vv = vm[:, 1, 0] * h + vm[:, 1, 1] * hn
+    ew, vw = jnp.roll(ev, -1), jnp.roll(vv, -1)
     inside = (ev >= lo) & (ev <= hi)
     n = template.normals
     line_h, found = [], [jnp.any(inside)]
     for line in (lo, hi):
         t = (line - ev) / jnp.where(ew != ev, ew - ev, 1.0)
-        pts = v + t[:, None] * (w - v)
-        best = jnp.full(n.shape[0], -jnp.inf, dtype=h.dtype)
+        cross_v = vv + t * (vw - vv)  # e_dot of the crossing on edge i (its e is the line's)
+        best = None
         for cross in ((ev < line) & (ew >= line), (ev > line) & (ew <= line)):
             # at most one edge is selected: a masked sum instead of a (slow) gather
-            p = jnp.sum(jnp.where(cross[:, None], pts, 0.0), axis=0)
+            y = jnp.sum(jnp.where(cross, cross_v, 0.0))
             hit = jnp.any(cross)
-            best = jnp.maximum(best, jnp.where(hit, n[:, 0] * p[0] + n[:, 1] * p[1], -jnp.inf))
+            val = jnp.where(hit, n[:, 0] * line + n[:, 1] * y, -jnp.inf)
+            best = val if best is None else jnp.maximum(best, val)
             found.append(hit)
         line_h.append(best)
-    e_prev = jnp.roll(ev, 1)  # face i runs from v_(i-1) to v_i
+    e_prev = jnp.roll(ev, 1)  # face i runs from vertex i-1 to vertex i
     f_lo, f_hi = jnp.minimum(e_prev, ev), jnp.maximum(e_prev, ev)
     meets = (f_hi >= lo) & (f_lo <= hi)
-    empty = ~jnp.any(jnp.stack(found))
+    empty = ~(found[0] | found[1] | found[2] | found[3] | found[4])
     return jnp.where(meets, h, jnp.where(f_lo > hi, line_h[1], line_h[0])), empty
 
 

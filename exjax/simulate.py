@@ -120,7 +120,7 @@ def reference(cfg: Config, arm: Arm):
     """Desired joint trajectory resampled on the plant substep grid."""
     path = traj.DigPath()
     gamma = traj.mode_gamma(arm, path, cfg.mode, cfg.ik_lambda)
-    ref = traj.solve_ik(arm, path, gamma, cfg.ik_lambda, dt=1e-3)
+    ref = traj.solve_ik(arm, path, jnp.asarray(gamma), cfg.ik_lambda, 1e-3)  # as mode_gamma calls it: one compile
     dt_sub = cfg.ts / cfg.n_sub
     stride = dt_sub / 1e-3
     if abs(stride - round(stride)) > 1e-9 or round(stride) < 1:
