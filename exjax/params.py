@@ -11,6 +11,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = Any
 
@@ -78,27 +79,20 @@ def default_arm(
         viscous, coulomb: (3,) friction coefficients; pass zeros for a frictionless arm.
         coulomb_speed: smoothing speed of the Coulomb term [rad/s].
     """
-    length = jnp.array([5.16, 2.59, 1.33])
-    mass = jnp.array([1566.0, 735.0, 432.0])
-    inertia = jnp.array([14250.6, 727.7, 224.6])
+    # arithmetic in NumPy: eager jnp operations would each compile on a cold start
+    length = np.array([5.16, 2.59, 1.33])
+    mass = np.array([1566.0, 735.0, 432.0])
+    inertia = np.array([14250.6, 727.7, 224.6])
     com_dist = com_fraction * length
     if inertia_about == "joint":
         inertia = inertia - mass * com_dist**2
-        if bool(jnp.any(inertia <= 0)):
+        if np.any(inertia <= 0):
             raise ValueError("inertia about the joint is smaller than m d^2: inconsistent")
     elif inertia_about != "com":
         raise ValueError(f"inertia_about must be 'com' or 'joint', got {inertia_about!r}")
-    return Arm(
-        length=length,
-        mass=mass,
-        inertia=inertia,
-        com_dist=com_dist,
-        com_angle=jnp.zeros(3),
-        viscous=jnp.asarray(viscous, dtype=float),
-        coulomb=jnp.asarray(coulomb, dtype=float),
-        coulomb_speed=jnp.asarray(coulomb_speed, dtype=float),
-        gravity=jnp.asarray(G_EARTH),
-    )
+    f = lambda a: jnp.asarray(np.asarray(a, dtype=float))  # noqa: E731
+    return Arm(length=f(length), mass=f(mass), inertia=f(inertia), com_dist=f(com_dist), com_angle=f(np.zeros(3)),
+               viscous=f(viscous), coulomb=f(coulomb), coulomb_speed=f(coulomb_speed), gravity=f(G_EARTH))
 
 
 @pytree_dataclass

@@ -23,7 +23,8 @@ from exjax import sets
 from exjax import soil as soil_mod
 from exjax import trajectory as traj
 from exjax.config import Config
-from exjax.params import Arm, Soil, default_arm, default_soil, pytree_dataclass, replace
+from exjax.params import (DEFAULT_COULOMB, DEFAULT_VISCOUS, Arm, Soil, default_arm, default_soil, pytree_dataclass,
+                          replace)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,8 +98,9 @@ def spec_of(cfg: Config) -> LoopSpec:
 
 
 def arms_of(cfg: Config):
-    base = default_arm(com_fraction=cfg.com_fraction, inertia_about=cfg.inertia_about)
-    return replace(base, viscous=base.viscous * cfg.friction_scale, coulomb=base.coulomb * cfg.friction_scale)
+    k = cfg.friction_scale
+    return default_arm(com_fraction=cfg.com_fraction, inertia_about=cfg.inertia_about,
+                       viscous=np.asarray(DEFAULT_VISCOUS) * k, coulomb=np.asarray(DEFAULT_COULOMB) * k)
 
 
 def soil_of(cfg: Config) -> Soil:
@@ -348,12 +350,14 @@ def build_model(cfg: Config) -> Model:
     cfg.validate()
     arm = arms_of(cfg)
     soil = soil_of(cfg)
+    # Host-side values are NumPy until the final jit (with_gains) makes them device
+    # arrays: each eager jnp operation here would be one more compile on a cold start.
     ref, idx, _ = reference(cfg, arm)
-    q, qd, qdd = ref.q[idx], ref.qd[idx], ref.qdd[idx]
-    kc_nom, rho_nom = jnp.asarray(np.mean(cfg.kc_range)), jnp.asarray(np.mean(cfg.rho_range))
-    m_nom = jax.jit(nominal_payload)(arm, soil, rho_nom, ref.q, ref.qd, 1e-3)[idx]
-    gains = ctl.Gains(*(jnp.asarray(getattr(cfg, k), float) for k in ("kp", "kv", "p11", "p12", "p22", "r")))
-    noise = jnp.full(3, np.deg2rad(cfg.noise_deg))
+    q, qd, qdd = (np.asarray(a)[idx] for a in (ref.q, ref.qd, ref.qdd))
+    kc_nom, rho_nom = np.asarray(np.mean(cfg.kc_range)), np.asarray(np.mean(cfg.rho_range))
+    m_nom = np.asarray(jax.jit(nominal_payload)(arm, soil, rho_nom, ref.q, ref.qd, 1e-3))[idx]
+    gains = ctl.Gains(*(np.asarray(getattr(cfg, k), float) for k in ("kp", "kv", "p11", "p12", "p22", "r")))
+    noise = np.full(3, np.deg2rad(cfg.noise_deg))
     template = _template(cfg)
     two_rate = cfg.structure == "two_rate"
     ts, ns, n = cfg.ts, cfg.n_sub, cfg.n_steps
@@ -369,7 +373,7 @@ def build_model(cfg: Config) -> Model:
     if cfg.eta_method in ("envelope", "derived"):
         envelope = jax.jit(eta_envelope_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
     lo, hi = eta_bounds(corner, cfg, envelope)
-    dinv = jnp.zeros((n, 3, 3))
+    dinv = np.zeros((n, 3, 3))
     if cfg.eta_method == "derived":
         dinv = jax.jit(dinv_bound, static_argnums=3)(arm, q, m_nom, cfg)
         pay = np.asarray(jax.jit(payload_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
@@ -384,16 +388,16 @@ def build_model(cfg: Config) -> Model:
         noise_true=noise * cfg.noise_sample_scale, arm_nom=arm, soil=soil,
         soil_ctl=controller_soil(soil, cfg), gains=gains, noise=noise,
         kc_nom=kc_nom, rho_nom=rho_nom,
-        knots_x=jnp.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
-        d_shift=jnp.asarray(d_shift), phi=jnp.zeros((3, 2, 2)), gam=jnp.zeros((3, 2)),
-        eta_lo=jnp.asarray(lo), eta_hi=jnp.asarray(hi), eta_lo_base=jnp.asarray(lo), eta_hi_base=jnp.asarray(hi),
-        w_support=jnp.zeros((n, 3, cfg.n_dirs)), dinv_abs=dinv, mismatch_bound=jnp.zeros((n, 3)),
-        obs_resp=obs_mod.Responses(*(jnp.asarray(r) for r in resp)), eps0=jnp.asarray(eps0),
-        init_support=jnp.broadcast_to(init, (3, init.shape[0])),
+        knots_x=np.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
+        d_shift=d_shift, phi=np.zeros((3, 2, 2)), gam=np.zeros((3, 2)),
+        eta_lo=np.asarray(lo), eta_hi=np.asarray(hi), eta_lo_base=np.asarray(lo), eta_hi_base=np.asarray(hi),
+        w_support=np.zeros((n, 3, cfg.n_dirs)), dinv_abs=dinv, mismatch_bound=np.zeros((n, 3)),
+        obs_resp=obs_mod.Responses(*(np.asarray(r) for r in resp)), eps0=eps0,
+        init_support=np.broadcast_to(np.asarray(init), (3, init.shape[0])),
         normals=template.normals, vertex_maps=template.vertex_maps,
-        pd_kp=jnp.diag(d0) * wn**2, pd_kd=jnp.diag(d0) * 2 * wn,
-        obs_alpha=jnp.full(3, cfg.observer_alpha), obs_beta=jnp.full(3, cfg.observer_beta),
-        torque_limit=jnp.asarray(cfg.torque_limit, float), da_limit=jnp.asarray(cfg.da_limit, float),
+        pd_kp=np.diag(np.asarray(d0)) * wn**2, pd_kd=np.diag(np.asarray(d0)) * 2 * wn,
+        obs_alpha=np.full(3, cfg.observer_alpha), obs_beta=np.full(3, cfg.observer_beta),
+        torque_limit=np.asarray(cfg.torque_limit, float), da_limit=np.asarray(cfg.da_limit, float),
     )
     return jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
 
