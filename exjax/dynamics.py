@@ -34,6 +34,16 @@ def christoffel_matrix(arm: Arm, q, qd, payload=0.0):
     return jnp.einsum("ijk,i->kj", c, qd)
 
 
+def _centripetal(arm: Arm, q, qd):
+    """(3, 2) acceleration of each centre of mass at qdd = 0 [m/s^2] (see ``coriolis``)."""
+    a = kin.link_angles(q)
+    w2 = kin.cumsum3(qd) ** 2
+    unit = lambda ang: jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)  # noqa: E731
+    seg = -(arm.length * w2)[:, None] * unit(a)
+    base = kin.cumsum3(seg) - seg  # acceleration of each link's proximal joint
+    return base - (arm.com_dist * w2)[:, None] * unit(a + arm.com_angle)
+
+
 def coriolis(arm: Arm, q, qd, payload=0.0):
     """(3,) the vector C(q, qd) qd [N m], in Newton-Euler form.
 
@@ -43,14 +53,8 @@ def coriolis(arm: Arm, q, qd, payload=0.0):
     closed form is several times cheaper than differentiating D; tests check it
     against the Christoffel matrix (``christoffel_matrix(...) @ qd``).
     """
-    a = kin.link_angles(q)
-    w2 = kin.cumsum3(qd) ** 2
-    unit = lambda ang: jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)  # noqa: E731
-    seg = -(arm.length * w2)[:, None] * unit(a)
-    base = kin.cumsum3(seg) - seg  # acceleration of each link's proximal joint
-    acc = base - (arm.com_dist * w2)[:, None] * unit(a + arm.com_angle)
     m = arm.mass.at[2].add(payload)
-    return jnp.einsum("i,iak,ia->k", m, kin.com_jacobians(arm, q), acc)
+    return jnp.einsum("i,iak,ia->k", m, kin.com_jacobians(arm, q), _centripetal(arm, q, qd))
 
 
 def potential_energy(arm: Arm, q, payload=0.0):
@@ -79,14 +83,9 @@ def friction(arm: Arm, qd):
 
 def coriolis_gravity(arm: Arm, q, qd, payload=0.0):
     """(3,) C(q, qd) qd + G(q) [N m] in one contraction: sum_i m_i Jv_i^T (a_i + g e_z),
-    a_i the centripetal acceleration of ``coriolis``. The same sum as the two apart
-    (tests check it), with one batched dot instead of two in the plant's inner loop."""
-    a = kin.link_angles(q)
-    w2 = kin.cumsum3(qd) ** 2
-    unit = lambda ang: jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)  # noqa: E731
-    seg = -(arm.length * w2)[:, None] * unit(a)
-    acc = kin.cumsum3(seg) - seg - (arm.com_dist * w2)[:, None] * unit(a + arm.com_angle)
-    acc = acc + jnp.stack([jnp.zeros_like(arm.gravity), arm.gravity])
+    a_i of ``coriolis``. The same sum as the two apart (tests check it), with one
+    batched dot instead of two in the plant's inner loop."""
+    acc = _centripetal(arm, q, qd) + jnp.stack([jnp.zeros_like(arm.gravity), arm.gravity])
     m = arm.mass.at[2].add(payload)
     return jnp.einsum("i,iak,ia->k", m, kin.com_jacobians(arm, q), acc)
 

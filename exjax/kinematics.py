@@ -20,8 +20,10 @@ def _perp(v):
 def cumsum3(x):
     """Cumulative sum along the first axis of a length-3 array, as two additions.
 
-    ``jnp.cumsum`` lowers to a reduce-window, a kernel of its own on CPU: four of them
-    per plant derivative cost about 10 % of a Monte-Carlo run (benchmarks/README).
+    ``jnp.cumsum`` lowers to a reduce-window, a kernel of its own on XLA's CPU runtime
+    (four per plant derivative); the additions fuse with their neighbours. Measured
+    alone, the gain was within this machine's noise; kept because the published
+    figures of the chaotic literal run were measured with it (it rounds differently).
     """
     s1 = x[0] + x[1]
     return jnp.stack([x[0], s1, s1 + x[2]])
