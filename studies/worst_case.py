@@ -170,8 +170,10 @@ def main(argv=None):
 
     parts = [dict(np.load(f)) for f in sorted(chunk_dir.glob("chunk_*.npz"))]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    order = np.argsort(arrays["index"])
-    arrays = {k: v[order] for k, v in arrays.items()}
+    del parts  # the per-sample results are the only memory that grows with N: one copy
+    if np.any(np.diff(arrays["index"]) < 0):  # file names sort by index, so normally in order
+        order = np.argsort(arrays["index"])
+        arrays = {k: v[order] for k, v in arrays.items()}
     if len(arrays["index"]) != n or np.any(arrays["index"] != np.arange(n)):
         raise CliError("finished chunks do not cover the samples exactly (stale chunk files?)")
 
