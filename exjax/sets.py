@@ -62,12 +62,9 @@ def vertices(template: Template, h):
     return jnp.stack([vm[:, 0, 0] * h + vm[:, 0, 1] * hn, vm[:, 1, 0] * h + vm[:, 1, 1] * hn], axis=-1)
 
 
-def support_of_points(template: Template, points, mask=None):
-    """(M,) supports of the convex hull of points (K, 2); masked-out points are ignored."""
-    proj = _dot2(points, template.normals)  # (K, M)
-    if mask is not None:
-        proj = jnp.where(mask[:, None], proj, -jnp.inf)
-    return jnp.max(proj, axis=0)
+def support_of_points(template: Template, points):
+    """(M,) supports of the convex hull of points (K, 2)."""
+    return jnp.max(_dot2(points, template.normals), axis=0)  # (K, M) -> (M,)
 
 
 def box_supports(template: Template, lo, hi):
