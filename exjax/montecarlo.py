@@ -11,7 +11,6 @@ import numpy as np
 
 from exjax import simulate as sim
 from exjax.config import Config
-from exjax.params import replace
 
 
 def _widen(rng, scale):
@@ -20,10 +19,22 @@ def _widen(rng, scale):
     return mid - half, mid + half
 
 
-def sample_one(model: sim.Model, cfg: Config, seed_key, index):
-    """One realisation: k_c and rho_s drawn independently at each knot along the cut
-    (uniform in their, possibly widened, ranges: "varied arbitrarily"), a noise key,
-    the initial error uniform in the initial set, optional mass mismatch."""
+def sample_ranges(cfg: Config):
+    """The box every realisation lies in (the sampler's and the searches' ranges), as
+    NumPy (lo, hi) pairs: k_c, rho_s (possibly widened about their middle on purpose),
+    the angle noise in units of its sampled half-width, the initial error (e, e_dot)
+    and the link mass scale."""
+    e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
+    return dict(kc=_widen(cfg.kc_range, cfg.sample_range_scale), rho=_widen(cfg.rho_range, cfg.sample_range_scale),
+                noise_unit=(-1.0, 1.0), x0=(-np.array([e0, v0]), np.array([e0, v0])),
+                mass_scale=(1.0 - cfg.mass_mismatch, 1.0 + cfg.mass_mismatch))
+
+
+def sample_one(model: sim.Model, cfg: Config, seed_key, index, spec: sim.LoopSpec | None = None):
+    """One realisation, a function of (seed, index) alone: k_c and rho_s drawn
+    independently at each knot along the cut (uniform in their, possibly widened,
+    ranges: "varied arbitrarily"), every angle-noise value the loop consumes, the
+    initial error uniform in the initial set, optional mass mismatch."""
     key = jax.random.fold_in(seed_key, index)
     k_kc, k_rho, k_noise, k_x0, k_m = jax.random.split(key, 5)
     n = model.knots_x.shape[0]
@@ -34,8 +45,8 @@ def sample_one(model: sim.Model, cfg: Config, seed_key, index):
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     x0 = jax.random.uniform(k_x0, (3, 2), minval=-1.0, maxval=1.0) * jnp.array([e0, v0])
     scale = 1.0 + cfg.mass_mismatch * jax.random.uniform(k_m, (3,), minval=-1.0, maxval=1.0)
-    arm = replace(model.arm_nom, mass=model.arm_nom.mass * scale, inertia=model.arm_nom.inertia * scale)
-    return sim.Sample(arm=arm, kc=kc, rho=rho, key=k_noise, x0=x0)
+    noise = sim.noise_from_key(model, spec or sim.spec_of(cfg), k_noise)
+    return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=scale)
 
 
 def reduce_rollout(out):
@@ -70,6 +81,13 @@ def reduce_rollout(out):
         empty_sets=jnp.sum(out["empty"], axis=(-2, -1)),
         peak_tau=jnp.max(out["tau_peak"], axis=-2),
         final_payload=out["payload"][..., -1],
+        # the falsification objectives (exjax.falsify), exact, at the plant's rate
+        peak_e_sub=jnp.max(out["e_peak"], axis=-2),  # (3,) [rad], every 1 ms state
+        peak_tip_sub=jnp.max(out["tip_err_peak"], axis=-1),  # [m]
+        min_margin=jnp.min(out["margin"], axis=-2),  # (3,) normalised containment margin
+        max_eta_ratio=jnp.max(out["eta_ratio"], axis=-2),  # (3,) eta over its bound's edge
+        max_cost_ratio_joint=jnp.max(ratio, axis=-2),  # (3,)
+        max_observer_ratio=jnp.max(out["observer_ratio"], axis=-2),  # (3,) over its noise-only l1 bound
     )
 
 
@@ -98,7 +116,7 @@ class BatchRunner:
                 red = reduce_rollout(sim.rollout(model, s, spec))
                 red.update(kc_mean=jnp.mean(s.kc), kc_min=jnp.min(s.kc), kc_max=jnp.max(s.kc),
                            rho_mean=jnp.mean(s.rho), rho_min=jnp.min(s.rho), rho_max=jnp.max(s.rho),
-                           mass_scale=s.arm.mass / model.arm_nom.mass)
+                           mass_scale=s.mass_scale)
                 return red
 
             return jax.vmap(one)(idx)

@@ -79,17 +79,38 @@ class Model:
     obs_beta: jnp.ndarray
     torque_limit: jnp.ndarray  # (3,)
     da_limit: jnp.ndarray  # ()
+    ref_tip: jnp.ndarray  # (n_steps*n_sub + 1, 2) desired tip position on the substep grid [m]
+    observer_noise_bound: jnp.ndarray  # (3,) l1 bound of |Kp eps0 + Kv eps1| from the angle noise alone
+    free_space: jnp.ndarray  # (n_steps,) 1 in the periods from 1 s to the plan's first soil contact, else 0
 
 
 @pytree_dataclass
 class Sample:
-    """One realisation of the uncertainty."""
+    """One realisation of the uncertainty: every uncertain input of one dig, as arrays.
 
-    arm: Arm  # the true arm (model mismatch when it differs from arm_nom)
+    The random sampler (``montecarlo.sample_one``) and the adversarial searches
+    (``exjax.falsify``) produce the same arrays and run the same loop, and a
+    realisation saved with ``falsify.save_realisation`` re-runs bit for bit.
+    """
+
     kc: jnp.ndarray  # (K,) k_c at the knots along the cut [N/m^2]
     rho: jnp.ndarray  # (K,) rho_s at the knots [kg/m^3]
-    key: jnp.ndarray  # PRNG key of the measurement noise
-    x0: jnp.ndarray  # (3, 2) initial tracking error (e, e_dot)
+    noise: jnp.ndarray  # (n_steps, n_noise, 3) every angle-noise value the loop consumes [rad]:
+    # single-rate one per period (n_noise = 1), two-rate one per substep (n_noise = n_sub);
+    # the estimator's measurement at a control step is the period's first one
+    x0: jnp.ndarray  # (3, 2) initial tracking error (e, e_dot) [rad, rad/s]
+    mass_scale: jnp.ndarray  # (3,) true link mass and inertia over the nominal (mismatch when != 1)
+
+
+def true_arm(model: "Model", sample: Sample) -> Arm:
+    """The plant's arm: the nominal one with the sample's mass and inertia scale."""
+    a = model.arm_nom
+    return replace(a, mass=a.mass * sample.mass_scale, inertia=a.inertia * sample.mass_scale)
+
+
+def n_noise(spec: "LoopSpec") -> int:
+    """Angle-noise values per control period that the loop consumes."""
+    return spec.n_sub if spec.two_rate else 1
 
 
 def spec_of(cfg: Config) -> LoopSpec:
@@ -329,20 +350,21 @@ def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
     else:
         pad = jnp.zeros(3)
     lo, hi = model.eta_lo_base - pad, model.eta_hi_base + pad
+    g_noise, _ = obs_mod.l1_gains(model.obs_resp, gains.kp, gains.kv, cfg.ts / cfg.n_sub)
     tmpl = sets.Template(model.normals, model.vertex_maps)
     w_sup = jnp.stack([sets.segment_integral_supports(tmpl, b_s[j], cfg.ts, lo[:, j], hi[:, j])
                        for j in range(3)], axis=1)
     return replace(model, gains=gains, phi=phi, gam=gam, eta_lo=lo, eta_hi=hi, w_support=w_sup,
-                   mismatch_bound=mis_bound)
+                   mismatch_bound=mis_bound, observer_noise_bound=model.noise * g_noise)
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _set_arrays(cfg: Config, arm: Arm, q0):
-    """The initial set (M,) and D(q0), in one compiled call."""
+def _set_arrays(cfg: Config, arm: Arm, q):
+    """The initial set (M,), D(q0) and the desired tip path (S, 2), in one compiled call."""
     template = _template(cfg)
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     init = sets.box_supports(template, jnp.array([-e0, -v0]), jnp.array([e0, v0]))
-    return init, dyn.mass_matrix(arm, q0, 0.0)
+    return init, dyn.mass_matrix(arm, q[0], 0.0), jax.vmap(kin.tip_position, (None, 0))(arm, q)
 
 
 def build_model(cfg: Config) -> Model:
@@ -382,7 +404,7 @@ def build_model(cfg: Config) -> Model:
     dt_sub = ts / ns
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     eps0 = np.stack([np.full(3, e0) + 0.5 * dt_sub**2 * np.abs(np.asarray(qdd[0])), np.full(3, v0)], axis=-1)
-    init, d0 = _set_arrays(cfg, arm, q[0])
+    init, d0, ref_tip = _set_arrays(cfg, arm, q)
     wn = cfg.pd_wn
     model = Model(
         noise_true=noise * cfg.noise_sample_scale, arm_nom=arm, soil=soil,
@@ -398,15 +420,43 @@ def build_model(cfg: Config) -> Model:
         pd_kp=np.diag(np.asarray(d0)) * wn**2, pd_kd=np.diag(np.asarray(d0)) * 2 * wn,
         obs_alpha=np.full(3, cfg.observer_alpha), obs_beta=np.full(3, cfg.observer_beta),
         torque_limit=np.asarray(cfg.torque_limit, float), da_limit=np.asarray(cfg.da_limit, float),
+        ref_tip=np.asarray(ref_tip), observer_noise_bound=np.zeros(3),
+        free_space=free_space_mask(np.asarray(ref_tip), cfg),
     )
     return jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
 
 
-def nominal_sample(model: Model, key=None) -> Sample:
-    """Mid-range soil everywhere, zero initial error, the nominal arm."""
+def free_space_mask(ref_tip, cfg: Config):
+    """(n_steps,) 1.0 in the periods after the first second (the observer's initial error
+    has died out: its slow mode decays as 0.975^1000 at the defaults) and before the
+    plan's tip first comes within 5 cm of the ground: there the commanded-minus-realised
+    acceleration is only the friction compensated at the estimated rate, so the inner
+    observer's error is driven by the angle noise almost alone."""
+    n, ns = cfg.n_steps, cfg.n_sub
+    z = ref_tip[: n * ns, 1].reshape(n, ns)
+    above = np.cumprod(np.all(z > cfg.ground_z + 0.05, axis=1)).astype(bool)
+    return (above & (np.arange(n) * cfg.ts >= 1.0)).astype(float)
+
+
+def nominal_sample(model: Model, spec: LoopSpec, key=None) -> Sample:
+    """Mid-range soil everywhere, zero initial error, the nominal arm; noise uniform in its
+    bound from ``key`` (default key(0)), or none with ``key=False``."""
     k = model.knots_x.shape[0]
-    return Sample(arm=model.arm_nom, kc=jnp.full(k, model.kc_nom), rho=jnp.full(k, model.rho_nom),
-                  key=jax.random.key(0) if key is None else key, x0=jnp.zeros((3, 2)))
+    if key is False:
+        noise = jnp.zeros((spec.n_steps, n_noise(spec), 3))
+    else:
+        noise = noise_from_key(model, spec, jax.random.key(0) if key is None else key)
+    return Sample(kc=jnp.full(k, model.kc_nom), rho=jnp.full(k, model.rho_nom), noise=noise,
+                  x0=jnp.zeros((3, 2)), mass_scale=jnp.ones(3))
+
+
+def noise_from_key(model: Model, spec: LoopSpec, key):
+    """(n_steps, n_noise, 3) angle noise uniform in +- noise_true: period k's values from
+    fold_in(key, k), so any prefix of the dig has the same noise."""
+    def period(k):
+        return jax.random.uniform(jax.random.fold_in(key, k), (n_noise(spec), 3), minval=-1.0, maxval=1.0)
+
+    return jax.vmap(period)(jnp.arange(spec.n_steps)) * model.noise_true
 
 
 # ---------------------------------------------------------------- plant
@@ -424,7 +474,7 @@ def plant_derivative(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, 
     kc, rho = soil_mod.soil_profile_value(knots_x, jnp.stack([kc_k, rho_k], axis=-1), tip[0])
     tl = -jac.T @ soil_mod.soil_force(soil, tip, v, kc)
     qdd = dyn.forward_dynamics(arm, y.q, y.qd, tau, tl, y.payload)
-    return PlantState(y.qd, qdd, soil_mod.payload_rate(soil, tip, v, rho)), qdd, tl
+    return PlantState(y.qd, qdd, soil_mod.payload_rate(soil, tip, v, rho)), qdd, tl, tip
 
 
 def rk4_step(fun, y, dt):
@@ -448,13 +498,18 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
 
     Keys: t, q, qd, q_des, q_meas, tau, tau_load, depth, payload, tip, tip_des,
     tip_err, e, e_dot, delta_a, cost_bound, cost, contained, eta_in, w_in, eta_peak,
-    set_support (n, 3, M), track_bound, empty, finite.
+    set_support (n, 3, M), track_bound, empty, finite; at the plant's rate (every
+    substep): e_sub (n, n_sub, 3) and tip_err_sub (n, n_sub), their per-period peaks
+    e_peak (n, 3) (the period's end state included) and tip_err_peak (n,); the signed
+    containment margin (n, 3) (the R-function of the true state in Omega_r over the set's
+    e half-extent: below 0 the set lost it) and eta_ratio (n, 3) (the largest eta over its
+    bound's edge on its side, per period: above 1 eta left Omega_eta).
     """
     tmpl = _template_of(model)
     use_sets = spec.controller != "pd"
     ts, ns = spec.ts, spec.n_sub
     dt = ts / ns
-    arm, soil, g = sample.arm, model.soil, model.gains
+    arm, soil, g = true_arm(model, sample), model.soil, model.gains
     p = ctl.p_blocks(g)
     kc_nom = model.kc_nom
 
@@ -463,15 +518,13 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
     y0 = PlantState(q0, qd0, jnp.zeros((), q0.dtype))
 
     def deriv(tau, y):
-        d, qdd, tl = plant_derivative(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau)
-        return d, (qdd, tl)
+        d, qdd, tl, tip = plant_derivative(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau)
+        return d, (qdd, tl, tip)
 
-    def step(carry, k):
+    def step(carry, xs):
         y, h_pred, q_meas_prev, obs = carry
+        k, noise = xs  # noise: (n_noise, 3) this period's angle noise [rad]
         i0 = k * ns
-        key_k = jax.random.fold_in(sample.key, k)
-        n_noise = ns if spec.two_rate else 1  # single-rate measures once per period
-        noise = jax.random.uniform(key_k, (n_noise, 3), minval=-1.0, maxval=1.0) * model.noise_true
         q_meas = y.q + noise[0]
         noise_in = jnp.all(jnp.abs(noise) <= model.noise)  # the strip's premise (all this period's samples)
         qdes, qddes, qdddes = model.ref_q[i0], model.ref_qd[i0], model.ref_qdd[i0]
@@ -491,12 +544,14 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
                              sets.strip_rfunction(x_true, lo, hi))
             contained = phi_r >= -spec.containment_tol
             ext = jax.vmap(sets.extent, (None, 0))(tmpl, h_r)
+            margin = phi_r / jnp.maximum(0.5 * (ext[1] - ext[0]), 1e-12)
             track_bound = jnp.maximum(-ext[0], ext[1])
             x_hat = jnp.stack([0.5 * (ext[0] + ext[1]), 0.5 * (ext[2] + ext[3])], axis=-1)
         else:
             h_r = h_pred
             empty = jnp.zeros(3, bool)
             contained = jnp.ones(3, bool)
+            margin = jnp.full(3, jnp.nan)
             track_bound = jnp.full(3, jnp.nan)
             qd_fd = jnp.where(k > 0, (q_meas - q_meas_prev) / ts, model.ref_qd[0])
             x_hat = jnp.stack([e_meas, qddes - qd_fd], axis=-1)
@@ -561,19 +616,23 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
                 obs = (th, thd, a, m_hat)
             else:
                 a, tau = acc, tau0
-            y_next, (qdd, tl) = rk4_step(lambda yy: deriv(tau, yy), y, dt)
+            y_next, (qdd, tl, tip_i) = rk4_step(lambda yy: deriv(tau, yy), y, dt)
             mismatch = a - qdd  # commanded minus realised acceleration
+            e_i = model.ref_q[i] - y.q
             if spec.two_rate:
                 # eta of the continuous design model (8): e_dd = -Kp e - Kv e_dot - da + eta,
                 # = mismatch + the inner observer's error seen through (Kp, Kv)
-                e_i, v_i = model.ref_q[i] - y.q, model.ref_qd[i] - y.qd
+                v_i = model.ref_qd[i] - y.qd
                 eta = model.ref_qdd[i] - qdd + g.kp * e_i + g.kv * v_i + da
             else:
                 eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
-            return (y_next, obs), (eta, mismatch, tau, tl, a)
+            tip_err_i = jnp.linalg.norm(tip_i - model.ref_tip[i])
+            return (y_next, obs), (eta, mismatch, tau, tl, a, e_i, tip_err_i)
 
-        (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s) = jax.lax.scan(sub, (y, obs), jnp.arange(ns))
+        (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s, e_s, tip_s) = jax.lax.scan(sub, (y, obs), jnp.arange(ns))
         x_next = jnp.stack([model.ref_q[i0 + ns] - y1.q, model.ref_qd[i0 + ns] - y1.qd], axis=-1)
+        # lo < 0 < hi (Omega_eta contains 0): the ratio to the edge on eta's side
+        eta_ratio = jnp.max(jnp.maximum(eta_s / model.eta_hi[k], eta_s / model.eta_lo[k]), axis=0)
         cost = jnp.einsum("ji,jil,jl->j", x_next, p, x_next) + g.r * da**2
         cost_bound = bound_x
         w_true = x_next - jnp.einsum("jab,jb->ja", model.phi, x_true) - c0 + model.gam * da[:, None]
@@ -593,7 +652,9 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             mismatch_in=jnp.max(jnp.abs(mis_s), 0) <= model.mismatch_bound[k], accel_peak=jnp.max(jnp.abs(a_s), 0),
             payload_err=y.payload - (obs[3] if spec.payload_estimate == "estimated" else model.payload_nom[i0]),
             observer_peak=jnp.max(jnp.abs(eta_s - mis_s), 0), set_support=h_r, track_bound=track_bound, empty=empty,
-            finite=finite, noise_in=noise_in,
+            finite=finite, noise_in=noise_in, e_sub=e_s, tip_err_sub=tip_s, tip_err_peak=jnp.max(tip_s),
+            e_peak=jnp.maximum(jnp.max(jnp.abs(e_s), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
+            eta_ratio=eta_ratio, observer_ratio=model.free_space[k] * jnp.max(jnp.abs(eta_s - mis_s), 0) / model.observer_noise_bound,
         )
         return (y1, h_next, q_meas, obs), out
 
@@ -604,5 +665,5 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             jnp.zeros((), q0.dtype))
     carry0 = (y0, model.init_support, q0, obs0)
     body = jax.checkpoint(step) if spec.remat else step
-    _, out = jax.lax.scan(body, carry0, jnp.arange(spec.n_steps))
+    _, out = jax.lax.scan(body, carry0, (jnp.arange(spec.n_steps), sample.noise[: spec.n_steps]))
     return out

@@ -78,7 +78,8 @@ def main(argv=None):
     else:
         cfg = Config(controller=args.controller)
     model = sim.build_model(cfg)
-    out = jax.jit(sim.rollout, static_argnums=2)(model, sim.nominal_sample(model, jax.random.key(0)), sim.spec_of(cfg))
+    out = jax.jit(sim.rollout, static_argnums=2)(model, sim.nominal_sample(model, sim.spec_of(cfg), jax.random.key(0)),
+                                                    sim.spec_of(cfg))
     out = {k: np.asarray(v) for k, v in out.items()}
     dest = pathlib.Path(args.out)
     dest.mkdir(parents=True, exist_ok=True)

@@ -115,6 +115,39 @@ def summarise(a, cfg, args, model, timing):
     )
 
 
+OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", bucket="bucket peak |e| [deg]",
+                      digging="peak tip-path error [cm]",
+                      containment="smallest containment margin (below 0: set lost the true state)",
+                      eta="largest eta over its bound (above 1: outside Omega_eta)",
+                      cost="largest realised cost over its bound (above 1: violated)",
+                      observer="inner observer's |Kp eps0 + Kv eps1| over its noise-only bound (1-1.3 s)")
+
+
+def _objectives_table(s):
+    """Random worst of every falsification objective, and the adversarial one beside it."""
+    from exjax.report import table
+
+    adv = s.get("adversarial")
+    rows = []
+    for k, v in s["objectives_random"].items():
+        w = None if adv is None else adv["worst"].get(k)
+        ratio = "-" if (w is None or v in (None, 0)) else f"{w / v:.2f}"
+        rows.append([OBJECTIVE_TEXT.get(k, k), "-" if v is None else f"{v:.4g}",
+                     *([] if adv is None else ["-" if w is None else f"{w:.4g}", ratio])])
+    head = ["objective (errors every 1 ms substep)", f"worst of {s['samples']} random samples"]
+    text = ("<p>Exact values of the falsification objectives (exjax.falsify), the tracking errors "
+            "measured at every 1 ms plant substep rather than only at the 0.1 s control steps.</p>")
+    if adv is not None:
+        head += [f"worst of {adv['k']} adversarial", "adversarial / random"]
+        text += (f"<p>The {adv['k']} adversarial realisations were searched by gradient ascent on "
+                 f"<b>{adv['objective']}</b> from the {adv['k']} worst random samples ({adv['sims_used']:.0f} "
+                 f"simulation-equivalents, a gradient counting {adv['grad_cost_sims']:.1f}). They are not "
+                 f"independent draws: the scenario epsilon below covers the random samples only. Among them: "
+                 f"{adv['containment_violations']} containment, {adv['cost_violations']} cost and "
+                 f"{adv['eta_violations']} eta-bound violations, {adv['failed_samples']} failed samples.</p>")
+    return text + table(rows, head)
+
+
 def write_report(out_dir: pathlib.Path):
     import matplotlib.pyplot as plt
 
@@ -154,6 +187,8 @@ def write_report(out_dir: pathlib.Path):
                 table(rows, ["joint", "max [deg]", "p99 [deg]", "mean [deg]", "set bound [deg]", "paper [deg]"])
                 + f'<p>Digging error: max {s["digging_error"]["max_cm"]:.2f} cm = {s["digging_error"]["max_percent"]:.1f} % '
                   f'of the 0.34 m cut (paper: below 1.2 cm, 3.5 %).</p>'))
+    if "objectives_random" in s:
+        sec.append(("Objectives at the plant's rate", _objectives_table(s)))
     fig, axs = plt.subplots(1, 3, figsize=(11, 3))
     for i, j in enumerate(JOINTS):
         axs[i].hist(np.rad2deg(a["max_e"][ok, i]), bins=40)

@@ -38,7 +38,27 @@ def parse(argv):
     ap.add_argument("--gains", type=pathlib.Path, default=None,
                     help="gains.json written by studies.tune (replaces kp, kv, p11, p12, p22, r)")
     ap.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run")
+    ap.add_argument("--adversarial", type=nonneg_int, default=0, metavar="K",
+                    help="append K realisations searched by gradient ascent from the K worst random samples "
+                         "(exjax.falsify), reported apart from the random ones")
+    ap.add_argument("--adversarial-objective", default="bucket",
+                    choices=("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "observer"),
+                    help="what the adversarial search maximises (containment: minimises the margin)")
+    ap.add_argument("--adversarial-budget", type=positive_int, default=2000,
+                    help="simulation-equivalents for the whole adversarial search")
     return ap.parse_args(argv)
+
+
+def nonneg_int(text):
+    import argparse
+
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
+    return v
 
 
 def load_config(config_path=None, controller=None, gains_path=None, base=None):
@@ -93,6 +113,8 @@ def main(argv=None):
     from exjax import simulate as sim
 
     cfg = load_config(args.config, args.controller, args.gains)
+    if args.adversarial and cfg.controller == "pd" and args.adversarial_objective in ("containment", "cost"):
+        raise CliError("the pd controller has no information sets: no containment or cost objective to search")
     out_dir = args.out
     chunk_dir = out_dir / "chunks"
     h = config_hash(cfg, args)
@@ -193,6 +215,35 @@ def main(argv=None):
 
     summary = summarise(arrays, cfg, args, model, timing)
     out_dir.mkdir(parents=True, exist_ok=True)
+    from exjax import falsify as fz
+
+    summary["objectives_random"] = fz.objective_worsts(arrays, cfg.controller)
+    if args.adversarial:
+        t_adv = time.perf_counter()
+        print(f"[worst_case] adversarial search: {args.adversarial} starts on {args.adversarial_objective}, "
+              f"{args.adversarial_budget} simulation-equivalents", file=sys.stderr, flush=True)
+        red, best, facts = fz.adversarial_from(model, cfg, spec, seed_key, arrays, args.adversarial,
+                                               args.adversarial_objective, args.adversarial_budget)
+        np.savez(out_dir / "adversarial.npz", **red)
+        np.savez(out_dir / "adversarial_realisations.npz", **{f: np.asarray(getattr(best, f)) for f in fz.FIELDS})
+        facts.update(
+            worst=fz.objective_worsts(red, cfg.controller),
+            containment_violations=int(red["containment_violations"].sum()),
+            cost_violations=int(red["cost_violations"].sum()), eta_violations=int(red["eta_violations"].sum()),
+            failed_samples=int((~red["finite"].astype(bool)).sum()), wall_s=time.perf_counter() - t_adv,
+            note="searched realisations are not independent draws: the scenario epsilon covers the random "
+                 "samples only")
+        summary["adversarial"] = facts
+        n_adv = facts["containment_violations"] + facts["cost_violations"] + facts["eta_violations"]
+        if n_adv:  # a searched realisation inside the ranges that breaks a bound voids the guarantee
+            summary["guarantee_held"] = False
+            summary["verdict"] += (f"; the adversarial search found {facts['containment_violations']} containment, "
+                                   f"{facts['cost_violations']} cost and {facts['eta_violations']} eta-bound "
+                                   f"violations")
+        print(f"[worst_case] adversarial worst {args.adversarial_objective}: "
+              f"{facts['worst'][args.adversarial_objective]:.4g} against the random "
+              f"{summary['objectives_random'][args.adversarial_objective]:.4g} "
+              f"({facts['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     np.savez(out_dir / "samples.npz", **arrays)
     np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.eta_lo),
              eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), vertex_maps=np.asarray(model.vertex_maps), **trace)

@@ -34,17 +34,19 @@ def batched_rollout():
     return jax.jit(jax.vmap(sim.rollout, (None, 0, None)), static_argnums=2)
 
 
-def make_batch(model, n, seed=0, kc_range=None):
-    """n samples with random k_c / rho profiles inside the ranges, random noise keys."""
+def make_batch(model, n, seed=0, kc_range=None, spec=None):
+    """n samples with random k_c / rho profiles inside the ranges, random noise
+    (single-rate noise layout unless ``spec`` says otherwise)."""
     k = model.knots_x.shape[0]
     keys = jax.random.split(jax.random.key(seed), 4)
     lo, hi = model.soil.kc_range if kc_range is None else jnp.asarray(kc_range)
     kc = jax.random.uniform(keys[0], (n, k), minval=lo, maxval=hi)
     rlo, rhi = model.soil.rho_range
     rho = jax.random.uniform(keys[1], (n, k), minval=rlo, maxval=rhi)
-    arm_b = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (n,) + a.shape), model.arm_nom)
     x0 = jax.random.uniform(keys[3], (n, 3, 2), minval=-1, maxval=1) * jnp.deg2rad(0.4)
-    return sim.Sample(arm=arm_b, kc=kc, rho=rho, key=jax.random.split(keys[2], n), x0=x0)
+    spec = spec or sim.LoopSpec()
+    noise = jax.vmap(lambda k: sim.noise_from_key(model, spec, k))(jax.random.split(keys[2], n))
+    return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=jnp.ones((n, 3)))
 
 
 @pytest.fixture(scope="session")

@@ -99,6 +99,6 @@ def test_plant_step_convergence():
     for n_sub in (10, 100):
         c = Config(mode="bucket", n_sub=n_sub, controller="pd", noise_deg=1e-9)
         m = sim.build_model(c)
-        outs.append(as_np(jax.jit(sim.rollout, static_argnums=2)(m, sim.nominal_sample(m), sim.spec_of(c))))
+        outs.append(as_np(jax.jit(sim.rollout, static_argnums=2)(m, sim.nominal_sample(m, sim.spec_of(c)), sim.spec_of(c))))
     diff = np.abs(outs[0]["q"][:15] - outs[1]["q"][:15]).max()
     assert np.isfinite(diff) and np.rad2deg(diff) < 0.01, np.rad2deg(diff)

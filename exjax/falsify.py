@@ -1,0 +1,475 @@
+"""Adversarial worst-case search (falsification) through the differentiable closed loop.
+
+A *realisation* is a ``simulate.Sample``: every uncertain input of one dig as arrays
+(k_c and rho_s knots, every angle-noise value the loop consumes, the initial error, the
+mass scale). The random sampler (``montecarlo.sample_one``) and the searches here make
+the same arrays and run the same loop; ``save_realisation`` / ``load_realisation`` keep
+one in ``.npz`` so that it re-runs bit for bit.
+
+Searches work in *unit coordinates*: each leaf u in [-1, 1], the realisation
+mid + half * u inside the sampler's box (``montecarlo.sample_ranges``), so every point
+evaluated lies inside the stated ranges by construction (a box projection after each
+gradient step; CMA-ES's own bound transformation). Methods:
+
+- ``random``: the sampler itself, sample = f(seed, index), the baseline;
+- ``gradient``: projected Adam ascent (optax) on a smooth version of the objective, many
+  starts at once in one compiled, vmapped batch, started from the best of a random pool;
+- ``cmaes``: CMA-ES (the ``cma`` package) on the soil knots, the initial state, the mass
+  scale and a piecewise-constant parametrisation of the noise (``n_segments`` per joint).
+
+Budgets are in simulation-equivalents: a forward rollout of one sample in the forward
+evaluator counts 1, a forward-and-backward one counts its measured time over that
+(``Evaluator.grad_cost``). The value reported is always the exact objective of a plain
+forward run (``montecarlo.reduce_rollout``), never the smooth surrogate.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from exjax import montecarlo as mc
+from exjax import simulate as sim
+from exjax.config import Config
+
+
+def smooth_max(x, t):
+    """t * logsumexp(x / t) over all elements: >= max(x), within t * log(x.size)."""
+    return t * jax.scipy.special.logsumexp(x.ravel() / t)
+
+
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """One scalar of a rollout. ``exact(red)`` from the per-sample reduction, in ``unit``;
+    ``score`` maps it so that larger is worse (the searches maximise it); ``smooth(out)``
+    is a differentiable surrogate of the score from the per-step arrays; ``falsified(red)``
+    says whether the realisation broke the guarantee (None: a tracking objective)."""
+
+    name: str
+    unit: str
+    sense: str  # "max": larger is worse; "min": smaller is worse
+    exact: Callable
+    smooth: Callable
+    falsified: Callable | None = None
+
+    def score(self, value):
+        return value if self.sense == "max" else -value
+
+
+def _joint(j, name):
+    return Objective(name, "deg", "max", lambda r: jnp.rad2deg(r["peak_e_sub"][..., j]),
+                     lambda o: smooth_max(jnp.rad2deg(o["e_peak"][:, j]), 0.02))
+
+
+OBJECTIVES = {
+    "boom": _joint(0, "boom"),
+    "stick": _joint(1, "stick"),
+    "bucket": _joint(2, "bucket"),
+    "digging": Objective("digging", "cm", "max", lambda r: 100 * r["peak_tip_sub"],
+                         lambda o: smooth_max(100 * o["tip_err_peak"], 0.05)),
+    # the set lost the true state where the analyser's containment check fails
+    "containment": Objective("containment", "margin", "min", lambda r: jnp.min(r["min_margin"], axis=-1),
+                             lambda o: smooth_max(-o["margin"], 0.01),
+                             lambda r: r["containment_violations"] > 0),
+    "eta": Objective("eta", "ratio", "max", lambda r: jnp.max(r["max_eta_ratio"], axis=-1),
+                     lambda o: smooth_max(o["eta_ratio"], 0.005),
+                     lambda r: jnp.max(r["max_eta_ratio"], axis=-1) > 1.0 + 1e-9),
+    "cost": Objective("cost", "ratio", "max", lambda r: r["max_cost_ratio"],
+                      lambda o: smooth_max(o["cost"] / o["cost_bound"], 0.005),
+                      lambda r: r["cost_violations"] > 0),
+    # the inner observer's |Kp eps0 + Kv eps1| over its noise-only l1 bound (diagnostic:
+    # the mismatch- and initial-error-driven parts may add to it, so > 1 is no violation)
+    "observer": Objective("observer", "ratio", "max", lambda r: jnp.max(r["max_observer_ratio"], axis=-1),
+                          lambda o: smooth_max(o["observer_ratio"], 0.005)),
+}
+TRACKING = ("boom", "stick", "bucket", "digging")
+METHODS = ("gradient", "cmaes", "random")
+
+
+# ---------------------------------------------------------------- the box and unit coordinates
+def box(cfg: Config, model: sim.Model, spec: sim.LoopSpec):
+    """(mid, half) Samples: the realisation box is mid +- half, leaf by leaf."""
+    r = mc.sample_ranges(cfg)
+    k = model.knots_x.shape[0]
+    nz = (spec.n_steps, sim.n_noise(spec), 3)
+    noise_half = np.broadcast_to(np.asarray(model.noise_true), nz)
+
+    def mh(lo, hi, shape):
+        lo, hi = np.broadcast_to(np.asarray(lo, float), shape), np.broadcast_to(np.asarray(hi, float), shape)
+        return 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+    kc, rho = mh(*r["kc"], (k,)), mh(*r["rho"], (k,))
+    x0 = mh(np.broadcast_to(r["x0"][0], (3, 2)), np.broadcast_to(r["x0"][1], (3, 2)), (3, 2))
+    ms = mh(*r["mass_scale"], (3,))
+    mid = sim.Sample(kc=kc[0], rho=rho[0], noise=np.zeros(nz), x0=x0[0], mass_scale=ms[0])
+    half = sim.Sample(kc=kc[1], rho=rho[1], noise=np.array(noise_half), x0=x0[1], mass_scale=ms[1])
+    return mid, half
+
+
+def from_unit(mid, half, u):
+    return jax.tree_util.tree_map(lambda m, h, x: m + h * x, mid, half, u)
+
+
+def to_unit(mid, half, s):
+    return jax.tree_util.tree_map(lambda m, h, x: jnp.where(h > 0, (x - m) / jnp.where(h > 0, h, 1.0), 0.0),
+                                  mid, half, s)
+
+
+def inside(mid, half, s, rtol=1e-12) -> bool:
+    """Every leaf of the realisation s within its range (round-off allowance rtol)."""
+    ok = jax.tree_util.tree_map(lambda m, h, x: bool(np.all(np.abs(np.asarray(x) - m) <= h * (1 + rtol) + 1e-300)),
+                                mid, half, s)
+    return all(jax.tree_util.tree_leaves(ok))
+
+
+# ---------------------------------------------------------------- saving
+FIELDS = ("kc", "rho", "noise", "x0", "mass_scale")
+
+
+def save_realisation(path, s: sim.Sample, **meta):
+    """A realisation as .npz (float64 arrays, exact), with scalar or string metadata."""
+    np.savez(path, **{f: np.asarray(getattr(s, f)) for f in FIELDS}, **{f"meta_{k}": v for k, v in meta.items()})
+
+
+def load_realisation(path):
+    """(Sample, metadata dict) from ``save_realisation``'s file."""
+    with np.load(path) as z:
+        s = sim.Sample(**{f: jnp.asarray(z[f]) for f in FIELDS})
+        meta = {k[5:]: z[k].item() for k in z.files if k.startswith("meta_")}
+    return s, meta
+
+
+# ---------------------------------------------------------------- compiled evaluators
+class Evaluator:
+    """Compiled, sharded batches of one configuration: exact objective values of B
+    realisations (``forward``), and the smooth score with its gradient in unit
+    coordinates for S of them (``grad``). One compilation each per objective."""
+
+    def __init__(self, model: sim.Model, cfg: Config, spec: sim.LoopSpec, batch: int = 32, starts: int = 8,
+                 remat: bool = False):
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        self.model, self.cfg, self.spec = model, cfg, spec
+        nd = len(jax.devices())
+        self.batch, self.starts = -(-batch // nd) * nd, -(-starts // nd) * nd
+        self.sharding = NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), PartitionSpec("batch"))
+        self.mid, self.half = box(cfg, model, spec)
+        self.grad_spec = dataclasses.replace(spec, remat=remat)
+        self._fwd = jax.jit(jax.vmap(lambda m, s: self.reduce(sim.rollout(m, s, spec)), (None, 0)))
+        self._grad = {}
+        self.grad_cost = None
+        self.compile_s = {}
+
+    @staticmethod
+    def reduce(out):
+        return mc.reduce_rollout(out)
+
+    def _put(self, tree):
+        return jax.device_put(tree, self.sharding)
+
+    def forward(self, samples: sim.Sample):
+        """Per-sample reductions (NumPy) of a batch of at most ``batch`` realisations."""
+        n = samples.kc.shape[0]
+        pad = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], self.batch - n, 0)]), samples)
+        t0 = time.perf_counter()
+        red = self._fwd(self.model, self._put(pad))
+        red = {k: np.asarray(v)[:n] for k, v in red.items()}
+        self.compile_s.setdefault("forward", time.perf_counter() - t0)
+        return red
+
+    def grad_fn(self, objective: Objective):
+        if objective.name not in self._grad:
+            def loss(u):
+                s = from_unit(self.mid, self.half, u)
+                out = sim.rollout(self.model, s, self.grad_spec)
+                return objective.smooth(out), self.reduce(out)
+
+            vg = jax.vmap(jax.value_and_grad(loss, has_aux=True))
+            self._grad[objective.name] = jax.jit(vg)
+        return self._grad[objective.name]
+
+    def grad(self, objective: Objective, u: sim.Sample):
+        """(smooth scores (S,), reductions, gradients in unit coordinates) for S starts."""
+        t0 = time.perf_counter()
+        (val, red), g = self.grad_fn(objective)(self._put(u))
+        g = jax.tree_util.tree_map(lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), g)
+        red = {k: np.asarray(v) for k, v in red.items()}
+        self.compile_s.setdefault(f"grad_{objective.name}", time.perf_counter() - t0)
+        return np.asarray(val), red, g
+
+    def measure_grad_cost(self, objective: Objective, reps: int = 2):
+        """Seconds per sample of forward+backward over seconds per sample of forward, each
+        the median of ``reps`` warm calls at the batch sizes the searches use."""
+        s_f = self.random_samples(0, self.batch)
+        u = jax.tree_util.tree_map(lambda a: a[: self.starts], to_unit(self.mid, self.half, s_f))
+        self.forward(s_f)
+        self.grad(objective, u)
+        tf, tg = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            self.forward(s_f)
+            tf.append((time.perf_counter() - t0) / self.batch)
+            t0 = time.perf_counter()
+            jax.block_until_ready(self.grad(objective, u)[2])
+            tg.append((time.perf_counter() - t0) / self.starts)
+        self.grad_cost = float(np.median(tg) / np.median(tf))
+        self.forward_s_per_sample = float(np.median(tf))
+        return self.grad_cost
+
+    def random_samples(self, seed: int, n: int, start: int = 0):
+        key = jax.random.key(seed)
+        return jax.vmap(lambda i: mc.sample_one(self.model, self.cfg, key, i, self.spec))(jnp.arange(start, start + n))
+
+
+# ---------------------------------------------------------------- one search run
+@dataclasses.dataclass
+class RunResult:
+    best_value: float  # exact, in the objective's unit (nan if every evaluation failed)
+    best: sim.Sample | None
+    history: list  # (simulation-equivalents used, best exact value so far)
+    sims_used: float
+    sims_to_falsify: float | None
+    failed_evaluations: int
+    wall_s: float
+
+
+class _Tracker:
+    def __init__(self, objective: Objective, budget: float, stop_on_falsify: bool = False):
+        self.obj, self.budget, self.stop = objective, budget, stop_on_falsify
+        self.sims, self.best_score, self.best, self.history = 0.0, -np.inf, None, []
+        self.to_falsify, self.failed = None, 0
+
+    def add(self, red, samples, cost_each: float, sequential: bool = False):
+        """Account for a batch of evaluations (their reductions and realisations)."""
+        vals = np.asarray(self.obj.exact(red), float)
+        ok = np.asarray(red["finite"]) & np.isfinite(vals)
+        self.failed += int(np.sum(~ok))
+        score = np.where(ok, np.asarray(self.obj.score(vals)), -np.inf)
+        n = len(vals)
+        if self.obj.falsified is not None and self.to_falsify is None:
+            bad = np.asarray(self.obj.falsified(red)) & ok
+            if bad.any():  # random draws are sequential: the index counts; a batch counts whole
+                self.to_falsify = self.sims + (int(np.argmax(bad)) + 1 if sequential else n) * cost_each
+        self.sims += n * cost_each
+        i = int(np.argmax(score))
+        if score[i] > self.best_score:
+            self.best_score = float(score[i])
+            self.best = jax.tree_util.tree_map(lambda a: np.asarray(a[i]), samples)
+        self.history.append((self.sims, self.value()))
+
+    def value(self):
+        return float(self.obj.score(self.best_score)) if np.isfinite(self.best_score) else float("nan")
+
+    def left(self):
+        """Simulation-equivalents left (none once falsified, when the run stops there)."""
+        return 0.0 if (self.stop and self.to_falsify is not None) else self.budget - self.sims
+
+    def result(self, t0):
+        return RunResult(self.value(), self.best, self.history, self.sims, self.to_falsify, self.failed,
+                         time.perf_counter() - t0)
+
+
+def run_random(ev: Evaluator, objective: Objective, budget: float, seed: int, stop_on_falsify: bool = False,
+               **_) -> RunResult:
+    """The sampler's realisations seed, index 0, 1, ... up to the budget."""
+    t0, tr, i = time.perf_counter(), _Tracker(objective, budget, stop_on_falsify), 0
+    while tr.left() >= 1:
+        n = int(min(ev.batch, tr.left()))
+        s = ev.random_samples(seed, n, i)
+        tr.add(ev.forward(s), s, 1.0, sequential=True)
+        i += n
+    return tr.result(t0)
+
+
+def run_gradient(ev: Evaluator, objective: Objective, budget: float, seed: int, pool_fraction: float = 0.1,
+                 lr: float = 0.2, progress: Callable | None = None, stop_on_falsify: bool = False,
+                 **_) -> RunResult:
+    """Projected Adam ascent from the best of a random pool (pool_fraction of the budget),
+    ``ev.starts`` starts in one batch, until the budget is spent."""
+    t0, tr = time.perf_counter(), _Tracker(objective, budget, stop_on_falsify)
+    cost = ev.grad_cost if ev.grad_cost is not None else ev.measure_grad_cost(objective)
+    n_pool = max(ev.starts, int(pool_fraction * budget))
+    n_pool = min(n_pool, max(ev.starts, int(budget - cost * ev.starts)))
+    pool, scores, i = [], [], 0
+    while i < n_pool and tr.left() > 0:
+        n = min(ev.batch, n_pool - i)
+        s = ev.random_samples(seed, n, i)
+        red = ev.forward(s)
+        tr.add(red, s, 1.0, sequential=True)
+        v = np.asarray(objective.exact(red), float)
+        scores.append(np.where(np.asarray(red["finite"]) & np.isfinite(v), objective.score(v), -np.inf))
+        pool.append(s)
+        i += n
+    if tr.left() <= 0:  # falsified in the pool
+        return tr.result(t0)
+    pool = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *pool)
+    top = np.argsort(-np.concatenate(scores), kind="stable")[: ev.starts]
+    u = to_unit(ev.mid, ev.half, jax.tree_util.tree_map(lambda a: a[top], pool))
+    ascend(ev, objective, u, tr, cost, lr, progress)
+    return tr.result(t0)
+
+
+def ascend(ev: Evaluator, objective: Objective, u, tr: "_Tracker", cost: float, lr: float = 0.2,
+           progress: Callable | None = None):
+    """Projected Adam ascent (optax) of ``ev.starts`` starts u (unit coordinates) on the
+    smooth score while the tracker's budget lasts. Returns each start's best iterate
+    (a realisation, by its exact score) and that score, (S,)."""
+    import optax
+
+    opt = optax.adam(lr)
+    state = opt.init(u)
+    lower = jax.tree_util.tree_map(lambda a: -1.0, u)
+    upper = jax.tree_util.tree_map(lambda a: 1.0, u)
+    best_u, best_sc = u, np.full(ev.starts, -np.inf)
+    while tr.left() >= cost * ev.starts:
+        _, red, g = ev.grad(objective, u)
+        tr.add(red, from_unit(ev.mid, ev.half, u), cost)
+        v = np.asarray(objective.exact(red), float)
+        sc = np.where(np.asarray(red["finite"]) & np.isfinite(v), objective.score(v), -np.inf)
+        better = sc > best_sc
+        best_sc = np.where(better, sc, best_sc)
+        best_u = jax.tree_util.tree_map(
+            lambda b, x: jnp.where(jnp.asarray(better).reshape((-1,) + (1,) * (x.ndim - 1)), x, b), best_u, u)
+        if progress:
+            progress(tr)
+        step, state = opt.update(jax.tree_util.tree_map(jnp.negative, g), state, u)  # ascent
+        u = optax.projections.projection_box(optax.apply_updates(u, step), lower, upper)
+    return from_unit(ev.mid, ev.half, best_u), best_sc
+
+
+def lowdim_to_unit(ev: Evaluator, z, n_segments: int):
+    """Unit-coordinate realisation from CMA-ES's vector z in [-1, 1]^d: the soil knots,
+    the initial error, the mass scale, and the noise piecewise constant over
+    ``n_segments`` equal parts of the dig per joint."""
+    k = ev.mid.kc.shape[0]
+    nz = ev.mid.noise.shape
+    z = np.asarray(z)
+    parts = np.split(z, np.cumsum([k, k, 6, 3]))
+    total = nz[0] * nz[1]
+    seg = (np.arange(total) * n_segments) // total
+    noise = parts[4].reshape(n_segments, 3)[seg].reshape(nz)
+    return sim.Sample(kc=parts[0], rho=parts[1], noise=noise, x0=parts[2].reshape(3, 2), mass_scale=parts[3])
+
+
+def run_cmaes(ev: Evaluator, objective: Objective, budget: float, seed: int, n_segments: int = 20,
+              sigma0: float = 0.5, stop_on_falsify: bool = False, **_) -> RunResult:
+    """CMA-ES (``cma``) on the low-dimensional parametrisation, population ``ev.batch``,
+    minimising minus the exact score; bounds by its BoundTransform (every candidate
+    evaluated lies in the box)."""
+    import cma
+
+    t0, tr = time.perf_counter(), _Tracker(objective, budget, stop_on_falsify)
+    k = ev.mid.kc.shape[0]
+    dim = 2 * k + 6 + 3 + 3 * n_segments
+    es = cma.CMAEvolutionStrategy(np.zeros(dim), sigma0, {"bounds": [-1.0, 1.0], "popsize": ev.batch,
+                                                          "seed": seed + 1, "verbose": -9})
+    while tr.left() >= ev.batch:
+        zs = es.ask()
+        units = [lowdim_to_unit(ev, z, n_segments) for z in zs]
+        s = from_unit(ev.mid, ev.half, jax.tree_util.tree_map(lambda *a: jnp.asarray(np.stack(a)), *units))
+        red = ev.forward(s)
+        tr.add(red, s, 1.0)
+        v = np.asarray(objective.exact(red), float)
+        sc = np.where(np.asarray(red["finite"]) & np.isfinite(v), objective.score(v), -1e30)
+        es.tell(zs, list(-sc))
+    return tr.result(t0)
+
+
+RUNNERS = {"random": run_random, "gradient": run_gradient, "cmaes": run_cmaes}
+
+
+def replay(model: sim.Model, spec: sim.LoopSpec, s: sim.Sample, fn=None):
+    """A plain forward run of one realisation: (per-step outputs, reduction), NumPy."""
+    fn = fn or jax.jit(sim.rollout, static_argnums=2)
+    out = fn(model, s, spec)
+    red = {k: np.asarray(v) for k, v in mc.reduce_rollout(out).items()}
+    return {k: np.asarray(v) for k, v in out.items()}, red
+
+
+def objective_worsts(red, controller: str = "paper"):
+    """{objective: worst exact value over the finite samples of a reduction} (None if none)."""
+    out = {}
+    ok = np.asarray(red["finite"]).astype(bool)
+    for k, o in OBJECTIVES.items():
+        if k in ("containment", "cost") and controller == "pd":
+            continue
+        v = np.asarray(o.exact(red), float)
+        good = ok & np.isfinite(v)
+        out[k] = (float(np.max(v[good]) if o.sense == "max" else np.min(v[good]))) if good.any() else None
+    return out
+
+
+def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, red_random, k: int,
+                     objective: str, budget: float, lr: float = 0.2):
+    """K searched realisations: gradient ascent on ``objective`` from the K worst random
+    samples of a run (seed_key, their reductions ``red_random``), within ``budget``
+    simulation-equivalents in all. Returns (reductions of the K, the K realisations,
+    facts about the search)."""
+    obj = OBJECTIVES[objective]
+    ev = Evaluator(model, cfg, spec, batch=k, starts=k)
+    v = np.asarray(obj.exact(red_random), float)
+    sc = np.where(np.asarray(red_random["finite"]).astype(bool) & np.isfinite(v), obj.score(v), -np.inf)
+    top = np.argsort(-sc, kind="stable")[:k]
+    top = np.concatenate([top, np.repeat(top[-1:], ev.starts - len(top))])
+    starts = jax.vmap(lambda i: mc.sample_one(model, cfg, seed_key, i, spec))(jnp.asarray(top))
+    cost = ev.measure_grad_cost(obj)
+    tr = _Tracker(obj, budget)
+    best, _ = ascend(ev, obj, to_unit(ev.mid, ev.half, starts), tr, cost, lr)
+    red = ev.forward(best)
+    n = min(k, len(top))
+    red = {key: val[:n] for key, val in red.items()}
+    best = jax.tree_util.tree_map(lambda a: np.asarray(a[:n]), best)
+    return red, best, dict(objective=objective, k=n, budget=budget, sims_used=tr.sims, grad_cost_sims=cost,
+                           start_indices=[int(i) for i in top[:n]], steps=len(tr.history))
+
+
+class FunctionEvaluator:
+    """The searches' interface (``forward``, ``grad``, ``random_samples``) for any
+    function of a realisation pytree in the box mid +- half: ``reduce(x)`` gives a dict
+    with "finite" and whatever the objective reads; ``smooth(x)`` the surrogate score.
+    Serves small problems whose worst case is known in closed form (tests)."""
+
+    def __init__(self, reduce, smooth, mid, half, batch: int = 16, starts: int = 4):
+        self.mid, self.half, self.batch, self.starts = mid, half, batch, starts
+        self._fwd = jax.jit(jax.vmap(reduce))
+        self._grad = jax.jit(jax.vmap(jax.value_and_grad(lambda u: (smooth(from_unit(mid, half, u)),
+                                                                    reduce(from_unit(mid, half, u))),
+                                                         has_aux=True)))
+        self.grad_cost = None
+
+    def forward(self, x):
+        return {k: np.asarray(v) for k, v in self._fwd(x).items()}
+
+    def grad(self, objective, u):
+        (val, red), g = self._grad(u)
+        return np.asarray(val), {k: np.asarray(v) for k, v in red.items()}, g
+
+    def measure_grad_cost(self, objective, reps: int = 3):
+        x = self.random_samples(0, self.batch)
+        u = jax.tree_util.tree_map(lambda a: a[: self.starts], to_unit(self.mid, self.half, x))
+        self.forward(x), jax.block_until_ready(self.grad(objective, u)[2])
+        tf, tg = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            self.forward(x)
+            tf.append((time.perf_counter() - t0) / self.batch)
+            t0 = time.perf_counter()
+            jax.block_until_ready(self.grad(objective, u)[2])
+            tg.append((time.perf_counter() - t0) / self.starts)
+        self.grad_cost = float(max(1.0, np.median(tg) / np.median(tf)))
+        return self.grad_cost
+
+    def random_samples(self, seed: int, n: int, start: int = 0):
+        key = jax.random.key(seed)
+
+        def one(i):
+            leaves, tree = jax.tree_util.tree_flatten(self.mid)
+            keys = jax.random.split(jax.random.fold_in(key, i), len(leaves))
+            u = [jax.random.uniform(k, jnp.shape(m), minval=-1.0, maxval=1.0) for k, m in zip(keys, leaves)]
+            return from_unit(self.mid, self.half, jax.tree_util.tree_unflatten(tree, u))
+
+        return jax.vmap(one)(jnp.arange(start, start + n))

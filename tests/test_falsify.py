@@ -1,0 +1,147 @@
+"""Adversarial search (exjax.falsify): explicit realisations, objectives and searches."""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from exjax import falsify as fz
+from exjax import montecarlo as mc
+from exjax import observer as obs_mod
+from exjax import simulate as sim
+from exjax.config import two_rate_config
+
+N_STEPS = 14  # 1.4 s: the free-space window of the observer objective (1.0-1.3 s) included
+
+
+@pytest.fixture(scope="module")
+def short():
+    """Two-rate loop at 10 ms inner steps over a short horizon (small and quick to compile)."""
+    cfg = two_rate_config(mode="bucket", n_sub=10)
+    model = sim.build_model(cfg)
+    spec = dataclasses.replace(sim.spec_of(cfg), n_steps=N_STEPS)
+    return cfg, model, spec
+
+
+def test_sampler_makes_the_realisation_the_loop_consumes(short):
+    cfg, model, spec = short
+    s = mc.sample_one(model, cfg, jax.random.key(0), 3, spec)
+    assert s.noise.shape == (N_STEPS, cfg.n_sub, 3)
+    mid, half = fz.box(cfg, model, spec)
+    assert fz.inside(mid, half, s)
+    # sample = f(seed, index): the same index gives the same arrays, another index others
+    again = mc.sample_one(model, cfg, jax.random.key(0), 3, spec)
+    other = mc.sample_one(model, cfg, jax.random.key(0), 4, spec)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(s), jax.tree_util.tree_leaves(again)))
+    assert not np.array_equal(s.noise, other.noise)
+
+
+def test_saved_realisation_reruns_bit_for_bit(short, tmp_path):
+    cfg, model, spec = short
+    s = mc.sample_one(model, cfg, jax.random.key(1), 0, spec)
+    fn = jax.jit(sim.rollout, static_argnums=2)
+    _, red = fz.replay(model, spec, s, fn)
+    fz.save_realisation(tmp_path / "r.npz", s, objective="bucket", value=1.5)
+    s2, meta = fz.load_realisation(tmp_path / "r.npz")
+    _, red2 = fz.replay(model, spec, s2, fn)
+    assert meta == {"objective": "bucket", "value": 1.5}
+    for k in red:
+        np.testing.assert_array_equal(red[k], red2[k], err_msg=k)
+    # and a searched point written through unit coordinates lands on the same arrays
+    mid, half = fz.box(cfg, model, spec)
+    u = fz.to_unit(mid, half, s2)
+    assert float(jnp.max(jnp.abs(u.noise))) <= 1.0
+
+
+def test_objective_gradients_match_finite_differences(short):
+    cfg, model, spec = short
+    mid, half = fz.box(cfg, model, spec)
+    names = list(fz.OBJECTIVES)
+
+    def scores(u):
+        out = sim.rollout(model, fz.from_unit(mid, half, u), spec)
+        return jnp.stack([fz.OBJECTIVES[k].smooth(out) for k in names])
+
+    key = jax.random.key(5)
+    s = mc.sample_one(model, cfg, key, 0, spec)
+    u = jax.tree_util.tree_map(lambda a: 0.8 * a, fz.to_unit(mid, half, s))  # strictly inside the box
+    leaves, tree = jax.tree_util.tree_flatten(u)
+    ks = jax.random.split(jax.random.key(6), len(leaves))
+    d = jax.tree_util.tree_unflatten(tree, [jax.random.normal(k, jnp.shape(x)) for k, x in zip(ks, leaves)])
+    jac = jax.jit(jax.jacrev(scores))(u)
+    ad = sum(jnp.tensordot(j, x, axes=x.ndim) for j, x in zip(jax.tree_util.tree_leaves(jac),
+                                                              jax.tree_util.tree_leaves(d)))
+    f = jax.jit(scores)
+    h = 1e-6
+    plus = f(jax.tree_util.tree_map(lambda a, b: a + h * b, u, d))
+    minus = f(jax.tree_util.tree_map(lambda a, b: a - h * b, u, d))
+    fd = (plus - minus) / (2 * h)
+    for i, k in enumerate(names):
+        assert np.isfinite(float(ad[i])), k
+        np.testing.assert_allclose(float(ad[i]), float(fd[i]), rtol=2e-3, atol=1e-6 * (1 + abs(float(fd[i]))),
+                                   err_msg=k)
+    assert np.all(np.abs(np.asarray(ad)[[names.index(k) for k in ("bucket", "containment", "eta", "observer")]])
+                  > 0), "the objectives must depend on the realisation"
+
+
+class _Recording(fz.Evaluator):
+    """An evaluator that records every realisation it is asked to run."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.seen_forward, self.seen_unit = [], []
+
+    def forward(self, samples):
+        self.seen_forward.append(jax.tree_util.tree_map(np.asarray, samples))
+        return super().forward(samples)
+
+    def grad(self, objective, u):
+        self.seen_unit.append(jax.tree_util.tree_map(np.asarray, u))
+        return super().grad(objective, u)
+
+
+def test_every_searched_realisation_stays_in_its_ranges(short):
+    cfg, model, spec = short
+    ev = _Recording(model, cfg, spec, batch=4, starts=2)
+    ev.grad_cost = 3.0  # fixed here: the budget split is not what this test measures
+    obj = fz.OBJECTIVES["bucket"]
+    for method, budget in (("gradient", 26), ("cmaes", 12), ("random", 8)):
+        res = fz.RUNNERS[method](ev, obj, budget, seed=0, lr=0.5)
+        assert res.sims_used <= budget
+        assert np.isfinite(res.best_value)
+        assert fz.inside(ev.mid, ev.half, res.best)
+    assert len(ev.seen_unit) >= 3  # several projected steps, some pushed against the box
+    for u in ev.seen_unit:
+        assert all(np.all(np.abs(x) <= 1.0) for x in jax.tree_util.tree_leaves(u))
+    for batch in ev.seen_forward:
+        for i in range(batch.kc.shape[0]):
+            assert fz.inside(ev.mid, ev.half, jax.tree_util.tree_map(lambda a: a[i], batch))
+
+
+def test_gradient_attains_the_observer_l1_bound_and_beats_random():
+    """The inner observer's error recursion driven by noise alone: the worst |Kp eps0 +
+    Kv eps1| after L substeps is N times the l1 norm of its impulse response (closed
+    form, docs/estimator.md); gradient ascent finds it, random sampling does not."""
+    alpha, beta, dt, kp, kv, L = 0.05, 0.002, 1e-3, 900.0, 60.0, 150
+    nb = np.deg2rad(0.5)
+    a, _, bn = obs_mod.matrices(alpha, beta, dt)
+    c = np.array([kp, kv])
+
+    def value(n):
+        def step(eps, ni):
+            return jnp.asarray(a) @ eps + jnp.asarray(bn) * ni, None
+        eps, _ = jax.lax.scan(step, jnp.zeros(2), n)
+        return jnp.abs(jnp.dot(jnp.asarray(c), eps))
+
+    bound = nb * sum(abs(c @ np.linalg.matrix_power(a, l) @ bn) for l in range(L))
+    obj = fz.Objective("toy", "rad/s^2", "max", lambda r: r["value"], None)
+    ev = fz.FunctionEvaluator(lambda n: dict(value=value(n), finite=jnp.isfinite(value(n))), value,
+                              np.zeros(L), np.full(L, nb), batch=16, starts=4)
+    ev.grad_cost = 2.0
+    budget = 16 + 4 * 2.0 * 12
+    g = fz.run_gradient(ev, obj, budget, seed=0, lr=0.3)
+    r = fz.run_random(ev, obj, budget, seed=0)
+    assert g.best_value <= bound * (1 + 1e-12)
+    assert g.best_value >= 0.99 * bound, (g.best_value, bound)
+    assert r.best_value < 0.8 * bound and g.best_value > r.best_value
