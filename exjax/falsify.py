@@ -202,27 +202,32 @@ class Evaluator:
         return np.asarray(val), red, g
 
     def measure_grad_cost(self, objective: Objective, reps: int = 2):
-        """Seconds per sample of forward+backward over seconds per sample of forward, each
-        the median of ``reps`` warm calls at the batch sizes the searches use."""
-        s_f = self.random_samples(0, self.batch)
-        u = jax.tree_util.tree_map(lambda a: a[: self.starts], to_unit(self.mid, self.half, s_f))
-        self.forward(s_f)
-        self.grad(objective, u)
-        tf, tg = [], []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            self.forward(s_f)
-            tf.append((time.perf_counter() - t0) / self.batch)
-            t0 = time.perf_counter()
-            jax.block_until_ready(self.grad(objective, u)[2])
-            tg.append((time.perf_counter() - t0) / self.starts)
-        self.grad_cost = float(np.median(tg) / np.median(tf))
-        self.forward_s_per_sample = float(np.median(tf))
+        self.grad_cost, self.forward_s_per_sample = measure_grad_cost(self, objective, reps)
         return self.grad_cost
 
     def random_samples(self, seed: int, n: int, start: int = 0):
         key = jax.random.key(seed)
         return jax.vmap(lambda i: mc.sample_one(self.model, self.cfg, key, i, self.spec))(jnp.arange(start, start + n))
+
+
+def measure_grad_cost(ev, objective: Objective, reps: int = 2):
+    """(simulation-equivalents of one gradient evaluation, forward seconds per sample):
+    seconds per sample of forward+backward over seconds per sample of forward, each the
+    median of ``reps`` warm calls at the batch sizes the searches use (``ev.starts`` and
+    ``ev.batch``)."""
+    x = ev.random_samples(0, ev.batch)
+    u = jax.tree_util.tree_map(lambda a: a[: ev.starts], to_unit(ev.mid, ev.half, x))
+    ev.forward(x)
+    jax.block_until_ready(ev.grad(objective, u)[2])
+    tf, tg = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        ev.forward(x)
+        tf.append((time.perf_counter() - t0) / ev.batch)
+        t0 = time.perf_counter()
+        jax.block_until_ready(ev.grad(objective, u)[2])
+        tg.append((time.perf_counter() - t0) / ev.starts)
+    return float(np.median(tg) / np.median(tf)), float(np.median(tf))
 
 
 # ---------------------------------------------------------------- one search run
@@ -289,9 +294,19 @@ def run_gradient(ev: Evaluator, objective: Objective, budget: float, seed: int, 
                  lr: float = 0.2, progress: Callable | None = None, stop_on_falsify: bool = False,
                  **_) -> RunResult:
     """Projected Adam ascent from the best of a random pool (pool_fraction of the budget),
-    ``ev.starts`` starts in one batch, until the budget is spent."""
+    ``ev.starts`` starts in one batch, until the budget is spent. With pool_fraction = 0
+    every start is the nominal realisation (mid-range soil, no noise, no initial error)
+    moved by a seeded 5 % of its box, the starts differing also in their step size
+    (lr x 2^-2 ... 2^1): the gradient's own power, with no random draw to lean on."""
     t0, tr = time.perf_counter(), _Tracker(objective, budget, stop_on_falsify)
     cost = ev.grad_cost if ev.grad_cost is not None else ev.measure_grad_cost(objective)
+    if pool_fraction <= 0:
+        leaves, tree = jax.tree_util.tree_flatten(ev.mid)
+        keys = jax.random.split(jax.random.key(seed), len(leaves))
+        u = jax.tree_util.tree_unflatten(tree, [0.05 * jax.random.uniform(k, (ev.starts,) + jnp.shape(m), minval=-1.0,
+                                                                           maxval=1.0) for k, m in zip(keys, leaves)])
+        ascend(ev, objective, u, tr, cost, lr * 2.0 ** np.linspace(-2.0, 1.0, ev.starts), progress)
+        return tr.result(t0)
     n_pool = max(ev.starts, int(pool_fraction * budget))
     n_pool = min(n_pool, max(ev.starts, int(budget - cost * ev.starts)))
     pool, scores, i = [], [], 0
@@ -313,14 +328,18 @@ def run_gradient(ev: Evaluator, objective: Objective, budget: float, seed: int, 
     return tr.result(t0)
 
 
-def ascend(ev: Evaluator, objective: Objective, u, tr: "_Tracker", cost: float, lr: float = 0.2,
+def ascend(ev: Evaluator, objective: Objective, u, tr: "_Tracker", cost: float, lr=0.2,
            progress: Callable | None = None):
     """Projected Adam ascent (optax) of ``ev.starts`` starts u (unit coordinates) on the
-    smooth score while the tracker's budget lasts. Returns each start's best iterate
-    (a realisation, by its exact score) and that score, (S,)."""
+    smooth score while the tracker's budget lasts; ``lr`` a step size or one per start.
+    Returns each start's best iterate (a realisation, by its exact score) and that
+    score, (S,)."""
     import optax
 
-    opt = optax.adam(lr)
+    lrs = jnp.broadcast_to(jnp.asarray(lr, float), (ev.starts,))
+    opt = optax.chain(optax.scale_by_adam(),
+                      optax.stateless(lambda g, _: jax.tree_util.tree_map(
+                          lambda x: -x * lrs.reshape((-1,) + (1,) * (x.ndim - 1)), g)))  # optax.adam's sign
     state = opt.init(u)
     lower = jax.tree_util.tree_map(lambda a: -1.0, u)
     upper = jax.tree_util.tree_map(lambda a: 1.0, u)
@@ -449,18 +468,7 @@ class FunctionEvaluator:
         return np.asarray(val), {k: np.asarray(v) for k, v in red.items()}, g
 
     def measure_grad_cost(self, objective, reps: int = 3):
-        x = self.random_samples(0, self.batch)
-        u = jax.tree_util.tree_map(lambda a: a[: self.starts], to_unit(self.mid, self.half, x))
-        self.forward(x), jax.block_until_ready(self.grad(objective, u)[2])
-        tf, tg = [], []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            self.forward(x)
-            tf.append((time.perf_counter() - t0) / self.batch)
-            t0 = time.perf_counter()
-            jax.block_until_ready(self.grad(objective, u)[2])
-            tg.append((time.perf_counter() - t0) / self.starts)
-        self.grad_cost = float(max(1.0, np.median(tg) / np.median(tf)))
+        self.grad_cost = max(1.0, measure_grad_cost(self, objective, reps)[0])
         return self.grad_cost
 
     def random_samples(self, seed: int, n: int, start: int = 0):

@@ -501,8 +501,8 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
     set_support (n, 3, M), track_bound, empty, finite; at the plant's rate (every
     substep): e_sub (n, n_sub, 3) and tip_err_sub (n, n_sub), their per-period peaks
     e_peak (n, 3) (the period's end state included) and tip_err_peak (n,); the signed
-    containment margin (n, 3) (the R-function of the true state in Omega_r over the set's
-    e half-extent: below 0 the set lost it) and eta_ratio (n, 3) (the largest eta over its
+    containment margin (n, 3) (the R-function of the true state in Omega_r over the
+    measurement strip's half-width: below 0 the set lost it) and eta_ratio (n, 3) (the largest eta over its
     bound's edge on its side, per period: above 1 eta left Omega_eta).
     """
     tmpl = _template_of(model)
@@ -544,7 +544,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
                              sets.strip_rfunction(x_true, lo, hi))
             contained = phi_r >= -spec.containment_tol
             ext = jax.vmap(sets.extent, (None, 0))(tmpl, h_r)
-            margin = phi_r / jnp.maximum(0.5 * (ext[1] - ext[0]), 1e-12)
+            margin = phi_r / model.noise  # over the strip's half-width: a fixed scale per joint
             track_bound = jnp.maximum(-ext[0], ext[1])
             x_hat = jnp.stack([0.5 * (ext[0] + ext[1]), 0.5 * (ext[2] + ext[3])], axis=-1)
         else:

@@ -38,6 +38,16 @@ def positive_float(text):
     return v
 
 
+def fraction(text):
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
+    if not 0 <= v < 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}")
+    return v
+
+
 def parse(argv):
     ap = Parser(prog="python -m studies.falsify", description=__doc__.splitlines()[0],
                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -54,6 +64,9 @@ def parse(argv):
                     help="a studies.worst_case output directory of the same configuration (random baseline)")
     ap.add_argument("--starts", type=positive_int, default=8, help="gradient: starts per batch")
     ap.add_argument("--lr", type=positive_float, default=0.2, help="gradient: Adam step in unit coordinates")
+    ap.add_argument("--pool-fraction", type=fraction, default=0.1,
+                    help="gradient: share of the budget spent on the random pool its starts are taken from; "
+                         "0: start from the nominal realisation, starts differing in step size")
     ap.add_argument("--full-budget", action="store_true",
                     help="keep searching after a run has falsified (default: a falsified run stops there)")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/falsify"), help="output directory")
@@ -185,11 +198,9 @@ def write_outputs(args, cfg, ev, results, traces, t_start, interrupted):
 
 
 def run_one(fz, ev, obj, method, args, seed, stop):
-    if not stop:
-        return fz.RUNNERS[method](ev, obj, args.budget, seed, lr=args.lr)
-    # a falsified run stops there: the budget is cut to what was used at that point
-    res = fz.RUNNERS[method](ev, obj, args.budget, seed, lr=args.lr, stop_on_falsify=True)
-    return res
+    # a falsified run stops there unless --full-budget
+    return fz.RUNNERS[method](ev, obj, args.budget, seed, lr=args.lr, pool_fraction=args.pool_fraction,
+                              stop_on_falsify=stop)
 
 
 def summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, replay_fn, baseline, traces):
@@ -219,6 +230,7 @@ def summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, rep
     value = float(np.asarray(obj.exact(red)))
     search_value = float(vals[ib])
     entry.update(best=value, search_value=search_value,
+                 search_rel_diff=abs(value - search_value) / max(abs(value), 1e-300),
                  reproduced=bool(abs(value - search_value) <= 1e-9 * max(1.0, abs(value))),
                  inside_ranges=fz.inside(ev.mid, ev.half, s),
                  best_falsified=bool(np.asarray(obj.falsified(red))) if obj.falsified else False,

@@ -62,12 +62,16 @@ def _worst(plt, tr, knots_x, noise_bound_deg, dt_sub, ts, name):
     t_e = np.arange(e.shape[0]) * dt_sub
     fig, axes = plt.subplots(3, 2, figsize=(10, 6.5), sharex=True)
     for j, jn in enumerate(JOINTS):
-        axes[j, 0].plot(t_n, noise[:, j], lw=0.4)
+        axes[j, 0].plot(t_n, noise[:, j], lw=0.2, color="tab:blue", alpha=0.35, label="every value")
+        w = max(1, int(round(0.1 / (t_n[1] - t_n[0])))) if len(t_n) > 1 else 1
+        axes[j, 0].plot(t_n[w - 1:], np.convolve(noise[:, j], np.ones(w) / w, mode="valid"), lw=0.9, color="k",
+                        label="0.1 s running mean")
         axes[j, 0].axhline(noise_bound_deg, color="k", lw=0.5, ls="--")
         axes[j, 0].axhline(-noise_bound_deg, color="k", lw=0.5, ls="--")
         axes[j, 0].set_ylabel(f"{jn} noise [deg]")
         axes[j, 1].plot(t_e, e[:, j], lw=0.6)
         axes[j, 1].set_ylabel(f"{jn} e [deg]")
+    axes[0, 0].legend(fontsize=6, loc="lower left")
     axes[2, 0].set_xlabel("t [s]")
     axes[2, 1].set_xlabel("t [s]")
     fig.suptitle(f"{name}: angle noise (dashed: its bound) and the tracking error at 1 ms")

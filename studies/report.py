@@ -56,6 +56,19 @@ def describe_broken(x):
     return ", ".join(f"{names[k]}: {v}" for k, v in x.items() if k in names and v)
 
 
+def intersample_counts(a, sel=None):
+    """Per joint, the samples whose peak error at the 1 ms substeps exceeds the largest
+    extent of their own posterior sets, which bound the error at the control steps only."""
+    if "peak_e_sub" not in a:
+        return None
+    sel = np.ones(a["finite"].shape, bool) if sel is None else sel
+    over = a["peak_e_sub"][sel] > a["track_bound"][sel]
+    return dict(samples_1ms_peak_above_own_set_bound={j: int(over[:, i].sum()) for i, j in enumerate(JOINTS)},
+                samples=int(sel.sum()),
+                largest_1ms_peak_over_own_set_bound={j: float(np.max(a["peak_e_sub"][sel, i] / a["track_bound"][sel, i]))
+                                                     for i, j in enumerate(JOINTS)})
+
+
 def summarise(a, cfg, args, model, timing):
     """summary.json contents from the per-sample arrays."""
     from exjax.montecarlo import scenario_epsilon
@@ -109,6 +122,7 @@ def summarise(a, cfg, args, model, timing):
         empty_sets=int(a["empty_sets"].sum()),
         failed_samples=failed,
         peak_torque_kNm={j: float(a["peak_tau"][sel, i].max() / 1e3) for i, j in enumerate(JOINTS)},
+        intersample=intersample_counts(a, sel) if sets_on else None,
         scenario=dict(beta=1e-3, epsilon=scenario_epsilon(n, 1e-3), beta_6=1e-6, epsilon_6=scenario_epsilon(n, 1e-6)),
         timing=timing,
         config=dataclasses.asdict(cfg),
@@ -128,15 +142,25 @@ def _objectives_table(s):
     from exjax.report import table
 
     adv = s.get("adversarial")
-    rows = []
+    rows, inter = [], []
     for k, v in s["objectives_random"].items():
         w = None if adv is None else adv["worst"].get(k)
-        ratio = "-" if (w is None or v in (None, 0)) else f"{w / v:.2f}"
+        ratio = "-" if (w is None or v in (None, 0) or k == "containment") else f"{w / v:.2f}"
         rows.append([OBJECTIVE_TEXT.get(k, k), "-" if v is None else f"{v:.4g}",
                      *([] if adv is None else ["-" if w is None else f"{w:.4g}", ratio])])
     head = ["objective (errors every 1 ms substep)", f"worst of {s['samples']} random samples"]
+    for name, x in (("random", s.get("intersample")), ("adversarial", (adv or {}).get("intersample"))):
+        if x:
+            n = x["samples_1ms_peak_above_own_set_bound"]
+            r = x["largest_1ms_peak_over_own_set_bound"]
+            text_is = ", ".join(f"{j} {n[j]} (up to {r[j]:.2f}x)" for j in JOINTS)
+            inter.append(f"<li>{name}: {text_is} of {x['samples']}</li>")
     text = ("<p>Exact values of the falsification objectives (exjax.falsify), the tracking errors "
             "measured at every 1 ms plant substep rather than only at the 0.1 s control steps.</p>")
+    if inter:
+        text += ("<p>The posterior set bound holds at the control steps only. Samples whose peak error "
+                 "<b>between</b> control steps exceeded the largest e-extent of their own sets (by joint):</p><ul>"
+                 + "".join(inter) + "</ul>")
     if adv is not None:
         head += [f"worst of {adv['k']} adversarial", "adversarial / random"]
         text += (f"<p>The {adv['k']} adversarial realisations were searched by gradient ascent on "

@@ -2,11 +2,17 @@
 
     python -m studies.worst_case [--samples 10000] [--seed 0] [--controller paper|ctc|pd]
         [--config FILE.toml] [--out reports/worst_case] [--chunk 250]
-        [--dtype float64|float32] [--resume]
+        [--dtype float64|float32] [--resume] [--adversarial K]
 
 Writes DIR/summary.json, DIR/samples.npz (per-sample worst figures and the
 uncertainty behind them), DIR/worst.npz (traces of the worst sample) and
-DIR/report.html; ``python -m studies.report DIR`` remakes the report.
+DIR/report.html; ``python -m studies.report DIR`` remakes the report. Every
+falsification objective (exjax.falsify) is recorded per sample at the plant's rate,
+so the run can serve as the random baseline of ``studies.falsify``. With
+``--adversarial K``, K realisations searched by gradient ascent from the K worst random
+samples are added as DIR/adversarial.npz (their reductions) and
+DIR/adversarial_realisations.npz, and reported apart: the scenario epsilon covers the
+random samples only.
 """
 from __future__ import annotations
 
@@ -211,7 +217,7 @@ def main(argv=None):
     timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=ran / run_s if ran > 0 else float("nan"),
                   device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})",
                   total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
-    from studies.report import summarise, write_report
+    from studies.report import intersample_counts, summarise, write_report
 
     summary = summarise(arrays, cfg, args, model, timing)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -231,6 +237,7 @@ def main(argv=None):
             containment_violations=int(red["containment_violations"].sum()),
             cost_violations=int(red["cost_violations"].sum()), eta_violations=int(red["eta_violations"].sum()),
             failed_samples=int((~red["finite"].astype(bool)).sum()), wall_s=time.perf_counter() - t_adv,
+            intersample=intersample_counts(red) if cfg.controller != "pd" else None,
             note="searched realisations are not independent draws: the scenario epsilon covers the random "
                  "samples only")
         summary["adversarial"] = facts

@@ -145,3 +145,30 @@ def test_gradient_attains_the_observer_l1_bound_and_beats_random():
     assert g.best_value <= bound * (1 + 1e-12)
     assert g.best_value >= 0.99 * bound, (g.best_value, bound)
     assert r.best_value < 0.8 * bound and g.best_value > r.best_value
+
+
+def test_saved_boundary_realisation_stays_within_round_off():
+    """A finding of the adversarial search (README): on configs/two_rate.toml the gradient
+    drove the containment margin to -2.3e-13 at t = 0 (boom), with the angle noise at
+    exactly its bound and the initial error at its edge: the true state sits on the
+    boundary of the strip and the initial set, which are exact, and round-off puts it a
+    hair outside. The containment check's round-off allowance (1e-9 rad, A20) covers it;
+    a margin below that would be a real loss of the true state."""
+    import pathlib
+
+    cfg = two_rate_config()
+    model = sim.build_model(cfg)
+    spec = dataclasses.replace(sim.spec_of(cfg), n_steps=2)
+    s, meta = fz.load_realisation(pathlib.Path(__file__).parent / "data" / "containment_boundary_two_rate.npz")
+    assert meta["objective"] == "containment" and meta["value"] < 0
+    out, red = fz.replay(model, spec, s)
+    m = out["margin"]
+    k, j = np.unravel_index(np.argmin(m), m.shape)
+    # the same figure as the search reported (a 2-step program rounds like the 100-step one to 1e-9)
+    assert float(m[k, j]) == pytest.approx(meta["value"], rel=1e-9)
+    half_extent = np.deg2rad(cfg.noise_deg)  # Omega_r's e half-extent is at most the strip's
+    assert -1e-12 < float(m[k, j]) * half_extent < 0.0  # below 0 only by round-off [rad]
+    assert bool(np.all(out["contained"])) and int(red["containment_violations"]) == 0
+    assert abs(float(np.asarray(s.noise)[k, 0, j])) == pytest.approx(np.deg2rad(cfg.noise_deg), rel=1e-12)
+    mid, half = fz.box(cfg, model, sim.spec_of(cfg))
+    assert fz.inside(mid, half, s)

@@ -137,3 +137,38 @@ def test_shipped_two_rate_config_is_the_documented_default():
 
     cfg = worst_case.load_config(pathlib.Path(__file__).parents[1] / "configs" / "two_rate.toml")
     assert cfg == two_rate_config()
+
+
+def test_falsify_and_adversarial_command_lines(four, tmp_path):
+    """studies.falsify against a worst_case baseline of the same configuration, and
+    worst_case --adversarial: summaries, saved realisations that re-run, ranges kept."""
+    from studies import falsify
+
+    out = tmp_path / "fz"
+    assert run_cli(falsify.main, ["--objective", "bucket", "--method", "gradient", "random", "--budget", "80",
+                                  "--runs", "1", "--starts", "2", "--baseline", str(four), "--seed", "3",
+                                  "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert [e["method"] for e in s["results"]] == ["gradient", "random"]
+    assert len(s["results"][0]["history"][0]) >= 2  # the pool and at least one gradient step
+    base = json.loads((four / "summary.json").read_text())
+    for e in s["results"]:
+        assert {"objective", "method", "runs", "budget", "best", "best_per_run", "falsified_runs",
+                "median_sims_to_falsify", "random_best_10000", "timing"} <= set(e)
+        # the literal loop diverges: the batched search and a single forward run may differ by
+        # amplified round-off (recorded), but the saved file re-runs bit for bit
+        assert e["npz_rerun_bitwise"] and e["inside_ranges"] and isinstance(e["reproduced"], bool)
+        assert e["search_rel_diff"] >= 0
+        assert (out / e["npz"]).exists() and max(e["sims_used_per_run"]) <= 80
+        assert e["random_best_10000"] == pytest.approx(base["objectives_random"]["bucket"], rel=1e-12)
+    assert (out / "report.html").read_text().startswith("<!DOCTYPE html>")
+    # a baseline of another configuration is refused before any compute
+    cfg = pathlib.Path(__file__).parents[1] / "configs" / "two_rate.toml"
+    assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
+    adv = tmp_path / "adv"
+    assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--adversarial", 2,
+                "--adversarial-budget", 20]) == 0
+    sa = json.loads((adv / "summary.json").read_text())
+    assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
+    assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (2, 3)
+    assert "adversarial" in (adv / "report.html").read_text()
