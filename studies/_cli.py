@@ -11,8 +11,31 @@ class CliError(Exception):
 
 
 class Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (status 2) and every default shown in --help."""
+
+    def __init__(self, *a, **kw):
+        kw.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*a, **kw)
+
     def error(self, message):  # argparse's own errors: one line, status 2
         raise CliError(message)
+
+
+def check_out_dir(path):
+    """The output directory can be made and written: checked before any compute, so a bad
+    --out is a one-line error (status 2), not a traceback after the run."""
+    import pathlib
+
+    path = pathlib.Path(path)
+    if path.exists() and not path.is_dir():
+        raise CliError(f"--out {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise CliError(f"--out {path} cannot be written: {e.strerror or e}") from None
 
 
 def positive_int(text):

@@ -19,7 +19,8 @@ import pathlib
 import sys
 import time
 
-from studies._cli import CliError, Parser, enable_compile_cache, positive_int, run_cli, setup_host_devices
+from studies._cli import (CliError, Parser, check_out_dir, enable_compile_cache, positive_int, run_cli,
+                          setup_host_devices)
 
 setup_host_devices()
 
@@ -49,8 +50,7 @@ def fraction(text):
 
 
 def parse(argv):
-    ap = Parser(prog="python -m studies.falsify", description=__doc__.splitlines()[0],
-                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = Parser(prog="python -m studies.falsify", description=__doc__.splitlines()[0])
     ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML file of exjax.Config keys")
     ap.add_argument("--gains", type=pathlib.Path, default=None, help="gains.json written by studies.tune")
     ap.add_argument("--objective", nargs="+", choices=OBJ_NAMES, default=["bucket"], help="objectives to search")
@@ -71,19 +71,6 @@ def parse(argv):
                     help="keep searching after a run has falsified (default: a falsified run stops there)")
     ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/falsify"), help="output directory")
     return ap.parse_args(argv)
-
-
-def check_out_dir(path: pathlib.Path):
-    """The output directory can be made and written, checked before any compute."""
-    if path.exists() and not path.is_dir():
-        raise CliError(f"--out {path} exists and is not a directory")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write_test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise CliError(f"--out {path} cannot be written: {e.strerror or e}") from None
 
 
 def load_baseline(path: pathlib.Path, cfg):

@@ -4,11 +4,12 @@
 """
 from __future__ import annotations
 
-import argparse
 import pathlib
 import sys
 
 import jax
+
+from studies._cli import Parser, run_cli
 
 jax.config.update("jax_enable_x64", True)
 
@@ -68,10 +69,11 @@ def summary_rows(out):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="reports/nominal")
-    ap.add_argument("--structure", choices=("single", "two_rate"), default="single")
-    ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default="paper")
+    ap = Parser(prog="python -m studies.nominal", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="reports/nominal", help="output directory")
+    ap.add_argument("--structure", choices=("single", "two_rate"), default="single",
+                    help="single: everything at Ts; two_rate: computed torque at 1 ms")
+    ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default="paper", help="controller variant")
     args = ap.parse_args(argv)
     if args.structure == "two_rate":
         cfg = two_rate_config(controller=args.controller)
@@ -99,4 +101,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_cli(main))

@@ -63,7 +63,8 @@ def validate(model, cfg, gains, n, seed, chunk=500):
 
 
 def main(argv=None):
-    ap = Parser(prog="python -m studies.tune", description=__doc__.splitlines()[0])
+    ap = Parser(prog="python -m studies.tune", description=__doc__.splitlines()[0]
+                + " The defaults take about 7 minutes on a 2-core CPU (README).")
     ap.add_argument("--train-samples", type=positive_int, default=16)
     ap.add_argument("--iters", type=positive_int, default=60)
     ap.add_argument("--seed", type=int, default=0)

@@ -23,7 +23,8 @@ import pathlib
 import sys
 import time
 
-from studies._cli import CliError, Parser, enable_compile_cache, positive_int, run_cli, setup_host_devices
+from studies._cli import (CliError, Parser, check_out_dir, enable_compile_cache, positive_int, run_cli,
+                          setup_host_devices)
 
 setup_host_devices()
 
@@ -33,14 +34,16 @@ import jax  # noqa: E402
 def parse(argv):
     ap = Parser(prog="python -m studies.worst_case", description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=positive_int, default=10000, help="number of Monte-Carlo samples N")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="sample i is a function of (seed, i) alone")
     ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default=None,
-                    help="controller variant (default: the config's, 'paper')")
+                    help="controller variant; %(default)s: the config's own ('paper' unless it says otherwise)")
     ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML file of exjax.Config keys")
-    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/worst_case"))
+    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/worst_case"),
+                    help="output directory (summary.json, samples.npz, worst.npz, report.html)")
     ap.add_argument("--chunk", type=positive_int, default=250,
                     help="samples per compiled batch (250: fastest here of 100-4000, measured; README)")
-    ap.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    ap.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                    help="floating-point type of the whole loop")
     ap.add_argument("--gains", type=pathlib.Path, default=None,
                     help="gains.json written by studies.tune (replaces kp, kv, p11, p12, p22, r)")
     ap.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run")
@@ -122,6 +125,7 @@ def main(argv=None):
     if args.adversarial and cfg.controller == "pd" and args.adversarial_objective in ("containment", "cost"):
         raise CliError("the pd controller has no information sets: no containment or cost objective to search")
     out_dir = args.out
+    check_out_dir(out_dir)
     chunk_dir = out_dir / "chunks"
     h = config_hash(cfg, args)
     meta_path = chunk_dir / "meta.json"

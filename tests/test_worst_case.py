@@ -92,6 +92,20 @@ def test_bad_input_one_line_exit_2(args, capsys, tmp_path):
     assert err.startswith("error:") and "\n" not in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("where", ["file", "/proc/exjax_cannot_write"])
+def test_bad_output_path_one_line_exit_2(where, capsys, tmp_path):
+    """An --out that names a file or a place that cannot be written is refused before any
+    compute, like every other bad input."""
+    out = tmp_path / "a_file" if where == "file" else pathlib.Path(where)
+    if where == "file":
+        out.write_text("keep me")
+    assert run(["--samples", 2, "--out", out]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --out") and "\n" not in err
+    if where == "file":
+        assert out.read_text() == "keep me"
+
+
 @pytest.mark.parametrize("body", ["kc_range = [245000.0, 117600.0]", "this is not toml = =",
                                   "controller = 'nope'", "unknown_key = 1", "ts = nan", "kp = [1.0, -1.0, 1.0]",
                                   "eta_method = 'guess'", "eta_method = 'derived'",  # derived needs two-rate
