@@ -104,8 +104,10 @@ class Config:
             raise ValueError(f"psi must be in [0, 10), got {self.psi!r}")
         if self.friction_scale < 0 or not math.isfinite(self.friction_scale):
             raise ValueError("friction_scale must be finite and >= 0")
-        if self.init_e_deg < 0 or self.init_edot_deg < 0 or self.eta_margin < 0 or self.eta_floor < 0:
+        if self.init_e_deg < 0 or self.init_edot_deg < 0 or self.eta_margin < 0:
             raise ValueError("initial-set widths and eta margins must be >= 0")
+        if not (math.isfinite(self.eta_floor) and self.eta_floor > 0):
+            raise ValueError("eta_floor must be a finite positive number (Omega_eta must contain 0 strictly)")
         if not (math.isfinite(self.sample_range_scale) and self.sample_range_scale > 0):
             raise ValueError("sample_range_scale must be a finite positive number")
         if not (math.isfinite(self.noise_sample_scale) and self.noise_sample_scale > 0):

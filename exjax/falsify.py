@@ -215,8 +215,9 @@ def measure_grad_cost(ev, objective: Objective, reps: int = 2):
     seconds per sample of forward+backward over seconds per sample of forward, each the
     median of ``reps`` warm calls at the batch sizes the searches use (``ev.starts`` and
     ``ev.batch``)."""
-    x = ev.random_samples(0, ev.batch)
+    x = ev.random_samples(0, max(ev.batch, ev.starts))
     u = jax.tree_util.tree_map(lambda a: a[: ev.starts], to_unit(ev.mid, ev.half, x))
+    x = jax.tree_util.tree_map(lambda a: a[: ev.batch], x)
     ev.forward(x)
     jax.block_until_ready(ev.grad(objective, u)[2])
     tf, tg = [], []
@@ -256,7 +257,9 @@ class _Tracker:
         score = np.where(ok, np.asarray(self.obj.score(vals)), -np.inf)
         n = len(vals)
         if self.obj.falsified is not None and self.to_falsify is None:
-            bad = np.asarray(self.obj.falsified(red)) & ok
+            # a rollout that diverges inside the ranges breaks the guarantee as surely as a
+            # bound violation (the analyser counts failed samples against it)
+            bad = np.asarray(self.obj.falsified(red)) | ~np.asarray(red["finite"]).astype(bool)
             if bad.any():  # random draws are sequential: the index counts; a batch counts whole
                 self.to_falsify = self.sims + (int(np.argmax(bad)) + 1 if sequential else n) * cost_each
         self.sims += n * cost_each
@@ -432,7 +435,9 @@ def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     ev = Evaluator(model, cfg, spec, batch=k, starts=k)
     v = np.asarray(obj.exact(red_random), float)
     sc = np.where(np.asarray(red_random["finite"]).astype(bool) & np.isfinite(v), obj.score(v), -np.inf)
-    top = np.argsort(-sc, kind="stable")[:k]
+    # the starts are rounded up to a multiple of the device count: the extra ones are the
+    # next-worst distinct samples (searched too, but only the K asked for are kept)
+    top = np.argsort(-sc, kind="stable")[: ev.starts]
     top = np.concatenate([top, np.repeat(top[-1:], ev.starts - len(top))])
     starts = jax.vmap(lambda i: mc.sample_one(model, cfg, seed_key, i, spec))(jnp.asarray(top))
     cost = ev.measure_grad_cost(obj)
@@ -442,8 +447,12 @@ def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     n = min(k, len(top))
     red = {key: val[:n] for key, val in red.items()}
     best = jax.tree_util.tree_map(lambda a: np.asarray(a[:n]), best)
-    return red, best, dict(objective=objective, k=n, budget=budget, sims_used=tr.sims, grad_cost_sims=cost,
-                           start_indices=[int(i) for i in top[:n]], steps=len(tr.history))
+    facts = dict(objective=objective, k=n, budget=budget, sims_used=tr.sims, grad_cost_sims=cost,
+                 start_indices=[int(i) for i in top[:n]], steps=len(tr.history), starts_searched=ev.starts)
+    if not tr.history:
+        facts["warning"] = (f"no gradient step fitted the budget ({budget} < {cost:.1f} x {ev.starts} starts): "
+                            f"these are the {n} worst random samples, not searched ones")
+    return red, best, facts
 
 
 class FunctionEvaluator:

@@ -505,6 +505,9 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
     measurement strip's half-width: below 0 the set lost it) and eta_ratio (n, 3) (the largest eta over its
     bound's edge on its side, per period: above 1 eta left Omega_eta).
     """
+    if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
+        raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "
+                         f"({spec.n_steps}, {n_noise(spec)}, 3)")
     tmpl = _template_of(model)
     use_sets = spec.controller != "pd"
     ts, ns = spec.ts, spec.n_sub
@@ -631,7 +634,8 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
 
         (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s, e_s, tip_s) = jax.lax.scan(sub, (y, obs), jnp.arange(ns))
         x_next = jnp.stack([model.ref_q[i0 + ns] - y1.q, model.ref_qd[i0 + ns] - y1.qd], axis=-1)
-        # lo < 0 < hi (Omega_eta contains 0): the ratio to the edge on eta's side
+        # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
+        # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
         eta_ratio = jnp.max(jnp.maximum(eta_s / model.eta_hi[k], eta_s / model.eta_lo[k]), axis=0)
         cost = jnp.einsum("ji,jil,jl->j", x_next, p, x_next) + g.r * da**2
         cost_bound = bound_x

@@ -88,6 +88,8 @@ def load_baseline(path: pathlib.Path, cfg):
         raise CliError(f"--baseline {path}: unreadable ({e})") from None
     if summary.get("config") != json.loads(json.dumps(dataclasses.asdict(cfg))):
         raise CliError(f"--baseline {path} was run with another configuration")
+    if summary.get("dtype", "float64") != "float64":
+        raise CliError(f"--baseline {path} ran in {summary['dtype']}; the searches run in float64")
     if "peak_e_sub" not in arrays:
         raise CliError(f"--baseline {path} predates the per-substep objectives; rerun studies.worst_case")
     return arrays, summary

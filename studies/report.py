@@ -168,7 +168,8 @@ def _objectives_table(s):
                  f"simulation-equivalents, a gradient counting {adv['grad_cost_sims']:.1f}). They are not "
                  f"independent draws: the scenario epsilon below covers the random samples only. Among them: "
                  f"{adv['containment_violations']} containment, {adv['cost_violations']} cost and "
-                 f"{adv['eta_violations']} eta-bound violations, {adv['failed_samples']} failed samples.</p>")
+                 f"{adv['eta_violations']} eta-bound violations, {adv['failed_samples']} failed samples.</p>"
+                 + (f"<p class=\"bad\">{adv['warning']}</p>" if adv.get("warning") else ""))
     return text + table(rows, head)
 
 

@@ -58,6 +58,10 @@ def parse(argv):
     return ap.parse_args(argv)
 
 
+def fmt(v):
+    return "none (no finite sample)" if v is None else f"{v:.4g}"
+
+
 def nonneg_int(text):
     import argparse
 
@@ -238,23 +242,26 @@ def main(argv=None):
         np.savez(out_dir / "adversarial_realisations.npz", **{f: np.asarray(getattr(best, f)) for f in fz.FIELDS})
         facts.update(
             worst=fz.objective_worsts(red, cfg.controller),
-            containment_violations=int(red["containment_violations"].sum()),
-            cost_violations=int(red["cost_violations"].sum()), eta_violations=int(red["eta_violations"].sum()),
+            containment_violations=int(red["containment_violations"].sum()) if cfg.controller != "pd" else 0,
+            cost_violations=int(red["cost_violations"].sum()) if cfg.controller != "pd" else 0,
+            eta_violations=int(red["eta_violations"].sum()) if cfg.controller != "pd" else 0,
             failed_samples=int((~red["finite"].astype(bool)).sum()), wall_s=time.perf_counter() - t_adv,
             intersample=intersample_counts(red) if cfg.controller != "pd" else None,
             note="searched realisations are not independent draws: the scenario epsilon covers the random "
                  "samples only")
         summary["adversarial"] = facts
-        n_adv = facts["containment_violations"] + facts["cost_violations"] + facts["eta_violations"]
-        if n_adv:  # a searched realisation inside the ranges that breaks a bound voids the guarantee
-            summary["guarantee_held"] = False
+        n_adv = (facts["containment_violations"] + facts["cost_violations"] + facts["eta_violations"]
+                 + facts["failed_samples"])
+        if n_adv and cfg.controller != "pd":  # a searched realisation inside the ranges that breaks a
+            summary["guarantee_held"] = False  # bound, or diverges, voids the guarantee
             summary["verdict"] += (f"; the adversarial search found {facts['containment_violations']} containment, "
                                    f"{facts['cost_violations']} cost and {facts['eta_violations']} eta-bound "
-                                   f"violations")
-        print(f"[worst_case] adversarial worst {args.adversarial_objective}: "
-              f"{facts['worst'][args.adversarial_objective]:.4g} against the random "
-              f"{summary['objectives_random'][args.adversarial_objective]:.4g} "
-              f"({facts['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+                                   f"violations and {facts['failed_samples']} failed samples")
+        if "warning" in facts:
+            print(f"[worst_case] warning: {facts['warning']}", file=sys.stderr, flush=True)
+        o = args.adversarial_objective
+        print(f"[worst_case] adversarial worst {o}: {fmt(facts['worst'][o])} against the random "
+              f"{fmt(summary['objectives_random'][o])} ({facts['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     np.savez(out_dir / "samples.npz", **arrays)
     np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.eta_lo),
              eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), vertex_maps=np.asarray(model.vertex_maps), **trace)

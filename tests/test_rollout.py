@@ -24,7 +24,7 @@ def test_vmap_equals_loop_of_single_rollouts(two_rate, batched_rollout):
     # amplifies round-off differences between fused batched and single programs); even the
     # 1 ms loop through the soil amplifies them to ~1e-9 relative, hence rtol 1e-7.
     model, spec = two_rate
-    batch = make_batch(model, 3, seed=1)
+    batch = make_batch(model, 3, seed=1, spec=spec)
     out = as_np(batched_rollout(model, batch, spec))
     single = jax.jit(sim.rollout, static_argnums=2)
     for i in range(3):
@@ -68,7 +68,7 @@ def test_soundness_implication_literal_config(model, spec, batched_rollout):
 
 def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     model, spec = two_rate
-    batch = make_batch(model, 4, seed=5)
+    batch = make_batch(model, 4, seed=5, spec=spec)
     out = as_np(batched_rollout(model, batch, spec))
     assert out["w_in"].all(), "disturbances left the stated Omega_eta"
     assert out["contained"].all()

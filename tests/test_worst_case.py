@@ -181,8 +181,9 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
     assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
     adv = tmp_path / "adv"
     assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--adversarial", 2,
-                "--adversarial-budget", 20]) == 0
+                "--adversarial-budget", 300]) == 0
     sa = json.loads((adv / "summary.json").read_text())
     assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
+    assert sa["adversarial"]["steps"] >= 1 and "warning" not in sa["adversarial"]  # really searched
     assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (2, 3)
     assert "adversarial" in (adv / "report.html").read_text()
