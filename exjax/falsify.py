@@ -162,7 +162,6 @@ class Evaluator:
         self._fwd = jax.jit(jax.vmap(lambda m, s: self.reduce(sim.rollout(m, s, spec)), (None, 0)))
         self._grad = {}
         self.grad_cost = None
-        self.compile_s = {}
 
     @staticmethod
     def reduce(out):
@@ -175,11 +174,8 @@ class Evaluator:
         """Per-sample reductions (NumPy) of a batch of at most ``batch`` realisations."""
         n = samples.kc.shape[0]
         pad = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], self.batch - n, 0)]), samples)
-        t0 = time.perf_counter()
         red = self._fwd(self.model, self._put(pad))
-        red = {k: np.asarray(v)[:n] for k, v in red.items()}
-        self.compile_s.setdefault("forward", time.perf_counter() - t0)
-        return red
+        return {k: np.asarray(v)[:n] for k, v in red.items()}
 
     def grad_fn(self, objective: Objective):
         if objective.name not in self._grad:
@@ -194,12 +190,9 @@ class Evaluator:
 
     def grad(self, objective: Objective, u: sim.Sample):
         """(smooth scores (S,), reductions, gradients in unit coordinates) for S starts."""
-        t0 = time.perf_counter()
         (val, red), g = self.grad_fn(objective)(self._put(u))
         g = jax.tree_util.tree_map(lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), g)
-        red = {k: np.asarray(v) for k, v in red.items()}
-        self.compile_s.setdefault(f"grad_{objective.name}", time.perf_counter() - t0)
-        return np.asarray(val), red, g
+        return np.asarray(val), {k: np.asarray(v) for k, v in red.items()}, g
 
     def measure_grad_cost(self, objective: Objective, reps: int = 2):
         self.grad_cost, self.forward_s_per_sample = measure_grad_cost(self, objective, reps)

@@ -22,11 +22,11 @@ def _widen(rng, scale):
 def sample_ranges(cfg: Config):
     """The box every realisation lies in (the sampler's and the searches' ranges), as
     NumPy (lo, hi) pairs: k_c, rho_s (possibly widened about their middle on purpose),
-    the angle noise in units of its sampled half-width, the initial error (e, e_dot)
-    and the link mass scale."""
+    the initial error (e, e_dot) and the link mass scale; the angle noise lies in
+    +- Model.noise_true."""
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     return dict(kc=_widen(cfg.kc_range, cfg.sample_range_scale), rho=_widen(cfg.rho_range, cfg.sample_range_scale),
-                noise_unit=(-1.0, 1.0), x0=(-np.array([e0, v0]), np.array([e0, v0])),
+                x0=(-np.array([e0, v0]), np.array([e0, v0])),
                 mass_scale=(1.0 - cfg.mass_mismatch, 1.0 + cfg.mass_mismatch))
 
 
@@ -38,12 +38,10 @@ def sample_one(model: sim.Model, cfg: Config, seed_key, index, spec: sim.LoopSpe
     key = jax.random.fold_in(seed_key, index)
     k_kc, k_rho, k_noise, k_x0, k_m = jax.random.split(key, 5)
     n = model.knots_x.shape[0]
-    kc_lo, kc_hi = _widen(cfg.kc_range, cfg.sample_range_scale)
-    r_lo, r_hi = _widen(cfg.rho_range, cfg.sample_range_scale)
-    kc = jax.random.uniform(k_kc, (n,), minval=kc_lo, maxval=kc_hi)
-    rho = jax.random.uniform(k_rho, (n,), minval=r_lo, maxval=r_hi)
-    e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
-    x0 = jax.random.uniform(k_x0, (3, 2), minval=-1.0, maxval=1.0) * jnp.array([e0, v0])
+    r = sample_ranges(cfg)  # the one statement of the ranges, shared with the searches
+    kc = jax.random.uniform(k_kc, (n,), minval=r["kc"][0], maxval=r["kc"][1])
+    rho = jax.random.uniform(k_rho, (n,), minval=r["rho"][0], maxval=r["rho"][1])
+    x0 = jax.random.uniform(k_x0, (3, 2), minval=-1.0, maxval=1.0) * jnp.asarray(r["x0"][1])
     scale = 1.0 + cfg.mass_mismatch * jax.random.uniform(k_m, (3,), minval=-1.0, maxval=1.0)
     noise = sim.noise_from_key(model, spec or sim.spec_of(cfg), k_noise)
     return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=scale)

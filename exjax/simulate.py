@@ -440,12 +440,9 @@ def free_space_mask(ref_tip, cfg: Config):
 
 def nominal_sample(model: Model, spec: LoopSpec, key=None) -> Sample:
     """Mid-range soil everywhere, zero initial error, the nominal arm; noise uniform in its
-    bound from ``key`` (default key(0)), or none with ``key=False``."""
+    bound from ``key`` (default key(0))."""
     k = model.knots_x.shape[0]
-    if key is False:
-        noise = jnp.zeros((spec.n_steps, n_noise(spec), 3))
-    else:
-        noise = noise_from_key(model, spec, jax.random.key(0) if key is None else key)
+    noise = noise_from_key(model, spec, jax.random.key(0) if key is None else key)
     return Sample(kc=jnp.full(k, model.kc_nom), rho=jnp.full(k, model.rho_nom), noise=noise,
                   x0=jnp.zeros((3, 2)), mass_scale=jnp.ones(3))
 

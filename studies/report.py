@@ -208,8 +208,11 @@ def write_report(out_dir: pathlib.Path):
              f'{s["tracking_error_deg"][j]["mean"]:.3f}',
              "-" if s["tracking_bound_deg"][j] is None else f'{s["tracking_bound_deg"][j]:.3f}',
              {"boom": 0.1, "stick": 0.2, "bucket": 1.0}[j]] for j in JOINTS]
-    sec.append(("Tracking error against the guaranteed bound",
+    sec.append(("Tracking error at the control steps against the posterior set bound",
                 table(rows, ["joint", "max [deg]", "p99 [deg]", "mean [deg]", "set bound [deg]", "paper [deg]"])
+                + "<p>Errors and the set bound (the largest e-extent of the information sets) at the 0.1 s control "
+                  "steps. The set bound is a posterior bound at those instants only, not a bound on the error "
+                  "between them (see the plant-rate objectives below).</p>"
                 + f'<p>Digging error: max {s["digging_error"]["max_cm"]:.2f} cm = {s["digging_error"]["max_percent"]:.1f} % '
                   f'of the 0.34 m cut (paper: below 1.2 cm, 3.5 %).</p>'))
     if "objectives_random" in s:
@@ -218,7 +221,7 @@ def write_report(out_dir: pathlib.Path):
     for i, j in enumerate(JOINTS):
         axs[i].hist(np.rad2deg(a["max_e"][ok, i]), bins=40)
         if s["tracking_bound_deg"][j] is not None:
-            axs[i].axvline(s["tracking_bound_deg"][j], color="r", label="guaranteed bound")
+            axs[i].axvline(s["tracking_bound_deg"][j], color="r", label="set bound (control steps)")
         axs[i].set_title(f"{j}: per-sample max |e| [deg]"), axs[i].legend(fontsize=7)
     sec.append(("Distributions", fig_to_img(fig)))
     fig, axs = plt.subplots(1, 2, figsize=(10, 3))
