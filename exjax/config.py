@@ -14,7 +14,7 @@ from exjax.control import CONTROLLERS
 from exjax.trajectory import MODES
 
 STRUCTURES = ("single", "two_rate")
-ETA_METHODS = ("corner", "envelope", "derived")
+ETA_METHODS = ("corner", "envelope", "derived", "tube")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,11 +61,12 @@ class Config:
     eta_margin: float = 0.5  # relative inflation of the corner evaluation
     eta_floor: float = 0.05  # absolute inflation [rad/s^2]
     eta_window: int = 5  # +- periods over which the corner evaluation is maximised
-    eta_method: str = "corner"  # corner | envelope | derived (docs/estimator.md)
+    eta_method: str = "corner"  # corner | envelope | derived | tube (docs/estimator.md)
     eta_depth_margin: float = 0.05  # envelope: cut depth allowed beyond the planned one [m]
     payload_factor: float = 1.0  # derived: |D^-1| bounded over payloads up to this x the plan's
     payload_error: float = 0.0  # derived: assumed bound on |true - estimated payload| [kg]
     accel_bound: tuple = (math.inf, math.inf, math.inf)  # derived: assumed bound on |a| [rad/s^2]
+    tube_box_deg: tuple = (2.0, 6.0, 25.0)  # tube: stated box of |e| over which M is evaluated [deg]
     # what the Monte-Carlo samples (may break the controller's assumptions on purpose)
     sample_range_scale: float = 1.0  # true k_c, rho_s ranges widened about their middle by this factor
     mass_mismatch: float = 0.0  # true link masses drawn in (1 +- mass_mismatch) x nominal
@@ -120,8 +121,10 @@ class Config:
             raise ValueError(f"unknown payload_estimate {self.payload_estimate!r}; choose from plan, estimated")
         if self.payload_estimate == "estimated" and self.structure != "two_rate":
             raise ValueError("payload_estimate = 'estimated' needs structure = 'two_rate'")
-        if self.eta_method == "derived" and self.structure != "two_rate":
-            raise ValueError("eta_method = 'derived' needs structure = 'two_rate'")
+        if self.eta_method in ("derived", "tube") and self.structure != "two_rate":
+            raise ValueError(f"eta_method = {self.eta_method!r} needs structure = 'two_rate'")
+        if len(self.tube_box_deg) != 3 or not all(math.isfinite(v) and v > 0 for v in self.tube_box_deg):
+            raise ValueError("tube_box_deg must be three finite positive numbers")
         if not (0 < self.observer_alpha < 2 and 0 < self.observer_beta < 4 - 2 * self.observer_alpha):
             raise ValueError("the inner observer needs 0 < observer_alpha < 2 and 0 < observer_beta < 4 - 2 alpha "
                              "(stability of the alpha-beta filter)")
@@ -129,7 +132,7 @@ class Config:
             raise ValueError("payload_error must be finite and >= 0")
         if len(self.accel_bound) != 3 or not all(v > 0 for v in self.accel_bound):
             raise ValueError("accel_bound must be three positive numbers")
-        if self.eta_method == "derived" and self.payload_error > 0 and not all(
+        if self.eta_method in ("derived", "tube") and self.payload_error > 0 and not all(
                 math.isfinite(v) for v in self.accel_bound):
             raise ValueError("eta_method = 'derived' with a payload_error needs a finite accel_bound")
         if not (math.isfinite(self.payload_factor) and self.payload_factor >= 1):

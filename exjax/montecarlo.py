@@ -86,6 +86,15 @@ def reduce_rollout(out):
         max_eta_ratio=jnp.max(out["eta_ratio"], axis=-2),  # (3,) eta over its bound's edge
         max_cost_ratio_joint=jnp.max(ratio, axis=-2),  # (3,)
         max_observer_ratio=jnp.max(out["observer_ratio"], axis=-2),  # (3,) over its noise-only l1 bound
+        # the a-priori tube (exjax.tube): largest |e|, |e_dot| over it at any substep, (2, 3)
+        max_tube_ratio=jnp.max(out["tube_ratio"], axis=-3),
+        max_tube_ratio_after=jnp.max(out["tube_ratio"][..., 1:, :, :], axis=-3),  # from t = Ts on
+        da_violations=jnp.sum(~out["da_in"], axis=(-2, -1)),
+        median_cost_ratio=jnp.nanmedian(ratio, axis=(-2, -1)),
+        # per control step (n, 3), float32: what the tightness ratios compare across samples
+        step_eta=out["eta_peak"].astype(jnp.float32),  # the period's largest |eta|
+        step_edot=jnp.abs(out["e_dot"]).astype(jnp.float32),  # true |e_dot| at the step
+        step_edot_halfwidth=out["edot_halfwidth"].astype(jnp.float32),  # Omega_r's e_dot half-width
     )
 
 

@@ -22,6 +22,7 @@ from exjax import rfunctions as rf
 from exjax import sets
 from exjax import soil as soil_mod
 from exjax import trajectory as traj
+from exjax import tube as tube_mod
 from exjax.config import Config
 from exjax.params import (DEFAULT_COULOMB, DEFAULT_VISCOUS, Arm, Soil, default_arm, default_soil, pytree_dataclass,
                           replace)
@@ -82,6 +83,9 @@ class Model:
     ref_tip: jnp.ndarray  # (n_steps*n_sub + 1, 2) desired tip position on the substep grid [m]
     observer_noise_bound: jnp.ndarray  # (3,) l1 bound of |Kp eps0 + Kv eps1| from the angle noise alone
     free_space: jnp.ndarray  # (n_steps,) 1 in the periods from 1 s to the plan's first soil contact, else 0
+    tube_e: jnp.ndarray  # (n_steps*n_sub + 1, 3) a-priori bound on |e| at every substep [rad] (inf: none)
+    tube_edot: jnp.ndarray  # (n_steps*n_sub + 1, 3) the same for |e_dot| [rad/s]
+    da_bound: jnp.ndarray  # (n_steps, 3) bound on |delta_a| the tube rests on [rad/s^2] (inf: none)
 
 
 @pytree_dataclass
@@ -354,8 +358,27 @@ def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
     tmpl = sets.Template(model.normals, model.vertex_maps)
     w_sup = jnp.stack([sets.segment_integral_supports(tmpl, b_s[j], cfg.ts, lo[:, j], hi[:, j])
                        for j in range(3)], axis=1)
+    # the a-priori tube is computed on the host for the build's gains (``apriori_tube``):
+    # with new gains it is unknown, marked inf, until recomputed
+    inf = jnp.inf
     return replace(model, gains=gains, phi=phi, gam=gam, eta_lo=lo, eta_hi=hi, w_support=w_sup,
-                   mismatch_bound=mis_bound, observer_noise_bound=model.noise * g_noise)
+                   mismatch_bound=mis_bound, observer_noise_bound=model.noise * g_noise,
+                   tube_e=jnp.full_like(model.tube_e, inf), tube_edot=jnp.full_like(model.tube_edot, inf),
+                   da_bound=jnp.full_like(model.da_bound, inf))
+
+
+def apriori_tube(model: Model, cfg: Config):
+    """The a-priori tube of the two-rate loop under the derived Omega_eta (``exjax.tube``),
+    or None where it is not defined (single-rate, the PD baseline, the stated methods)."""
+    if not (cfg.structure == "two_rate" and cfg.eta_method == "derived" and cfg.controller != "pd"):
+        return None
+    g = model.gains
+    _, _, b_s = ctl.design_model(g.kp, g.kv, cfg.ts, True)
+    eta = np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi))
+    return tube_mod.compute(cfg, model.ref_q, model.ref_qd, model.ref_qdd, np.asarray(model.mismatch_bound), eta,
+                            np.asarray(model.eps0), *(np.asarray(a) for a in (g.kp, g.kv, g.r)),
+                            np.asarray(model.phi), np.asarray(model.gam), np.asarray(b_s),
+                            np.asarray(ctl.p_blocks(g)))
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -422,8 +445,14 @@ def build_model(cfg: Config) -> Model:
         torque_limit=np.asarray(cfg.torque_limit, float), da_limit=np.asarray(cfg.da_limit, float),
         ref_tip=np.asarray(ref_tip), observer_noise_bound=np.zeros(3),
         free_space=free_space_mask(np.asarray(ref_tip), cfg),
+        tube_e=np.zeros((n * ns + 1, 3)), tube_edot=np.zeros((n * ns + 1, 3)), da_bound=np.zeros((n, 3)),
     )
-    return jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
+    model = jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
+    tube = apriori_tube(model, cfg)
+    if tube is not None:
+        model = replace(model, tube_e=jnp.asarray(tube.e), tube_edot=jnp.asarray(tube.edot),
+                        da_bound=jnp.asarray(tube.da))
+    return model
 
 
 def free_space_mask(ref_tip, cfg: Config):
@@ -500,7 +529,9 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
     e_peak (n, 3) (the period's end state included) and tip_err_peak (n,); the signed
     containment margin (n, 3) (the R-function of the true state in Omega_r over the
     measurement strip's half-width: below 0 the set lost it) and eta_ratio (n, 3) (the largest eta over its
-    bound's edge on its side, per period: above 1 eta left Omega_eta).
+    bound's edge on its side, per period: above 1 eta left Omega_eta); tube_ratio (n, 2, 3): the largest
+    |e| and |e_dot| over the a-priori tube at the substeps of the period (above 1 the tube failed; 0
+    where there is none) and da_in (n, 3): |delta_a| inside the bound the tube rests on.
     """
     if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
         raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "
@@ -546,6 +577,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             ext = jax.vmap(sets.extent, (None, 0))(tmpl, h_r)
             margin = phi_r / model.noise  # over the strip's half-width: a fixed scale per joint
             track_bound = jnp.maximum(-ext[0], ext[1])
+            edot_hw = 0.5 * (ext[3] - ext[2])
             x_hat = jnp.stack([0.5 * (ext[0] + ext[1]), 0.5 * (ext[2] + ext[3])], axis=-1)
         else:
             h_r = h_pred
@@ -553,6 +585,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             contained = jnp.ones(3, bool)
             margin = jnp.full(3, jnp.nan)
             track_bound = jnp.full(3, jnp.nan)
+            edot_hw = jnp.full(3, jnp.nan)
             qd_fd = jnp.where(k > 0, (q_meas - q_meas_prev) / ts, model.ref_qd[0])
             x_hat = jnp.stack([e_meas, qddes - qd_fd], axis=-1)
 
@@ -619,17 +652,19 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             y_next, (qdd, tl, tip_i) = rk4_step(lambda yy: deriv(tau, yy), y, dt)
             mismatch = a - qdd  # commanded minus realised acceleration
             e_i = model.ref_q[i] - y.q
+            v_i = model.ref_qd[i] - y.qd
+            # the a-priori tube at this instant (inf where none: ratio 0)
+            tube_r = jnp.stack([jnp.abs(e_i) / model.tube_e[i], jnp.abs(v_i) / model.tube_edot[i]])
             if spec.two_rate:
                 # eta of the continuous design model (8): e_dd = -Kp e - Kv e_dot - da + eta,
                 # = mismatch + the inner observer's error seen through (Kp, Kv)
-                v_i = model.ref_qd[i] - y.qd
                 eta = model.ref_qdd[i] - qdd + g.kp * e_i + g.kv * v_i + da
             else:
                 eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
             tip_err_i = jnp.linalg.norm(tip_i - model.ref_tip[i])
-            return (y_next, obs), (eta, mismatch, tau, tl, a, e_i, tip_err_i)
+            return (y_next, obs), (eta, mismatch, tau, tl, a, e_i, tip_err_i, tube_r)
 
-        (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s, e_s, tip_s) = jax.lax.scan(sub, (y, obs), jnp.arange(ns))
+        (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s, e_s, tip_s, tube_s) = jax.lax.scan(sub, (y, obs), jnp.arange(ns))
         x_next = jnp.stack([model.ref_q[i0 + ns] - y1.q, model.ref_qd[i0 + ns] - y1.qd], axis=-1)
         # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
         # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
@@ -652,10 +687,11 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             eta_peak=jnp.max(jnp.abs(eta_s), 0), mismatch_peak=jnp.max(jnp.abs(mis_s), 0),
             mismatch_in=jnp.max(jnp.abs(mis_s), 0) <= model.mismatch_bound[k], accel_peak=jnp.max(jnp.abs(a_s), 0),
             payload_err=y.payload - (obs[3] if spec.payload_estimate == "estimated" else model.payload_nom[i0]),
-            observer_peak=jnp.max(jnp.abs(eta_s - mis_s), 0), set_support=h_r, track_bound=track_bound, empty=empty,
+            observer_peak=jnp.max(jnp.abs(eta_s - mis_s), 0), set_support=h_r, track_bound=track_bound, edot_halfwidth=edot_hw, empty=empty,
             finite=finite, noise_in=noise_in, e_sub=e_s, tip_err_sub=tip_s, tip_err_peak=jnp.max(tip_s),
             e_peak=jnp.maximum(jnp.max(jnp.abs(e_s), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
-            eta_ratio=eta_ratio, observer_ratio=model.free_space[k] * jnp.max(jnp.abs(eta_s - mis_s), 0) / model.observer_noise_bound,
+            eta_ratio=eta_ratio, tube_ratio=jnp.max(tube_s, axis=0),
+            da_in=jnp.abs(da) <= model.da_bound[k] * (1 + 1e-9), observer_ratio=model.free_space[k] * jnp.max(jnp.abs(eta_s - mis_s), 0) / model.observer_noise_bound,
         )
         return (y1, h_next, q_meas, obs), out
 

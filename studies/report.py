@@ -69,6 +69,39 @@ def intersample_counts(a, sel=None):
                                                      for i, j in enumerate(JOINTS)})
 
 
+def tightness(arrays, model, sources="random"):
+    """Each bound over the worst found, per joint (MODEL.md: targets <= 3, <= 5, <= 3).
+
+    arrays: one dict of per-sample reductions, or several (random, adversarial) whose
+    finite samples are pooled. eta_halfwidth_ratio: median over control steps of Omega_eta's
+    half-width over the largest |eta| of any sample in that period (and its peak version:
+    largest half-width over largest |eta|); edot_halfwidth_ratio: median over control
+    steps of the largest e_dot half-width of any sample's Omega_r over the largest true
+    |e_dot| of any sample at that step; apriori_ratio: the a-priori tube's largest |e|
+    bound over the largest |e| at any substep. None where no tube exists.
+    """
+    parts = arrays if isinstance(arrays, (list, tuple)) else [arrays]
+    ok = [p["finite"].astype(bool) for p in parts]
+    cat = {k: np.concatenate([p[k][o] for p, o in zip(parts, ok)])
+           for k in ("step_eta", "step_edot", "step_edot_halfwidth", "peak_e_sub")}
+    hw = np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi))  # (n, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        eta_step = hw / cat["step_eta"].max(axis=0)
+        edot_step = cat["step_edot_halfwidth"].max(axis=0) / cat["step_edot"].max(axis=0)
+    tube = np.asarray(model.tube_e)
+    has_tube = bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
+    worst_e = cat["peak_e_sub"].max(axis=0)
+    out = dict(sources=sources, samples=int(sum(o.sum() for o in ok)),
+               eta_halfwidth_ratio={}, eta_halfwidth_ratio_peak={}, edot_halfwidth_ratio={}, apriori_ratio={},
+               targets=dict(eta_halfwidth_ratio=3, edot_halfwidth_ratio=5, apriori_ratio=3))
+    for i, j in enumerate(JOINTS):
+        out["eta_halfwidth_ratio"][j] = float(np.nanmedian(eta_step[:, i]))
+        out["eta_halfwidth_ratio_peak"][j] = float(hw[:, i].max() / cat["step_eta"][:, :, i].max())
+        out["edot_halfwidth_ratio"][j] = float(np.nanmedian(edot_step[1:, i]))  # step 0: the initial set
+        out["apriori_ratio"][j] = float(tube[:, i].max() / worst_e[i]) if has_tube else None
+    return out
+
+
 def summarise(a, cfg, args, model, timing):
     """summary.json contents from the per-sample arrays."""
     from exjax.montecarlo import scenario_epsilon
@@ -102,6 +135,21 @@ def summarise(a, cfg, args, model, timing):
         verdict = (f"guarantee NOT held: {cont_v} containment, {cost_v} cost, {eta_v} eta-bound violations, "
                    f"{failed} failed samples"
                    + (f"; assumptions broken in {n_broken} samples ({describe_broken(assumptions)})" if n_broken else ""))
+    tube = np.asarray(model.tube_e)
+    has_tube = sets_on and bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
+    apriori = {j: float(np.rad2deg(tube[:, i].max())) for i, j in enumerate(JOINTS)} if has_tube else None
+    tube_facts = None
+    if has_tube:
+        r = a["max_tube_ratio"][sel]  # (N, 2, 3)
+        tube_facts = dict(max_e_over_tube={j: float(r[:, 0, i].max()) for i, j in enumerate(JOINTS)},
+                          max_edot_over_tube={j: float(r[:, 1, i].max()) for i, j in enumerate(JOINTS)},
+                          max_e_over_tube_after_first_period={
+                              j: float(a["max_tube_ratio_after"][sel][:, 0, i].max()) for i, j in enumerate(JOINTS)},
+                          samples_outside=int((r.max(axis=(1, 2)) > 1).sum()),
+                          delta_a_bound_violations=int(a["da_violations"].sum()),
+                          meaning="a-priori bounds on |e| and |e_dot| at every 1 ms instant, from the initial set, "
+                                  "the mismatch bound M and the noise bound (exjax.tube); a ratio above 1 is a "
+                                  "sample outside its tube; in the first period the tube is the initial set, which the sampler fills")
     return dict(
         samples=n, seed=args.seed, controller=cfg.controller, structure=cfg.structure, dtype=args.dtype,
         verdict=verdict, guarantee_held=bool(held), violations_found=bool(sets_on and not clean),
@@ -109,7 +157,11 @@ def summarise(a, cfg, args, model, timing):
         tracking_error_deg=track, tracking_bound_deg=bound,
         digging_error=dict(max_cm=float(100 * a["max_tip_err"][sel].max()),
                            max_percent=float(100 * a["max_tip_err"][sel].max() / CUT_DEPTH_M)),
+        tracking_bound_apriori_deg=apriori,
+        tightness=tightness(a, model) if sets_on else None,
+        tube=tube_facts,
         cost=dict(max_realised_over_bound=float(np.nanmax(a["max_cost_ratio"][sel])) if sets_on else None,
+                  median_realised_over_bound=float(np.nanmedian(a["median_cost_ratio"][sel])) if sets_on else None,
                   violations=cost_v, checks=checks if sets_on else 0,
                   violations_while_assumptions_held=int(a["cost_violations_premise"].sum()) if sets_on else 0),
         containment=dict(checks=checks if sets_on else 0, violations=cont_v,

@@ -250,6 +250,9 @@ def main(argv=None):
             note="searched realisations are not independent draws: the scenario epsilon covers the random "
                  "samples only")
         summary["adversarial"] = facts
+        if cfg.controller != "pd":
+            from studies.report import tightness
+            summary["tightness"] = tightness([arrays, red], model, sources="random and adversarial")
         n_adv = (facts["containment_violations"] + facts["cost_violations"] + facts["eta_violations"]
                  + facts["failed_samples"])
         if n_adv and cfg.controller != "pd":  # a searched realisation inside the ranges that breaks a

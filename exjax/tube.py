@@ -1,0 +1,172 @@
+"""The a-priori tube of the two-rate loop and the tube method of Omega_eta.
+
+The two-rate loop is, exactly, a linear system per joint driven by the
+commanded-minus-realised acceleration m = a - qdd, the angle noise n and delta_a.
+With e = theta_d - q, the inner observer's error eps = (th - q, thd - qd) after its
+correction at substep i, and a_i = qdd_d,i + Kp (e_i - eps0_i) + Kv (ed_i - eps1_i) + da:
+
+    (e, ed)_{i+1} = F (e, ed)_i - G (Kp (e_i - eps0_i) + Kv (ed_i - eps1_i) + da) + u_i + d_i
+    eps_{i+1}     = A_o eps_i + K_o u_i + b_n n_{i+1}
+
+F = [[1, dt], [0, 1]], G = (dt^2/2, dt), u_i = (int (dt - s) m ds, int m ds) over substep
+i, d_i the plan's own one-substep remainder (known), and (A_o, K_o, b_n) the observer's
+matrices (``exjax.observer``). Nothing is linearised: every nonlinearity is inside m.
+With |m| <= M_i per substep, |n| <= N and |da| <= D_k, the l1 norms of the impulse
+responses bound |e|, |ed| at every 1 ms instant (a peak-to-peak bound, attained by
+sign-matched inputs): the a-priori tube, known before any sample runs.
+
+M is the mismatch bound of the Omega_eta method (docs/estimator.md), whose premise the
+loop checks at every substep; delta_a's bound comes from the information sets, which
+lie inside the design model's reach. The loop checks the tube itself at every substep
+(``tube_ratio``), so a wrong premise shows as a tube violation, not only as a premise
+violation.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from exjax import observer as obs_mod
+
+WRAP_ALLOWANCE = 1.2  # on delta_a's bound: the stored sets may exceed the exact reach by the
+# template's wrapping (studies.tightness: e_dot width ratio <= 1.12); checked at run time
+
+
+class Tube(NamedTuple):
+    """The a-priori tube of the two-rate loop (all per joint, last axis 3).
+
+    e, edot: (S + 1, 3) bounds on |e|, |e_dot| at every 1 ms instant [rad, rad/s].
+    da: (n, 3) bound on |delta_a| per control period [rad/s^2].
+    set_box: (n, 3, 2) bound on the information sets' |e|, |e_dot| at the control steps.
+    iterations: passes of the delta_a <-> tube recursion until it settled.
+    """
+
+    e: np.ndarray
+    edot: np.ndarray
+    da: np.ndarray
+    set_box: np.ndarray
+    iterations: int
+
+
+def loop_matrices(kp, kv, alpha, beta, dt):
+    """(T (4, 4), B_u (4, 2), b_da (4,), b_n (4,)) of one joint's exact substep recursion."""
+    f = np.array([[1.0, dt], [0.0, 1.0]])
+    g = np.array([dt**2 / 2, dt])
+    k = np.array([kp, kv])
+    a_o, k_o, b_n = obs_mod.matrices(alpha, beta, dt)
+    t = np.zeros((4, 4))
+    t[:2, :2] = f - np.outer(g, k)
+    t[:2, 2:] = np.outer(g, k)
+    t[2:, 2:] = a_o
+    b_u = np.vstack([np.eye(2), k_o])
+    return t, b_u, np.concatenate([-g, [0.0, 0.0]]), np.concatenate([[0.0, 0.0], b_n])
+
+
+def _powers(t, rel_tol=1e-15, max_len=20000):
+    p = [np.eye(4)]
+    while np.linalg.norm(p[-1], 2) > rel_tol and len(p) < max_len:
+        p.append(t @ p[-1])
+    return np.stack(p)
+
+
+def _conv(taps, x):
+    """y_i = sum_{l>=0} taps_l x_{i-l}, causal, len(y) = len(x)."""
+    return np.convolve(x, taps)[: x.shape[0]]
+
+
+class LoopTaps(NamedTuple):
+    """Per joint, the l1 taps of the exact recursion and its input-independent terms."""
+
+    g_u: list  # per joint, (L, 2): bound on |c . T^l B_u u| per unit |m| (c = e, e_dot)
+    g_da: list  # per joint, (L, 2)
+    fixed: np.ndarray  # (S + 1, 3, 2): initial set, noise and the plan's known remainder
+
+
+def loop_taps(kp, kv, alpha, beta, dt, s_len, noise, d_sub, x0_box, epsp0):
+    """Taps of the exact substep recursion for e, e_dot, and the terms that do not depend
+    on M or delta_a. d_sub (S, 3, 2) the plan's known remainder (signed), x0_box (3, 2)
+    the initial set's half-widths, epsp0 (3, 2) the observer's first predicted error."""
+    g_u, g_da = [], []
+    fixed = np.zeros((s_len + 1, 3, 2))
+    _, k_o, _ = obs_mod.matrices(alpha, beta, dt)
+    for j in range(3):
+        t, b_u, b_da, b_n = loop_matrices(kp[j], kv[j], alpha, beta, dt)
+        p = _powers(t)  # (L, 4, 4)
+        length = p.shape[0]
+        rows = p[:, :2, :]  # (L, 2, 4): c . T^l for c = e, e_dot
+        g_u.append(np.abs(rows @ b_u[:, 0]) * dt**2 / 2 + np.abs(rows @ b_u[:, 1]) * dt)
+        g_da.append(np.abs(rows @ b_da))
+        # the plan's remainder d_i enters (e, e_dot) at instant i + 1: exact signed response
+        d_resp = np.stack([_conv(p[:, c, 0], d_sub[:, j, 0]) + _conv(p[:, c, 1], d_sub[:, j, 1]) for c in range(2)], 1)
+        n_cum = np.cumsum(np.abs(rows @ b_n), axis=0)  # n_0 .. n_i reach instant i
+        n_term = noise[j] * n_cum[np.minimum(np.arange(s_len + 1), length - 1)]
+        # initial state (x0, K_o eps_p0 + b_n n_0); its noise part is in n_term
+        init = np.abs(rows[:, :, :2]) @ x0_box[j] + np.abs(rows[:, :, 2:] @ k_o) @ epsp0[j]
+        init = np.concatenate([init, np.zeros((max(s_len + 1 - length, 0), 2))])[: s_len + 1]
+        fixed[:, j] = init + n_term + np.abs(np.concatenate([np.zeros((1, 2)), d_resp]))
+    return LoopTaps(g_u, g_da, fixed)
+
+
+def loop_bounds(taps: LoopTaps, m_sub, da_sub):
+    """(S + 1, 3, 2) bounds on |e|, |e_dot| at the instants 0..S given |m| <= m_sub (S, 3)
+    and |da| <= da_sub (S, 3): inputs of substep i reach instant i + 1 + l through T^l."""
+    out = taps.fixed.copy()
+    for j in range(3):
+        for c in range(2):
+            out[1:, j, c] += _conv(taps.g_u[j][:, c], m_sub[:, j]) + _conv(taps.g_da[j][:, c], da_sub[:, j])
+    return out
+
+
+def compute(cfg, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv, r, phi, gam, b_s, p_blocks, max_iter: int = 50):
+    """The a-priori tube (``Tube``) of the two-rate loop, host-side NumPy.
+
+    q, qd, qdd (S + 1, 3): the plan on the substep grid; m_per (n, 3): the mismatch bound
+    M per period; eta_per (n, 3): Omega_eta's half-width per period (the sets' W);
+    eps_p0 (3, 2): bound on the observer's first predicted error; kp, kv, r (3,);
+    phi, gam, b_s: the design model (14) per joint (``control.design_model``); p_blocks (3, 2, 2).
+    """
+    n, ns = cfg.n_steps, cfg.n_sub
+    s_len, dt = n * ns, cfg.ts / ns
+    noise = np.full(3, np.deg2rad(cfg.noise_deg))
+    x0_box = np.tile([np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)], (3, 1))
+    q, qd, qdd = (np.asarray(a, float) for a in (q, qd, qdd))
+    d_sub = np.stack([q[1:] - q[:-1] - dt * qd[:-1] - dt**2 / 2 * qdd[:-1],
+                      qd[1:] - qd[:-1] - dt * qdd[:-1]], axis=-1)[:s_len]
+    taps = loop_taps(kp, kv, cfg.observer_alpha, cfg.observer_beta, dt, s_len, noise, d_sub, x0_box, eps_p0)
+    m_sub = np.repeat(np.asarray(m_per, float), ns, axis=0)
+    phi, gam, b_s, p_blocks = (np.asarray(a, float) for a in (phi, gam, b_s, p_blocks))
+    pg = np.einsum("jab,jb->ja", p_blocks, gam)
+    a_coef = np.einsum("ja,ja->j", gam, pg) + np.asarray(r, float)
+    lever = np.abs(np.einsum("jab,ja->jb", phi, pg))  # |Phi^T P G|
+    w_pg = np.abs(np.einsum("jqa,ja->jq", b_s, pg)).mean(axis=1) * cfg.ts  # int |P G . b(s)| ds
+    w_ext = np.abs(b_s).mean(axis=1) * cfg.ts  # (3, 2): int |b(s)| ds per component
+
+    def set_boxes(e_tube, da):
+        """The sets lie in the design model's reach (a box through |Phi|), their e within
+        the strip around a measurement of a state inside the tube (|e| <= E + 2 N)."""
+        box = np.zeros((n, 3, 2))
+        cur = np.array(x0_box, float)
+        for k in range(n):
+            cur[:, 0] = np.minimum(cur[:, 0], e_tube[k * ns] + 2 * noise)
+            box[k] = cur
+            cur = np.einsum("jab,jb->ja", np.abs(phi), cur) + w_ext * eta_per[k][:, None] + np.abs(gam) * da[k][:, None]
+        return box
+
+    def da_bound(box):
+        """delta_a lies in the bisection's bracket [min, max] of z . P G / (G^T P G + r)
+        over the predicted set Phi Omega_r + W (``control.min_max_correction``)."""
+        if cfg.controller != "paper":
+            return np.zeros((n, 3))
+        out = WRAP_ALLOWANCE * (np.einsum("jb,kjb->kj", lever, box) + w_pg * eta_per) / a_coef
+        return np.minimum(out, cfg.da_limit)
+
+    da = np.zeros((n, 3))
+    for it in range(1, max_iter + 1):
+        bounds = loop_bounds(taps, m_sub, np.repeat(da, ns, axis=0))
+        box = set_boxes(bounds[:, :, 0], da)
+        da_n = da_bound(box)
+        if np.all(da_n <= da):  # the bounds used imply themselves: a valid tube
+            return Tube(e=bounds[:, :, 0], edot=bounds[:, :, 1], da=da, set_box=box, iterations=it)
+        da = np.maximum(da_n, da * 1.0001)
+    raise ValueError(f"the a-priori tube did not settle in {max_iter} passes (delta_a's bound keeps growing)")
