@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from exjax import control as ctl
+from exjax import disturbance as dist
 from exjax import dynamics as dyn
 from exjax import kinematics as kin
 from exjax import observer as obs_mod
@@ -134,11 +135,6 @@ def soil_of(cfg: Config) -> Soil:
                    rho_range=jnp.asarray(cfg.rho_range))
 
 
-def controller_soil(soil: Soil, cfg: Config) -> Soil:
-    """The controller's soil model: the plant's, with its own force-fade speed."""
-    return replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps))
-
-
 def _template(cfg: Config):
     return sets.make_template(cfg.n_dirs, cfg.ts)
 
@@ -166,193 +162,15 @@ def nominal_payload(arm: Arm, soil: Soil, rho, q, qd, dt):
     return jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (r[1:] + r[:-1]) * dt)])
 
 
-def eta_corner_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
-    """eta = a - qdd along the desired path at the corners of the (k_c, rho_s) box.
-
-    The first step of the Omega_eta method (docs/estimator.md): the plant at the
-    desired state with the parameter corners, the controller at the desired state with
-    nominal parameters. Single-rate holds the period's first torque over the period
-    (the variation of the loop within one sample); two-rate recomputes it each substep.
-    Returns (n_steps, n_sub, 4, 3).
-    """
-    q, qd, qdd, m_nom = model_parts
-    two_rate = cfg.structure == "two_rate"
-    kc_nom, rho_nom = jnp.mean(soil.kc_range), jnp.mean(soil.rho_range)
-    n, ns = cfg.n_steps, cfg.n_sub
-
-    def torque(i):
-        return ctl.computed_torque(arm, controller_soil(soil, cfg), kc_nom, q[i], qd[i], qdd[i], m_nom[i])
-
-    def eta_at(i_sub, i_ctrl, kc, rho):
-        i_u = i_sub if two_rate else i_ctrl
-        u = torque(i_u)
-        ms = m_nom[i_sub] * rho / rho_nom
-        tl = soil_mod.load_torque(arm, soil, q[i_sub], qd[i_sub], kc)
-        acc = dyn.forward_dynamics(arm, q[i_sub], qd[i_sub], u, tl, ms)
-        return qdd[i_u] - acc
-
-    i_sub = jnp.arange(n * ns).reshape(n, ns)
-    i_ctrl = jnp.broadcast_to(jnp.arange(n)[:, None] * ns, (n, ns))
-    corners = jnp.array([[k, r] for k in cfg.kc_range for r in cfg.rho_range])
-    f = jax.vmap(eta_at, (0, 0, None, None))
-    vals = jax.vmap(lambda c: f(i_sub.ravel(), i_ctrl.ravel(), c[0], c[1]))(corners)  # (4, n*ns, 3)
-    return jnp.moveaxis(vals.reshape(4, n, ns, 3), 0, 2)
-
-
-def eta_envelope_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
-    """(n_steps, n_sub, 3) worst-case soil-torque mismatch through D^-1 along the path.
-
-    The controller's soil estimate is made at the *estimated* state, so its force
-    direction can be wrong (near-zero tip speed, observer error): the mismatch
-    tau_L - tau_L^ is bounded per joint by |r_i| |F| + |r_i| |F^|, r_i the lever from
-    joint i to the teeth and |F| = k_c b h sqrt(1 + psi^2) (k_c at its maximum for the
-    plant, nominal for the controller), with the cut depth of the plan deepened by
-    eta_depth_margin. Mapped to accelerations by |D^-1| (heaviest payload).
-    """
-    q, _, _, m_nom = model_parts
-    kc_hi, kc_nom = cfg.kc_range[1], 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])
-    m_max = m_nom * cfg.rho_range[1] / (0.5 * (cfg.rho_range[0] + cfg.rho_range[1]))
-
-    def env(qi, mi):
-        p = kin.joint_positions(arm, qi)
-        lever = jnp.linalg.norm(p[-1] - p[:3], axis=-1)
-        h = soil_mod.smooth_relu(soil.ground_z - p[-1, 1] + cfg.eta_depth_margin, soil.depth_smoothing)
-        force = (kc_hi + kc_nom) * soil.width * h * jnp.sqrt(1 + soil.psi**2)
-        d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi))
-        return jnp.abs(d_inv) @ (lever * force)
-
-    n, ns = cfg.n_steps, cfg.n_sub
-    return jax.vmap(env)(q[: n * ns], m_max[: n * ns]).reshape(n, ns, 3)
-
-
-def dinv_bound(arm: Arm, q, m_nom, cfg: Config):
-    """(n_steps, 3, 3) elementwise bound of |D^-1| per period along the plan: the max
-    over the period and +- eta_window periods, and over payloads from 0 to
-    payload_factor x the plan's (rho at its maximum)."""
-    n, ns = cfg.n_steps, cfg.n_sub
-    m_max = jnp.max(m_nom) * cfg.rho_range[1] / (0.5 * (cfg.rho_range[0] + cfg.rho_range[1])) * cfg.payload_factor
-    grid = jnp.linspace(0.0, 1.0, 5) * m_max
-    vals = jax.vmap(lambda qi: jnp.max(jax.vmap(lambda mm: jnp.abs(jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm))))(grid),
-                                       axis=0))(q[: n * ns])
-    per = vals.reshape(n, ns, 3, 3).max(axis=1)
-    w = cfg.eta_window
-    return jnp.stack([per[max(0, k - w): k + w + 1].max(0) for k in range(n)])
-
-
-def payload_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
-    """(n_steps, 3) what a payload error does to a - qdd, along the plan.
-
-    With the true payload m = m^ + dm, D = D^ + dm P and N = N^ + dm n_1 (P, n_1 the
-    payload's inertia and bias per kg at the bucket COM): a - qdd = dm D(m)^-1 (P a + n_1),
-    bounded by |dm| |D(m)^-1| (|P| accel_bound + |n_1|), maximised over dm on a grid of
-    [-m^, payload_error] (the effect saturates: a large payload error moves the arm
-    little more than the payload itself), inflated by 10 % for the grid, and maximised
-    over the period and +- eta_window periods. Zero while the plan has no payload yet
-    within the window (nothing can be in the bucket before the teeth reach the ground).
-    """
-    n, ns = cfg.n_steps, cfg.n_sub
-    a_max = jnp.asarray(cfg.accel_bound)
-    frac = jnp.linspace(0.0, 1.0, 9)
-
-    def at(qi, qdi, mi):
-        p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
-        b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
-        v = jnp.abs(p) @ a_max + jnp.abs(b)
-        dms = jnp.concatenate([-mi * frac, cfg.payload_error * frac])
-
-        def one(dm):
-            return jnp.abs(dm) * jnp.abs(jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi + dm))) @ v
-
-        return jnp.max(jax.vmap(one)(dms), axis=0)
-
-    v = jax.vmap(at)(q[: n * ns], qd[: n * ns], m_nom[: n * ns]).reshape(n, ns, 3).max(axis=1) * 1.1
-    has = m_nom[: n * ns].reshape(n, ns).max(axis=1) > 1.0  # [kg]: the softplus depth is never exactly 0
-    w = cfg.eta_window
-    v = jnp.stack([v[max(0, k - w): k + w + 1].max(0) for k in range(n)])
-    has = jnp.stack([has[max(0, k - w): k + w + 1].any() for k in range(n)])
-    return jnp.where(has[:, None], v, 0.0)
-
-
-def eta_bounds(corner_vals, cfg: Config, envelope=None):
-    """Omega_eta per period and joint, (n_steps, 3) lo and hi [rad/s^2] (docs/estimator.md).
-
-    [min, max] of the corner values over the period and +- eta_window periods around it
-    (so a lag of the real dig behind the plan stays covered), widened to contain 0,
-    then inflated by eta_margin * max(|lo|, |hi|) + eta_floor. The gain-dependent part
-    (two-rate) is added by ``with_gains``.
-    """
-    v = np.asarray(corner_vals)
-    lo = v.min(axis=(1, 2))
-    hi = v.max(axis=(1, 2))
-    w = cfg.eta_window
-    n = lo.shape[0]
-    lo_w = np.stack([lo[max(0, k - w): k + w + 1].min(0) for k in range(n)])
-    hi_w = np.stack([hi[max(0, k - w): k + w + 1].max(0) for k in range(n)])
-    lo_w, hi_w = np.minimum(lo_w, 0.0), np.maximum(hi_w, 0.0)
-    if envelope is not None:
-        e = np.asarray(envelope).max(axis=1)
-        e_w = np.stack([e[max(0, k - w): k + w + 1].max(0) for k in range(n)])
-        lo_w, hi_w = lo_w - e_w, hi_w + e_w
-    pad = cfg.eta_margin * np.maximum(-lo_w, hi_w) + cfg.eta_floor
-    return lo_w - pad, hi_w + pad
-
-
-def derived_eta_parts(model: "Model", cfg: Config, kp, kv):
-    """(M, P), each (n_steps, 3): the mismatch bound and the observer part of Omega_eta
-    by the derived method, so that |eta| <= M + P.
-
-    eta = m + Kp eps0 + Kv eps1 (``exjax.observer``). The bound M on the mismatch m is
-    the corner + envelope evaluation of the base bound plus what the observer's rate
-    error does through the friction the controller compensates at the estimated rate:
-    |D^-1| (2 b_c + b_v E1), E1 the bound on |eps1|, which depends on M
-    in turn: the fixed point of that small loop (gain rho < 1) is computed by iteration
-    and its remainder bounded by rho^k / (1 - rho). The observer part is the l1 bound
-    of its error dynamics driven by M and the angle noise, from the first substep on.
-    """
-    resp, ns, dt = model.obs_resp, cfg.n_sub, cfg.ts / cfg.n_sub
-    base = jnp.maximum(-model.eta_lo_base, model.eta_hi_base)  # (n, 3)
-    arm = model.arm_nom
-    zero, one = jnp.zeros(3), jnp.ones(3)
-
-    def per_period(x_sub):
-        return x_sub.reshape(-1, ns, 3).max(axis=1)
-
-    def e1_bound(m_per):
-        m_sub = jnp.repeat(m_per, ns, axis=0)
-        return per_period(obs_mod.observer_pad(resp, zero, one, m_sub, model.noise, model.eps0, dt))
-
-    def friction_term(e1):  # |tanh(a) - tanh(b)| <= 2: the Coulomb part, affine in E1
-        return jnp.einsum("kjl,kl->kj", model.dinv_abs, 2 * arm.coulomb + arm.viscous * e1)
-
-    _, g_m1 = obs_mod.l1_gains(resp, zero, one, dt)
-    rho = jnp.max(jnp.einsum("kjl,l->kj", model.dinv_abs, arm.viscous * g_m1))
-    m0 = base + friction_term(e1_bound(base))
-    m = m0
-    for _ in range(3):
-        m = base + friction_term(e1_bound(m))
-    # remainder of the fixed-point iteration (geometric, contraction factor rho)
-    m = m + rho**3 / (1 - rho) * jnp.max(m0 - base)
-    pad_sub = obs_mod.observer_pad(resp, kp, kv, jnp.repeat(m, ns, axis=0), model.noise, model.eps0, dt)
-    return m, per_period(pad_sub)
-
-
 def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
     """The model with new gains and everything that depends on them recomputed, in JAX
     (differentiable): the design model (Phi, Gam), two-rate's inflation of Omega_eta by
     what the inner observer's error commands (stated: Kp * noise + Kv * observer_vel_bound;
-    derived: ``derived_eta_parts``) and B_d Omega_eta. Keeps the sets consistent with the
+    derived: ``disturbance.derived_eta_parts``) and B_d Omega_eta. Keeps the sets consistent with the
     loop when gains are tuned."""
     two_rate = cfg.structure == "two_rate"
     phi, gam, b_s = ctl.design_model(gains.kp, gains.kv, cfg.ts, two_rate)
-    base = jnp.maximum(-model.eta_lo_base, model.eta_hi_base)
-    mis_bound = base
-    if cfg.eta_method == "derived":
-        mis_bound, obs_pad = derived_eta_parts(model, cfg, gains.kp, gains.kv)
-        pad = obs_pad + mis_bound - base
-    elif two_rate:
-        pad = gains.kp * model.noise + gains.kv * cfg.observer_vel_bound
-    else:
-        pad = jnp.zeros(3)
+    mis_bound, pad = dist.METHODS[cfg.eta_method].pad(model, cfg, gains.kp, gains.kv)
     lo, hi = model.eta_lo_base - pad, model.eta_hi_base + pad
     g_noise, _ = obs_mod.l1_gains(model.obs_resp, gains.kp, gains.kv, cfg.ts / cfg.n_sub)
     tmpl = sets.Template(model.normals, model.vertex_maps)
@@ -413,16 +231,7 @@ def build_model(cfg: Config) -> Model:
         d_e = qk[1:] - qk[:-1] - ts * qdk[:-1] - ts**2 / 2 * qddk[:-1]
         d_v = qdk[1:] - qdk[:-1] - ts * qddk[:-1]
         d_shift = np.stack([d_e, d_v], axis=-1)
-    corner = jax.jit(eta_corner_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
-    envelope = None
-    if cfg.eta_method in ("envelope", "derived"):
-        envelope = jax.jit(eta_envelope_values, static_argnums=3)(arm, soil, (q, qd, qdd, m_nom), cfg)
-    lo, hi = eta_bounds(corner, cfg, envelope)
-    dinv = np.zeros((n, 3, 3))
-    if cfg.eta_method == "derived":
-        dinv = jax.jit(dinv_bound, static_argnums=3)(arm, q, m_nom, cfg)
-        pay = np.asarray(jax.jit(payload_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
-        lo, hi = lo - pay, hi + pay
+    lo, hi, dinv = dist.METHODS[cfg.eta_method].base(arm, soil, (q, qd, qdd, m_nom), cfg)
     resp = obs_mod.responses(cfg.observer_alpha, cfg.observer_beta, ts / ns)
     dt_sub = ts / ns
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
@@ -431,7 +240,7 @@ def build_model(cfg: Config) -> Model:
     wn = cfg.pd_wn
     model = Model(
         noise_true=noise * cfg.noise_sample_scale, arm_nom=arm, soil=soil,
-        soil_ctl=controller_soil(soil, cfg), gains=gains, noise=noise,
+        soil_ctl=dist.controller_soil(soil, cfg), gains=gains, noise=noise,
         kc_nom=kc_nom, rho_nom=rho_nom,
         knots_x=np.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
         d_shift=d_shift, phi=np.zeros((3, 2, 2)), gam=np.zeros((3, 2)),
