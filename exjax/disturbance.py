@@ -186,16 +186,42 @@ def derived_eta_parts(model, cfg: Config, kp, kv):
     def friction_term(e1):  # |tanh(a) - tanh(b)| <= 2: the Coulomb part, affine in E1
         return jnp.einsum("kjl,kl->kj", model.dinv_abs, 2 * arm.coulomb + arm.viscous * e1)
 
-    _, g_m1 = obs_mod.l1_gains(resp, zero, one, dt)
-    rho = jnp.max(jnp.einsum("kjl,l->kj", model.dinv_abs, arm.viscous * g_m1))
+    rho = contraction_factor(model, cfg, kp, kv)
     m0 = base + friction_term(e1_bound(base))
     m = m0
     for _ in range(3):
         m = base + friction_term(e1_bound(m))
-    # remainder of the fixed-point iteration (geometric, contraction factor rho)
-    m = m + rho**3 / (1 - rho) * jnp.max(m0 - base)
+    # remainder of the fixed-point iteration; no bound at all unless it contracts (then inf:
+    # every check of eta fails and the verdict says so)
+    m = jnp.where(rho < 1, m + rho**3 / (1 - rho) * jnp.max(m0 - base), jnp.inf)
     pad_sub = obs_mod.observer_pad(resp, kp, kv, jnp.repeat(m, ns, axis=0), model.noise, model.eps0, dt)
     return m, per_period(pad_sub)
+
+
+def premise_limits(arm: Arm, soil: Soil, q, m_nom, cfg: Config):
+    """What the envelope and the |D^-1| grid assume about the run, for the loop to check at
+    every substep: the cut depth per period (the plan's deepest within +- eta_window periods
+    plus eta_depth_margin; inf where no envelope is used) and the heaviest payload the
+    |D^-1| bound covers (payload_factor x the plan's heaviest at rho's maximum; inf where
+    not used)."""
+    n, ns = cfg.n_steps, cfg.n_sub
+    inf = dict(depth_bound=np.full(n, np.inf), payload_cap=np.asarray(np.inf))
+    if cfg.eta_method not in ("envelope", "derived"):
+        return inf
+    tip_z = np.asarray(jax.jit(jax.vmap(kin.tip_position, (None, 0)))(arm, jnp.asarray(q[: n * ns])))[:, 1]
+    h = np.asarray(soil_mod.smooth_relu(np.asarray(soil.ground_z) - tip_z + cfg.eta_depth_margin,
+                                        np.asarray(soil.depth_smoothing)))
+    out = dict(depth_bound=window_max(h.reshape(n, ns).max(axis=1), cfg.eta_window), payload_cap=inf["payload_cap"])
+    if cfg.eta_method == "derived":
+        rho_nom = 0.5 * (cfg.rho_range[0] + cfg.rho_range[1])
+        out["payload_cap"] = np.asarray(float(np.max(m_nom)) * cfg.rho_range[1] / rho_nom * cfg.payload_factor)
+    return out
+
+
+def contraction_factor(model, cfg: Config, kp, kv):
+    """rho of the derived method's friction fixed point (must be < 1 for the bound to exist)."""
+    _, g_m1 = obs_mod.l1_gains(model.obs_resp, jnp.zeros(3), jnp.ones(3), cfg.ts / cfg.n_sub)
+    return jnp.max(jnp.einsum("kjl,l->kj", model.dinv_abs, model.arm_nom.viscous * g_m1))
 
 
 # ---------------------------------------------------------------- the methods, as a table

@@ -73,7 +73,11 @@ def reduce_rollout(out):
         eta_violations=jnp.sum(~out["w_in"], axis=(-2, -1)),
         # the premise of the derived Omega_eta: |a - qdd| inside the stated mismatch bound
         mismatch_violations=jnp.sum(~out["mismatch_in"], axis=(-2, -1)),
-        max_payload_err=jnp.max(jnp.abs(out["payload_err"]), axis=-1),
+        max_payload_err=jnp.max(out["payload_err_peak"], axis=-1),  # at every substep [kg]
+        depth_violations=jnp.sum(~out["depth_in"], axis=-1),  # periods deeper than the envelope assumed
+        max_depth=jnp.max(out["depth_peak"], axis=-1),  # [m]
+        payload_cap_violations=jnp.sum(~out["payload_in"], axis=-1),
+        max_observer_err=jnp.max(out["eps_peak"], axis=-3),  # (2, 3) inner observer's |th - q|, |thd - qd|
         peak_accel=jnp.max(out["accel_peak"], axis=-2),
         noise_violations=jnp.sum(~out["noise_in"], axis=-1),  # periods with a noise sample beyond its bound
         empty_sets=jnp.sum(out["empty"], axis=(-2, -1)),

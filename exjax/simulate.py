@@ -41,6 +41,7 @@ class LoopSpec:
     containment_tol: float = 1e-9  # [rad] of the R-function: round-off allowance only
     remat: bool = False  # recompute each period's substeps in the backward pass (tuning)
     payload_estimate: str = "plan"  # plan | estimated (two-rate: along the observer's path)
+    diagnostics: bool = False  # also split the realised mismatch into its ingredients (slower)
 
 
 @pytree_dataclass
@@ -87,6 +88,8 @@ class Model:
     tube_e: jnp.ndarray  # (n_steps*n_sub + 1, 3) a-priori bound on |e| at every substep [rad] (inf: none)
     tube_edot: jnp.ndarray  # (n_steps*n_sub + 1, 3) the same for |e_dot| [rad/s]
     da_bound: jnp.ndarray  # (n_steps, 3) bound on |delta_a| the tube rests on [rad/s^2] (inf: none)
+    depth_bound: jnp.ndarray  # (n_steps,) cut depth the envelope assumes per period [m] (inf: none)
+    payload_cap: jnp.ndarray  # () heaviest payload the |D^-1| bound covers [kg] (inf: none)
 
 
 @pytree_dataclass
@@ -255,6 +258,7 @@ def build_model(cfg: Config) -> Model:
         ref_tip=np.asarray(ref_tip), observer_noise_bound=np.zeros(3),
         free_space=free_space_mask(np.asarray(ref_tip), cfg),
         tube_e=np.zeros((n * ns + 1, 3)), tube_edot=np.zeros((n * ns + 1, 3)), da_bound=np.zeros((n, 3)),
+        **dist.premise_limits(arm, soil, q, m_nom, cfg),
     )
     model = jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
     tube = apriori_tube(model, cfg)
@@ -340,7 +344,12 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
     measurement strip's half-width: below 0 the set lost it) and eta_ratio (n, 3) (the largest eta over its
     bound's edge on its side, per period: above 1 eta left Omega_eta); tube_ratio (n, 2, 3): the largest
     |e| and |e_dot| over the a-priori tube at the substeps of the period (above 1 the tube failed; 0
-    where there is none) and da_in (n, 3): |delta_a| inside the bound the tube rests on.
+    where there is none) and da_in (n, 3): |delta_a| inside the bound the tube rests on; the
+    per-period peaks over every substep of the inner observer's error eps_peak (n, 2, 3) (angle,
+    rate; zero without it), the payload error payload_err_peak (n,) [kg], the true cut depth
+    depth_peak (n,) [m] and depth_in (n,): inside the depth the envelope assumed, payload_in (n,): the payload inside the |D^-1| grid's cap; with ``spec.diagnostics`` the realised mismatch's parts m_soil_peak,
+    m_fric_peak, m_rest_peak (n, 3) [rad/s^2] (the soil torque's and the friction's through the
+    true D^-1, and the rest).
     """
     if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
         raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "
@@ -458,6 +467,7 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
                 obs = (th, thd, a, m_hat)
             else:
                 a, tau = acc, tau0
+                m_use = model.payload_nom[i]
             y_next, (qdd, tl, tip_i) = rk4_step(lambda yy: deriv(tau, yy), y, dt)
             mismatch = a - qdd  # commanded minus realised acceleration
             e_i = model.ref_q[i] - y.q
@@ -471,9 +481,26 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             else:
                 eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
             tip_err_i = jnp.linalg.norm(tip_i - model.ref_tip[i])
-            return (y_next, obs), (eta, mismatch, tau, tl, a, e_i, tip_err_i, tube_r)
+            # premises checked at every substep: the observer's error (two-rate), the payload
+            # error, the true cut depth; with diagnostics, the mismatch split into the soil
+            # torque's and the friction's part (through the true D^-1) and the rest
+            # (payload and the rigid-body terms at the estimated state)
+            th_i, thd_i = (obs[0], obs[1]) if spec.two_rate and spec.controller != "pd" else (y.q, y.qd)
+            prem = jnp.stack([jnp.abs(th_i - y.q), jnp.abs(thd_i - y.qd),
+                              jnp.broadcast_to(jnp.abs(y.payload - m_use), (3,)),
+                              jnp.broadcast_to(soil_mod.cut_depth(soil, tip_i), (3,))])
+            if spec.diagnostics:
+                d_true = dyn.mass_matrix(arm, y.q, y.payload)
+                tl_hat = soil_mod.load_torque(model.arm_nom, model.soil_ctl, th_i, thd_i, kc_nom)
+                m_soil = dyn.solve3(d_true, tl - tl_hat)
+                m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
+                prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric),
+                                                         jnp.abs(mismatch - m_soil - m_fric)])])
+            return (y_next, obs), (eta, mismatch, tau, tl, a, e_i, tip_err_i, tube_r, prem)
 
-        (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s, e_s, tip_s, tube_s) = jax.lax.scan(sub, (y, obs), jnp.arange(ns))
+        (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s, e_s, tip_s, tube_s, prem_s) = jax.lax.scan(
+            sub, (y, obs), jnp.arange(ns))
+        prem_peak = jnp.max(prem_s, axis=0)
         x_next = jnp.stack([model.ref_q[i0 + ns] - y1.q, model.ref_qd[i0 + ns] - y1.qd], axis=-1)
         # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
         # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
@@ -499,9 +526,13 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             observer_peak=jnp.max(jnp.abs(eta_s - mis_s), 0), set_support=h_r, track_bound=track_bound, edot_halfwidth=edot_hw, empty=empty,
             finite=finite, noise_in=noise_in, e_sub=e_s, tip_err_sub=tip_s, tip_err_peak=jnp.max(tip_s),
             e_peak=jnp.maximum(jnp.max(jnp.abs(e_s), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
-            eta_ratio=eta_ratio, tube_ratio=jnp.max(tube_s, axis=0),
+            eta_ratio=eta_ratio, tube_ratio=jnp.max(tube_s, axis=0), eps_peak=prem_peak[:2],
+            payload_err_peak=prem_peak[2, 0], depth_peak=prem_peak[3, 0], depth_in=prem_peak[3, 0] <= model.depth_bound[k],
+            payload_in=y1.payload <= model.payload_cap,
             da_in=jnp.abs(da) <= model.da_bound[k] * (1 + 1e-9), observer_ratio=model.free_space[k] * jnp.max(jnp.abs(eta_s - mis_s), 0) / model.observer_noise_bound,
         )
+        if spec.diagnostics:
+            out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6])
         return (y1, h_next, q_meas, obs), out
 
     # the inner observer starts from the plan (it does not know the initial error),

@@ -11,6 +11,7 @@ import sys
 
 import numpy as np
 
+from exjax import disturbance as dist
 from studies._cli import CliError, Parser, run_cli
 
 JOINTS = ("boom", "stick", "bucket")
@@ -21,29 +22,60 @@ def _stats(x):
     return dict(max=float(np.max(x)), p99=float(np.percentile(x, 99)), mean=float(np.mean(x)))
 
 
-def broken_assumptions(a, cfg):
-    """Per-assumption counts of the samples that broke it (summary.json "assumptions").
+def assumption_masks(a, cfg):
+    """Per sample, each premise of the guarantee that it broke (name -> (N,) bool).
 
     The guarantee is conditional: soil inside the controller's ranges, the true arm
-    equal to the nominal one, and, for the derived Omega_eta, |a - qdd| <= M with the
-    payload error and |a| inside the stated values M was built from."""
+    equal to the nominal one, the noise inside its bound; for the envelope, the cut depth
+    inside the one it assumed; for the derived Omega_eta, |a - qdd| <= M with the payload
+    error, |a| and the payload inside the stated values M was built from; with a tube,
+    |delta_a| inside the bound the tube rests on."""
+    zero = np.zeros(a["finite"].shape, bool)
     kc_lo, kc_hi = cfg.kc_range
     r_lo, r_hi = cfg.rho_range
-    soil = ((a["kc_min"] < kc_lo) | (a["kc_max"] > kc_hi) | (a["rho_min"] < r_lo) | (a["rho_max"] > r_hi)
-            if "kc_max" in a else np.zeros(a["finite"].shape, bool))
-    arm = np.any(np.abs(a["mass_scale"] - 1.0) > 1e-12, axis=-1)
-    derived = cfg.eta_method == "derived" and cfg.controller != "pd"
-    zero = np.zeros_like(arm)
-    payload = a["max_payload_err"] > cfg.payload_error if derived else zero
-    accel = np.any(a["peak_accel"] > np.asarray(cfg.accel_bound), axis=-1) if derived else zero
-    premise = a["mismatch_violations"] > 0 if derived else zero
-    noise = a["noise_violations"] > 0 if "noise_violations" in a else zero
-    anyb = soil | arm | payload | accel | premise | noise
-    return dict(samples_outside_soil_ranges=int(soil.sum()), samples_with_arm_mismatch=int(arm.sum()),
-                samples_noise_above_bound=int(noise.sum()),
-                samples_payload_error_above_stated=int(payload.sum()),
-                samples_accel_above_stated=int(accel.sum()),
-                samples_mismatch_premise_failed=int(premise.sum()), samples_any_broken=int(anyb.sum()))
+    sets_on = cfg.controller != "pd"
+    derived = cfg.eta_method == "derived" and sets_on
+    m = dict(samples_outside_soil_ranges=((a["kc_min"] < kc_lo) | (a["kc_max"] > kc_hi) | (a["rho_min"] < r_lo)
+                                          | (a["rho_max"] > r_hi)) if "kc_max" in a else zero,
+             samples_with_arm_mismatch=np.any(np.abs(a["mass_scale"] - 1.0) > 1e-12, axis=-1),
+             samples_noise_above_bound=a["noise_violations"] > 0 if "noise_violations" in a else zero,
+             samples_payload_error_above_stated=a["max_payload_err"] > cfg.payload_error if derived else zero,
+             samples_accel_above_stated=np.any(a["peak_accel"] > np.asarray(cfg.accel_bound), axis=-1)
+             if derived else zero,
+             samples_mismatch_premise_failed=a["mismatch_violations"] > 0 if derived else zero,
+             samples_deeper_than_envelope=a["depth_violations"] > 0
+             if cfg.eta_method in ("envelope", "derived") and sets_on else zero,
+             samples_payload_above_cap=a["payload_cap_violations"] > 0 if derived else zero)
+    m["samples_delta_a_above_bound"] = a["da_violations"] > 0 if sets_on and "da_violations" in a else zero
+    return m
+
+
+def broken_assumptions(a, cfg):
+    """Per-assumption counts of the samples that broke it (summary.json "assumptions")."""
+    masks = assumption_masks(a, cfg)
+    out = {k: int(v.sum()) for k, v in masks.items()}
+    out["samples_any_broken"] = int(np.any(np.stack(list(masks.values())), axis=0).sum())
+    return out
+
+
+def checked_premises(cfg, model, has_tube):
+    """The premises of the guarantee that every run checks, in words (the verdict lists them)."""
+    out = [f"angle noise within +-{cfg.noise_deg:g} deg (every sample the loop uses)",
+           "soil k_c and rho_s inside the controller's ranges, the true arm the nominal one (per sample)",
+           "every disturbance w_k inside B_d Omega_eta (every control step)"]
+    if cfg.eta_method in ("envelope", "derived") and cfg.controller != "pd":
+        out.append(f"cut depth within the envelope's (the plan's +- {cfg.eta_window} periods + "
+                   f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)")
+    if cfg.eta_method == "derived" and cfg.controller != "pd":
+        acc = ", ".join(f"{v:g}" for v in cfg.accel_bound)
+        out.append(f"|a - qdd| <= M, payload error <= {cfg.payload_error:g} kg, |a| <= ({acc}) rad/s^2 "
+                   f"(every 1 ms substep)")
+        out.append(f"payload <= {float(model.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step)")
+        rho = float(dist.contraction_factor(model, cfg, model.gains.kp, model.gains.kv))
+        out.append(f"the friction fixed point contracts (rho = {rho:.3f} < 1, at build)")
+    if has_tube:
+        out.append("|e| and |e_dot| inside the a-priori tube and |delta_a| inside its bound (every 1 ms substep)")
+    return out
 
 
 def describe_broken(x):
@@ -52,7 +84,10 @@ def describe_broken(x):
                  samples_noise_above_bound="angle noise above its bound",
                  samples_payload_error_above_stated="payload error above the stated bound",
                  samples_accel_above_stated="|a| above the stated bound",
-                 samples_mismatch_premise_failed="|a - qdd| above its bound")
+                 samples_mismatch_premise_failed="|a - qdd| above its bound",
+                 samples_deeper_than_envelope="cut deeper than the envelope assumed",
+                 samples_payload_above_cap="payload above the |D^-1| grid's cap",
+                 samples_delta_a_above_bound="|delta_a| above the a-priori tube's bound")
     return ", ".join(f"{names[k]}: {v}" for k, v in x.items() if k in names and v)
 
 
@@ -119,25 +154,29 @@ def summarise(a, cfg, args, model, timing):
     cont_v = int(a["containment_violations"].sum()) if sets_on else 0
     cost_v = int(a["cost_violations"].sum()) if sets_on else 0
     eta_v = int(a["eta_violations"].sum()) if sets_on else 0
-    clean = sets_on and failed == 0 and cont_v == 0 and cost_v == 0 and eta_v == 0
+    tube = np.asarray(model.tube_e)
+    has_tube = sets_on and bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
+    apriori = {j: float(np.rad2deg(tube[:, i].max())) for i, j in enumerate(JOINTS)} if has_tube else None
+    tube_v = int((a["max_tube_ratio"].max(axis=(-2, -1)) > 1 + 1e-9).sum()) if has_tube else 0
+    da_v = int(a["da_violations"].sum()) if has_tube else 0
+    clean = sets_on and failed == 0 and cont_v == 0 and cost_v == 0 and eta_v == 0 and tube_v == 0
     assumptions = broken_assumptions(a, cfg)
     n_broken = assumptions["samples_any_broken"]
     held = clean and n_broken == 0
+    checked = checked_premises(cfg, model, has_tube)
+    found = f"{cont_v} containment, {cost_v} cost, {eta_v} eta-bound" + (f", {tube_v} a-priori-tube" if has_tube else "")
     if not sets_on:
         verdict = "no guarantee claimed (pd controller has no information sets)"
     elif clean and n_broken:
         verdict = (f"guarantee not claimed: the assumptions behind it were broken in {n_broken} of {n} samples "
-                   f"({describe_broken(assumptions)}); no containment, cost or eta-bound violation was found, "
-                   f"so the bounds' conservatism absorbed it")
+                   f"({describe_broken(assumptions)}); no containment, cost, eta-bound or tube violation was "
+                   f"found, so the bounds' conservatism absorbed it")
     elif held:
-        verdict = "guarantee held: no containment, cost or eta-bound violation, every assumption inside its range"
+        verdict = ("guarantee held: no containment, cost, eta-bound" + (" or a-priori-tube" if has_tube else "")
+                   + " violation; checked and inside their ranges: " + "; ".join(checked))
     else:
-        verdict = (f"guarantee NOT held: {cont_v} containment, {cost_v} cost, {eta_v} eta-bound violations, "
-                   f"{failed} failed samples"
+        verdict = (f"guarantee NOT held: {found} violations (samples), {failed} failed samples"
                    + (f"; assumptions broken in {n_broken} samples ({describe_broken(assumptions)})" if n_broken else ""))
-    tube = np.asarray(model.tube_e)
-    has_tube = sets_on and bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
-    apriori = {j: float(np.rad2deg(tube[:, i].max())) for i, j in enumerate(JOINTS)} if has_tube else None
     tube_facts = None
     if has_tube:
         r = a["max_tube_ratio"][sel]  # (N, 2, 3)
@@ -145,15 +184,14 @@ def summarise(a, cfg, args, model, timing):
                           max_edot_over_tube={j: float(r[:, 1, i].max()) for i, j in enumerate(JOINTS)},
                           max_e_over_tube_after_first_period={
                               j: float(a["max_tube_ratio_after"][sel][:, 0, i].max()) for i, j in enumerate(JOINTS)},
-                          samples_outside=int((r.max(axis=(1, 2)) > 1).sum()),
-                          delta_a_bound_violations=int(a["da_violations"].sum()),
+                          samples_outside_tube=tube_v, delta_a_bound_violations=da_v,
                           meaning="a-priori bounds on |e| and |e_dot| at every 1 ms instant, from the initial set, "
                                   "the mismatch bound M and the noise bound (exjax.tube); a ratio above 1 is a "
                                   "sample outside its tube; in the first period the tube is the initial set, which the sampler fills")
     return dict(
         samples=n, seed=args.seed, controller=cfg.controller, structure=cfg.structure, dtype=args.dtype,
         verdict=verdict, guarantee_held=bool(held), violations_found=bool(sets_on and not clean),
-        assumptions=assumptions,
+        assumptions=assumptions, checked=checked if sets_on else [],
         tracking_error_deg=track, tracking_bound_deg=bound,
         digging_error=dict(max_cm=float(100 * a["max_tip_err"][sel].max()),
                            max_percent=float(100 * a["max_tip_err"][sel].max() / CUT_DEPTH_M)),
@@ -170,6 +208,9 @@ def summarise(a, cfg, args, model, timing):
         eta_bound=dict(checks=checks if sets_on else 0, violations=eta_v, method=cfg.eta_method,
                        mismatch_violations=int(a["mismatch_violations"].sum()) if sets_on else 0,
                        max_payload_error_kg=float(a["max_payload_err"][sel].max()),
+                       max_cut_depth_m=float(a["max_depth"][sel].max()),
+                       envelope_depth_m=float(np.max(model.depth_bound)) if np.isfinite(np.max(model.depth_bound))
+                       else None,
                        peak_commanded_accel=[float(v) for v in a["peak_accel"][sel].max(axis=0)]),
         empty_sets=int(a["empty_sets"].sum()),
         failed_samples=failed,

@@ -245,6 +245,9 @@ def main(argv=None):
             containment_violations=int(red["containment_violations"].sum()) if cfg.controller != "pd" else 0,
             cost_violations=int(red["cost_violations"].sum()) if cfg.controller != "pd" else 0,
             eta_violations=int(red["eta_violations"].sum()) if cfg.controller != "pd" else 0,
+            tube_violations=int((red["max_tube_ratio"].max(axis=(-2, -1)) > 1 + 1e-9).sum())
+            if cfg.controller != "pd" else 0,
+            min_margin=float(np.min(red["min_margin"])) if cfg.controller != "pd" else None,
             failed_samples=int((~red["finite"].astype(bool)).sum()), wall_s=time.perf_counter() - t_adv,
             intersample=intersample_counts(red) if cfg.controller != "pd" else None,
             note="searched realisations are not independent draws: the scenario epsilon covers the random "
@@ -254,12 +257,12 @@ def main(argv=None):
             from studies.report import tightness
             summary["tightness"] = tightness([arrays, red], model, sources="random and adversarial")
         n_adv = (facts["containment_violations"] + facts["cost_violations"] + facts["eta_violations"]
-                 + facts["failed_samples"])
+                 + facts["tube_violations"] + facts["failed_samples"])
         if n_adv and cfg.controller != "pd":  # a searched realisation inside the ranges that breaks a
             summary["guarantee_held"] = False  # bound, or diverges, voids the guarantee
             summary["verdict"] += (f"; the adversarial search found {facts['containment_violations']} containment, "
-                                   f"{facts['cost_violations']} cost and {facts['eta_violations']} eta-bound "
-                                   f"violations and {facts['failed_samples']} failed samples")
+                                   f"{facts['cost_violations']} cost, {facts['eta_violations']} eta-bound and "
+                                   f"{facts['tube_violations']} tube violations and {facts['failed_samples']} failed samples")
         if "warning" in facts:
             print(f"[worst_case] warning: {facts['warning']}", file=sys.stderr, flush=True)
         o = args.adversarial_objective
