@@ -14,7 +14,7 @@ from exjax.control import CONTROLLERS
 from exjax.trajectory import MODES
 
 STRUCTURES = ("single", "two_rate")
-ETA_METHODS = ("corner", "envelope", "derived", "tube")
+ETA_METHODS = ("corner", "envelope", "derived", "structured")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,12 +61,13 @@ class Config:
     eta_margin: float = 0.5  # relative inflation of the corner evaluation
     eta_floor: float = 0.05  # absolute inflation [rad/s^2]
     eta_window: int = 5  # +- periods over which the corner evaluation is maximised
-    eta_method: str = "corner"  # corner | envelope | derived | tube (docs/estimator.md)
+    eta_method: str = "corner"  # corner | envelope | derived | structured (docs/estimator.md)
     eta_depth_margin: float = 0.05  # envelope: cut depth allowed beyond the planned one [m]
     payload_factor: float = 1.0  # derived: |D^-1| bounded over payloads up to this x the plan's
     payload_error: float = 0.0  # derived: assumed bound on |true - estimated payload| [kg]
     accel_bound: tuple = (math.inf, math.inf, math.inf)  # derived: assumed bound on |a| [rad/s^2]
-    tube_box_deg: tuple = (2.0, 6.0, 25.0)  # tube: stated box of |e| over which M is evaluated [deg]
+    observer_angle_bound_deg: tuple = (1.5, 1.5, 5.0)  # structured: stated bound on |th - q| of the inner observer [deg]
+    observer_rate_bound_deg: tuple = (60.0, 60.0, 300.0)  # structured: the same for |thd - qd| [deg/s]
     # what the Monte-Carlo samples (may break the controller's assumptions on purpose)
     sample_range_scale: float = 1.0  # true k_c, rho_s ranges widened about their middle by this factor
     mass_mismatch: float = 0.0  # true link masses drawn in (1 +- mass_mismatch) x nominal
@@ -121,10 +122,12 @@ class Config:
             raise ValueError(f"unknown payload_estimate {self.payload_estimate!r}; choose from plan, estimated")
         if self.payload_estimate == "estimated" and self.structure != "two_rate":
             raise ValueError("payload_estimate = 'estimated' needs structure = 'two_rate'")
-        if self.eta_method in ("derived", "tube") and self.structure != "two_rate":
+        if self.eta_method in ("derived", "structured") and self.structure != "two_rate":
             raise ValueError(f"eta_method = {self.eta_method!r} needs structure = 'two_rate'")
-        if len(self.tube_box_deg) != 3 or not all(math.isfinite(v) and v > 0 for v in self.tube_box_deg):
-            raise ValueError("tube_box_deg must be three finite positive numbers")
+        for name in ("observer_angle_bound_deg", "observer_rate_bound_deg"):
+            vals = getattr(self, name)
+            if len(vals) != 3 or not all(math.isfinite(v) and v > 0 for v in vals):
+                raise ValueError(f"{name} must be three finite positive numbers, got {vals!r}")
         if not (0 < self.observer_alpha < 2 and 0 < self.observer_beta < 4 - 2 * self.observer_alpha):
             raise ValueError("the inner observer needs 0 < observer_alpha < 2 and 0 < observer_beta < 4 - 2 alpha "
                              "(stability of the alpha-beta filter)")
@@ -132,7 +135,7 @@ class Config:
             raise ValueError("payload_error must be finite and >= 0")
         if len(self.accel_bound) != 3 or not all(v > 0 for v in self.accel_bound):
             raise ValueError("accel_bound must be three positive numbers")
-        if self.eta_method in ("derived", "tube") and self.payload_error > 0 and not all(
+        if self.eta_method in ("derived", "structured") and self.payload_error > 0 and not all(
                 math.isfinite(v) for v in self.accel_bound):
             raise ValueError("eta_method = 'derived' with a payload_error needs a finite accel_bound")
         if not (math.isfinite(self.payload_factor) and self.payload_factor >= 1):
@@ -149,15 +152,22 @@ class Config:
         return int(round(10.0 / self.ts))
 
 
-TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="derived",
-                eta_margin=0.5, payload_estimate="estimated", payload_error=2500.0, payload_factor=2.5,
-                accel_bound=(40.0, 40.0, 150.0))
-"""The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13 and A25-A28: CTC on its
-own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
-along the observer's path, and the derived Omega_eta (docs/estimator.md): the inner
-observer's part from its own error dynamics, the mismatch bound from the corner and
-envelope evaluation, friction at the estimated rate and a stated payload error (2500 kg)
-under a stated |a| bound, both checked by the analyser at every step."""
+TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
+                eta_margin=0.1, eta_depth_margin=0.2, payload_estimate="estimated", payload_error=5000.0,
+                payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
+                observer_rate_bound_deg=(60.0, 60.0, 300.0))
+"""The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
+on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
+along the observer's path, and the structured Omega_eta (docs/estimator.md): the soil torque's
+mismatch in any direction at the envelope's depth (plan + 20 cm), the payload error
+(5000 kg; |D^-1| over payloads up to 6x the plan's) under |a| <= accel_bound, the rigid-body and friction terms at the stated
+observer error, margin 0.1, plus the observer's part; every premise checked at every
+1 ms substep."""
+
+TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_depth_margin=0.05, payload_error=2500.0,
+                        payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0))
+"""The session-3 two-rate default (A25-A28): the derived Omega_eta, sound under its checked
+premises but 100-300 times the realised |eta| (docs/estimator.md); kept to compare."""
 
 TWO_RATE_CORNER = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_margin=3.0,
                        observer_vel_bound=0.2)

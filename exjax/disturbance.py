@@ -106,7 +106,7 @@ def dinv_bound(arm: Arm, q, m_nom, cfg: Config):
     return window_max(vals.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window)
 
 
-def payload_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
+def payload_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config, structured: bool = False):
     """(n_steps, 3) what a payload error does to a - qdd, along the plan.
 
     With the true payload m = m^ + dm, D = D^ + dm P and N = N^ + dm n_1 (P, n_1 the
@@ -116,6 +116,8 @@ def payload_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
     little more than the payload itself), inflated by 10 % for the grid, and maximised
     over the period and +- eta_window periods. Zero while the plan has no payload yet
     within the window (nothing can be in the bucket before the teeth reach the ground).
+    ``structured``: the exact maximum over the |a| box of the linear map,
+    |dm| (|D(m)^-1 P| accel_bound + |D(m)^-1 n_1|) per joint, instead of |D^-1| (|P| a + |n_1|).
     """
     n, ns = cfg.n_steps, cfg.n_sub
     a_max = jnp.asarray(cfg.accel_bound)
@@ -128,7 +130,10 @@ def payload_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
         dms = jnp.concatenate([-mi * frac, cfg.payload_error * frac])
 
         def one(dm):
-            return jnp.abs(dm) * jnp.abs(jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi + dm))) @ v
+            d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi + dm))
+            if structured:
+                return jnp.abs(dm) * (jnp.abs(d_inv @ p) @ a_max + jnp.abs(d_inv @ b))
+            return jnp.abs(dm) * jnp.abs(d_inv) @ v
 
         return jnp.max(jax.vmap(one)(dms), axis=0)
 
@@ -206,13 +211,13 @@ def premise_limits(arm: Arm, soil: Soil, q, m_nom, cfg: Config):
     not used)."""
     n, ns = cfg.n_steps, cfg.n_sub
     inf = dict(depth_bound=np.full(n, np.inf), payload_cap=np.asarray(np.inf))
-    if cfg.eta_method not in ("envelope", "derived"):
+    if cfg.eta_method not in ("envelope", "derived", "structured"):
         return inf
     tip_z = np.asarray(jax.jit(jax.vmap(kin.tip_position, (None, 0)))(arm, jnp.asarray(q[: n * ns])))[:, 1]
     h = np.asarray(soil_mod.smooth_relu(np.asarray(soil.ground_z) - tip_z + cfg.eta_depth_margin,
                                         np.asarray(soil.depth_smoothing)))
     out = dict(depth_bound=window_max(h.reshape(n, ns).max(axis=1), cfg.eta_window), payload_cap=inf["payload_cap"])
-    if cfg.eta_method == "derived":
+    if cfg.eta_method in ("derived", "structured"):
         rho_nom = 0.5 * (cfg.rho_range[0] + cfg.rho_range[1])
         out["payload_cap"] = np.asarray(float(np.max(m_nom)) * cfg.rho_range[1] / rho_nom * cfg.payload_factor)
     return out
@@ -222,6 +227,103 @@ def contraction_factor(model, cfg: Config, kp, kv):
     """rho of the derived method's friction fixed point (must be < 1 for the bound to exist)."""
     _, g_m1 = obs_mod.l1_gains(model.obs_resp, jnp.zeros(3), jnp.ones(3), cfg.ts / cfg.n_sub)
     return jnp.max(jnp.einsum("kjl,l->kj", model.dinv_abs, model.arm_nom.viscous * g_m1))
+
+
+def soil_row_bound(arm: Arm, soil: Soil, q, payloads, kc_hi, kc_nom, depth):
+    """(3,) the soil part's bound at one pose: max over the payloads of the row norms of
+    D^-1 J^T, times (kc_hi + kc_nom) b sqrt(1 + psi^2) depth (``soil_mismatch_bound``)."""
+    jt = kin.tip_jacobian(arm, q).T
+    g = jnp.max(jax.vmap(lambda mm: jnp.linalg.norm(jnp.linalg.solve(dyn.mass_matrix(arm, q, mm), jt), axis=1)
+                         )(payloads), axis=0)
+    return g * (kc_hi + kc_nom) * soil.width * jnp.sqrt(1 + soil.psi**2) * depth
+
+
+def soil_mismatch_bound(arm: Arm, soil: Soil, q, m_nom, depth_bound, cfg: Config):
+    """(n_steps, 3) bound on the soil torque's part of a - qdd, D^-1 (tau_L - tau_L^).
+
+    Both forces act at the teeth: the plant's, k_c b h |d| sqrt(1 + psi^2) with |d| <= 1
+    whatever the tip velocity's direction, and the controller's estimate, the same with
+    nominal k_c at the estimated state, both with h at most the envelope's depth (a
+    premise the loop checks for the true and the estimated state at every substep). The
+    difference of two forces of these sizes, in any directions, moves joint i by at most
+    |row_i(D^-1 J^T)| (|F| + |F^|): exact in k_c (affine), attained when the estimated
+    velocity's direction is opposite the true one (a reversal; tested). The row norm is
+    maximised over the payload grid of ``dinv_bound`` along the plan, then over the period
+    and +- eta_window periods."""
+    n, ns = cfg.n_steps, cfg.n_sub
+    rho_nom = 0.5 * (cfg.rho_range[0] + cfg.rho_range[1])
+    grid = jnp.linspace(0.0, 1.0, 5) * (jnp.max(m_nom) * cfg.rho_range[1] / rho_nom * cfg.payload_factor)
+    kc_nom = 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])
+    unit = jax.vmap(lambda qi: soil_row_bound(arm, soil, qi, grid, cfg.kc_range[1], kc_nom, 1.0))(q[: n * ns])
+    g = window_max(unit.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
+    return g * jnp.asarray(depth_bound)[:, None]
+
+
+def state_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
+    """(n_steps, 3) bound on the rigid-body part of a - qdd from the controller's state
+    error: |D^-1| |(D(q) - D(th)) a + CG(q, qd) - CG(th, thd)| (CG: Coriolis and gravity),
+    with |th - q|, |thd - qd| inside the stated observer-error bounds (checked at every
+    substep) and |a| <= accel_bound: the maximum over the corners of those boxes (a grid,
+    not a proof; |a - qdd| <= M is checked), at every 10th substep of the plan, times 1.2,
+    then over the period and +- eta_window periods."""
+    n, ns = cfg.n_steps, cfg.n_sub
+    e0 = np.deg2rad(np.asarray(cfg.observer_angle_bound_deg))
+    e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg))
+    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T  # (8, 3)
+    a_c = jnp.asarray(signs * np.asarray(cfg.accel_bound))
+    stride = max(ns // 10, 1)
+    idx = np.arange(0, n * ns, stride)
+
+    def at(qi, qdi, mi):
+        def diff(s0, s1, a):
+            qh, qdh = qi + s0 * e0, qdi + s1 * e1
+            return jnp.abs(dyn.mass_matrix(arm, qi, mi) @ a - dyn.mass_matrix(arm, qh, mi) @ a
+                           + dyn.coriolis_gravity(arm, qi, qdi, mi) - dyn.coriolis_gravity(arm, qh, qdh, mi))
+
+        f = jax.vmap(jax.vmap(jax.vmap(diff, (None, None, 0)), (None, 0, None)), (0, None, None))
+        return jnp.max(f(jnp.asarray(signs), jnp.asarray(signs), a_c), axis=(0, 1, 2))
+
+    tau = jax.vmap(at)(q[idx], qd[idx], m_nom[idx]) * 1.2  # (len(idx), 3) [N m]
+    per = tau.reshape(n, -1, 3).max(axis=1)
+    return window_max(per, cfg.eta_window)
+
+
+def structured_parts(arm: Arm, soil: Soil, parts, cfg: Config):
+    """The structured method's parts of M per period (docs/estimator.md, A39), name -> (n, 3)
+    [rad/s^2], and the |D^-1| bound: soil (any direction, the envelope's depth), payload
+    error (structured), friction and rigid-body terms at the stated observer error."""
+    q, qd, _, m_nom = parts
+    lim = premise_limits(arm, soil, q, m_nom, cfg)
+    dinv = np.asarray(jax.jit(dinv_bound, static_argnums=3)(arm, q, m_nom, cfg))
+    e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg))
+    rb_tau = np.asarray(jax.jit(state_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
+    out = dict(
+        soil=np.asarray(jax.jit(soil_mismatch_bound, static_argnums=5)(arm, soil, q, m_nom, lim["depth_bound"], cfg)),
+        payload=np.asarray(jax.jit(payload_mismatch_bound, static_argnums=(4, 5))(arm, q, qd, m_nom, cfg, True)),
+        friction=np.einsum("kjl,l->kj", dinv, 2 * np.asarray(arm.coulomb) + np.asarray(arm.viscous) * e1),
+        state=np.einsum("kjl,kl->kj", dinv, rb_tau))
+    return out, dinv
+
+
+def _base_structured(arm, soil, parts, cfg):
+    """M = the sum of ``structured_parts``, inflated by eta_margin plus eta_floor; the
+    gain-dependent observer part comes in ``_pad_structured``."""
+    p, dinv = structured_parts(arm, soil, parts, cfg)
+    m = sum(p.values()) * (1 + cfg.eta_margin) + cfg.eta_floor
+    return -m, m, dinv
+
+
+def _pad_structured(model, cfg, kp, kv):
+    """The observer part of eta: the smaller of its derived l1 bound (driven by M and the
+    noise) and Kp E0 + Kv E1 with the stated observer-error bounds (checked at every
+    substep); both hold under their premises."""
+    m = model.eta_hi_base
+    resp, ns, dt = model.obs_resp, cfg.n_sub, cfg.ts / cfg.n_sub
+    derived = obs_mod.observer_pad(resp, kp, kv, jnp.repeat(m, ns, axis=0), model.noise, model.eps0, dt)
+    derived = derived.reshape(-1, ns, 3).max(axis=1)
+    stated = kp * jnp.deg2rad(jnp.asarray(cfg.observer_angle_bound_deg)) \
+        + kv * jnp.deg2rad(jnp.asarray(cfg.observer_rate_bound_deg))
+    return m, jnp.minimum(derived, stated)
 
 
 # ---------------------------------------------------------------- the methods, as a table
@@ -271,4 +373,29 @@ METHODS = {
     "corner": Method(_base_corner, _pad_stated),
     "envelope": Method(_base_envelope, _pad_stated),
     "derived": Method(_base_derived, _pad_derived),
+    "structured": Method(_base_structured, _pad_structured),
 }
+
+
+def ingredients(model, cfg: Config):
+    """Omega_eta's half-width per period split into its parts, name -> (n_steps, 3)
+    [rad/s^2], for the structured and the derived methods (docs/estimator.md); the parts add
+    up to the half-width (``total``). Matched realised quantities (``simulate.rollout``
+    with diagnostics): soil <-> m_soil_peak, friction <-> m_fric_peak, payload + state <->
+    m_rest_peak, mismatch (the sum M) <-> mismatch_peak, observer <-> observer_peak."""
+    arm, soil = model.arm_nom, model.soil
+    q, qd, m_nom = (np.asarray(a) for a in (model.ref_q, model.ref_qd, model.payload_nom))
+    hw = np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi))
+    mis = np.asarray(model.mismatch_bound)
+    if cfg.eta_method == "structured":
+        parts, _ = structured_parts(arm, soil, (q, qd, None, m_nom), cfg)
+        parts["margin"] = mis - sum(parts.values())
+    elif cfg.eta_method == "derived":
+        pay = np.asarray(jax.jit(payload_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
+        base = np.maximum(-np.asarray(model.eta_lo_base), np.asarray(model.eta_hi_base))
+        parts = dict(corner_envelope_margin=base - pay, payload=pay, friction=mis - base)
+    else:
+        raise ValueError(f"ingredients are split for the structured and derived methods, not {cfg.eta_method!r}")
+    parts["observer"] = hw - mis
+    parts["total"] = hw
+    return parts

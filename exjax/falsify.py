@@ -81,6 +81,15 @@ OBJECTIVES = {
     "cost": Objective("cost", "ratio", "max", lambda r: r["max_cost_ratio"],
                       lambda o: smooth_max(o["cost"] / o["cost_bound"], 0.005),
                       lambda r: r["cost_violations"] > 0),
+    # the a-priori tube from the second period on (in the first it is the initial set)
+    "tube": Objective("tube", "ratio", "max", lambda r: jnp.max(r["max_tube_ratio_after"], axis=(-2, -1)),
+                      lambda o: smooth_max(jnp.max(o["tube_ratio"][1:], axis=(-2, -1)), 0.005),
+                      lambda r: jnp.max(r["max_tube_ratio"], axis=(-2, -1)) > 1.0 + 1e-9),
+    # the stated premises (observer error, payload error and cap, depth, |a|, |m| <= M):
+    # the largest realised value over its bound; above 1 the guarantee's premise broke
+    "premise": Objective("premise", "ratio", "max", lambda r: r["max_premise_ratio"],
+                         lambda o: smooth_max(o["premise_ratio"], 0.005),
+                         lambda r: r["max_premise_ratio"] > 1.0 + 1e-9),
     # the inner observer's |Kp eps0 + Kv eps1| over its noise-only l1 bound (diagnostic:
     # the mismatch- and initial-error-driven parts may add to it, so > 1 is no violation)
     "observer": Objective("observer", "ratio", "max", lambda r: jnp.max(r["max_observer_ratio"], axis=-1),

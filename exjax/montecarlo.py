@@ -47,6 +47,16 @@ def sample_one(model: sim.Model, cfg: Config, seed_key, index, spec: sim.LoopSpe
     return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=scale)
 
 
+STEP_KEYS = ("step_eta", "step_edot", "step_edot_halfwidth")  # per-step (n, 3) figures, reduced over samples
+
+
+def step_maxima(red):
+    """{key: (n, 3)} the per-step maxima over the finite samples of a batch's reductions
+    (the tightness ratios compare them); -inf where no sample is finite."""
+    ok = np.asarray(red["finite"]).astype(bool)[:, None, None]
+    return {k: np.max(np.where(ok, np.asarray(red[k], float), -np.inf), axis=0) for k in STEP_KEYS}
+
+
 def reduce_rollout(out):
     """Per-sample worst figures (all (...,) or (..., 3)) from a rollout's per-step arrays."""
     finite = jnp.all(out["finite"], axis=-1)
@@ -76,6 +86,7 @@ def reduce_rollout(out):
         max_payload_err=jnp.max(out["payload_err_peak"], axis=-1),  # at every substep [kg]
         depth_violations=jnp.sum(~out["depth_in"], axis=-1),  # periods deeper than the envelope assumed
         max_depth=jnp.max(out["depth_peak"], axis=-1),  # [m]
+        max_premise_ratio=jnp.max(out["premise_ratio"], axis=-1),  # above 1: a stated premise broke
         payload_cap_violations=jnp.sum(~out["payload_in"], axis=-1),
         max_observer_err=jnp.max(out["eps_peak"], axis=-3),  # (2, 3) inner observer's |th - q|, |thd - qd|
         peak_accel=jnp.max(out["accel_peak"], axis=-2),
@@ -90,6 +101,9 @@ def reduce_rollout(out):
         max_eta_ratio=jnp.max(out["eta_ratio"], axis=-2),  # (3,) eta over its bound's edge
         max_cost_ratio_joint=jnp.max(ratio, axis=-2),  # (3,)
         max_observer_ratio=jnp.max(out["observer_ratio"], axis=-2),  # (3,) over its noise-only l1 bound
+        max_mismatch=jnp.max(out["mismatch_peak"], axis=-2),  # (3,) |a - qdd| at any substep
+        max_observer_part=jnp.max(out["observer_peak"], axis=-2),  # (3,) |Kp eps0 + Kv eps1|
+        max_eta_peak=jnp.max(out["eta_peak"], axis=-2),  # (3,) |eta| at any substep
         # the a-priori tube (exjax.tube): largest |e|, |e_dot| over it at any substep, (2, 3)
         max_tube_ratio=jnp.max(out["tube_ratio"], axis=-3),
         max_tube_ratio_after=jnp.max(out["tube_ratio"][..., 1:, :, :], axis=-3),  # from t = Ts on

@@ -29,6 +29,9 @@ from exjax.params import (DEFAULT_COULOMB, DEFAULT_VISCOUS, Arm, Soil, default_a
                           replace)
 
 
+ROUND_OUT = 1e-12  # [rad, rad/s] outward rounding of the exact sets (initial set, measurement strip)
+
+
 @dataclasses.dataclass(frozen=True)
 class LoopSpec:
     """Static part of a rollout: anything that changes the program (recompiles)."""
@@ -90,6 +93,9 @@ class Model:
     da_bound: jnp.ndarray  # (n_steps, 3) bound on |delta_a| the tube rests on [rad/s^2] (inf: none)
     depth_bound: jnp.ndarray  # (n_steps,) cut depth the envelope assumes per period [m] (inf: none)
     payload_cap: jnp.ndarray  # () heaviest payload the |D^-1| bound covers [kg] (inf: none)
+    premise_scale: jnp.ndarray  # (2, 3) stated observer-error bounds (structured) [rad, rad/s] (inf: none)
+    payload_error: jnp.ndarray  # () stated payload-error bound [kg] (inf: none)
+    accel_bound: jnp.ndarray  # (3,) stated |a| bound [rad/s^2] (inf: none)
 
 
 @pytree_dataclass
@@ -191,7 +197,7 @@ def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
 def apriori_tube(model: Model, cfg: Config):
     """The a-priori tube of the two-rate loop under the derived Omega_eta (``exjax.tube``),
     or None where it is not defined (single-rate, the PD baseline, the stated methods)."""
-    if not (cfg.structure == "two_rate" and cfg.eta_method == "derived" and cfg.controller != "pd"):
+    if not (cfg.structure == "two_rate" and cfg.eta_method in ("derived", "structured") and cfg.controller != "pd"):
         return None
     g = model.gains
     _, _, b_s = ctl.design_model(g.kp, g.kv, cfg.ts, True)
@@ -207,7 +213,7 @@ def _set_arrays(cfg: Config, arm: Arm, q):
     """The initial set (M,), D(q0) and the desired tip path (S, 2), in one compiled call."""
     template = _template(cfg)
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
-    init = sets.box_supports(template, jnp.array([-e0, -v0]), jnp.array([e0, v0]))
+    init = sets.box_supports(template, jnp.array([-e0, -v0]) - ROUND_OUT, jnp.array([e0, v0]) + ROUND_OUT)
     return init, dyn.mass_matrix(arm, q[0], 0.0), jax.vmap(kin.tip_position, (None, 0))(arm, q)
 
 
@@ -259,6 +265,10 @@ def build_model(cfg: Config) -> Model:
         free_space=free_space_mask(np.asarray(ref_tip), cfg),
         tube_e=np.zeros((n * ns + 1, 3)), tube_edot=np.zeros((n * ns + 1, 3)), da_bound=np.zeros((n, 3)),
         **dist.premise_limits(arm, soil, q, m_nom, cfg),
+        premise_scale=np.deg2rad(np.stack([cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg]))
+        if cfg.eta_method == "structured" else np.full((2, 3), np.inf),
+        payload_error=np.asarray(cfg.payload_error if cfg.eta_method in ("derived", "structured") else np.inf),
+        accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3, float),
     )
     model = jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
     tube = apriori_tube(model, cfg)
@@ -346,10 +356,11 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
     |e| and |e_dot| over the a-priori tube at the substeps of the period (above 1 the tube failed; 0
     where there is none) and da_in (n, 3): |delta_a| inside the bound the tube rests on; the
     per-period peaks over every substep of the inner observer's error eps_peak (n, 2, 3) (angle,
-    rate; zero without it), the payload error payload_err_peak (n,) [kg], the true cut depth
-    depth_peak (n,) [m] and depth_in (n,): inside the depth the envelope assumed, payload_in (n,): the payload inside the |D^-1| grid's cap; with ``spec.diagnostics`` the realised mismatch's parts m_soil_peak,
+    rate; zero without it), the payload error payload_err_peak (n,) [kg], the cut depth of the
+    true and of the estimated state depth_peak (n,) [m] and depth_in (n,): inside the depth the envelope assumed, payload_in (n,): the payload inside the |D^-1| grid's cap; with ``spec.diagnostics`` the realised mismatch's parts m_soil_peak,
     m_fric_peak, m_rest_peak (n, 3) [rad/s^2] (the soil torque's and the friction's through the
-    true D^-1, and the rest).
+    true D^-1, and the rest) and, at every substep, edot_sub (n, n_sub, 3) and the observer's error
+    after its correction eps_sub (n, n_sub, 2, 3).
     """
     if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
         raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "
@@ -379,7 +390,9 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
         qdes, qddes, qdddes = model.ref_q[i0], model.ref_qd[i0], model.ref_qdd[i0]
         x_true = jnp.stack([qdes - y.q, qddes - y.qd], axis=-1)  # (3, 2)
         e_meas = qdes - q_meas
-        lo, hi = e_meas - model.noise, e_meas + model.noise
+        # outward-rounded by ROUND_OUT: a true state exactly on the strip's edge (noise at its
+        # bound) stays inside after round-off (the search finds that edge)
+        lo, hi = e_meas - model.noise - ROUND_OUT, e_meas + model.noise + ROUND_OUT
 
         if use_sets:
             h_r, empty = jax.vmap(sets.intersect_strip, (None, 0, 0, 0))(tmpl, h_pred, lo, hi)
@@ -488,19 +501,21 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             th_i, thd_i = (obs[0], obs[1]) if spec.two_rate and spec.controller != "pd" else (y.q, y.qd)
             prem = jnp.stack([jnp.abs(th_i - y.q), jnp.abs(thd_i - y.qd),
                               jnp.broadcast_to(jnp.abs(y.payload - m_use), (3,)),
-                              jnp.broadcast_to(soil_mod.cut_depth(soil, tip_i), (3,))])
+                              jnp.broadcast_to(jnp.maximum(soil_mod.cut_depth(soil, tip_i), soil_mod.cut_depth(
+                                  soil, kin.tip_position(model.arm_nom, th_i))), (3,))])
             if spec.diagnostics:
                 d_true = dyn.mass_matrix(arm, y.q, y.payload)
                 tl_hat = soil_mod.load_torque(model.arm_nom, model.soil_ctl, th_i, thd_i, kc_nom)
                 m_soil = dyn.solve3(d_true, tl - tl_hat)
                 m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
                 prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric),
-                                                         jnp.abs(mismatch - m_soil - m_fric)])])
+                                                         jnp.abs(mismatch - m_soil - m_fric),
+                                                         v_i, th_i - y.q, thd_i - y.qd])])
             return (y_next, obs), (eta, mismatch, tau, tl, a, e_i, tip_err_i, tube_r, prem)
 
         (y1, obs), (eta_s, mis_s, tau_s, tl_s, a_s, e_s, tip_s, tube_s, prem_s) = jax.lax.scan(
             sub, (y, obs), jnp.arange(ns))
-        prem_peak = jnp.max(prem_s, axis=0)
+        prem_peak = jnp.max(prem_s[:, :7], axis=0)
         x_next = jnp.stack([model.ref_q[i0 + ns] - y1.q, model.ref_qd[i0 + ns] - y1.qd], axis=-1)
         # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
         # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
@@ -529,10 +544,16 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             eta_ratio=eta_ratio, tube_ratio=jnp.max(tube_s, axis=0), eps_peak=prem_peak[:2],
             payload_err_peak=prem_peak[2, 0], depth_peak=prem_peak[3, 0], depth_in=prem_peak[3, 0] <= model.depth_bound[k],
             payload_in=y1.payload <= model.payload_cap,
+            # the largest realised value over its stated premise (above 1: the premise broke)
+            premise_ratio=jnp.max(jnp.stack([
+                jnp.max(prem_peak[:2] / model.premise_scale), prem_peak[2, 0] / model.payload_error,
+                prem_peak[3, 0] / model.depth_bound[k], jnp.max(jnp.max(jnp.abs(a_s), 0) / model.accel_bound),
+                jnp.max(jnp.max(jnp.abs(mis_s), 0) / model.mismatch_bound[k]), y1.payload / model.payload_cap])),
             da_in=jnp.abs(da) <= model.da_bound[k] * (1 + 1e-9), observer_ratio=model.free_space[k] * jnp.max(jnp.abs(eta_s - mis_s), 0) / model.observer_noise_bound,
         )
         if spec.diagnostics:
-            out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6])
+            out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6],
+                       edot_sub=prem_s[:, 7], eps_sub=prem_s[:, 8:10])
         return (y1, h_next, q_meas, obs), out
 
     # the inner observer starts from the plan (it does not know the initial error),

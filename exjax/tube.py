@@ -118,8 +118,46 @@ def loop_bounds(taps: LoopTaps, m_sub, da_sub):
     return out
 
 
+def lumped_taps(kp, kv, dt, n_quad: int = 32, rel_tol: float = 1e-15, max_len: int = 20000):
+    """(L, 2) taps int_{l dt}^{(l+1) dt} |c . expm(A s) B| ds (c = e, e_dot) of the design model
+    (8), e_dd = -Kp e - Kv e_dot + (eta - da), by midpoint quadrature on n_quad points per
+    substep inflated by 1e-3 (far above the quadrature error of these smooth responses),
+    and (L, 2, 2) |expm(A l dt)| for the initial set; L where ||expm(A l dt)|| < rel_tol."""
+    import scipy.linalg
+
+    a = np.array([[0.0, 1.0], [-kp, -kv]])
+    p = [np.eye(2)]
+    sub = scipy.linalg.expm(a * dt)
+    while np.linalg.norm(p[-1], 2) > rel_tol and len(p) < max_len:
+        p.append(sub @ p[-1])
+    length = len(p)
+    half = scipy.linalg.expm(a * dt / (2 * n_quad))
+    step = half @ half
+    e = [half]  # expm(A s) at the midpoints s = (k + 1/2) dt / n_quad
+    for _ in range(length * n_quad - 1):
+        e.append(step @ e[-1])
+    e = np.stack(e)
+    h = np.abs(e[:, :, 1]).reshape(length, n_quad, 2).sum(axis=1) * dt / n_quad * (1 + 1e-3)
+    return h, np.abs(np.stack(p))
+
+
+def lumped_bounds(taps, init, x0_box, u_sub):
+    """(S + 1, 3, 2) bounds on |e|, |e_dot| of (8) with |eta - da| <= u_sub (S, 3) per substep."""
+    s_len = u_sub.shape[0]
+    out = np.zeros((s_len + 1, 3, 2))
+    for j in range(3):
+        h, p = taps[j], init[j]
+        idx = np.minimum(np.arange(s_len + 1), p.shape[0] - 1)
+        out[:, j] = np.abs(p[idx]) @ x0_box[j] * (np.arange(s_len + 1) < p.shape[0])[:, None]
+        for c in range(2):
+            out[1:, j, c] += _conv(h[:, c], u_sub[:, j])
+    return out
+
+
 def compute(cfg, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv, r, phi, gam, b_s, p_blocks, max_iter: int = 50):
-    """The a-priori tube (``Tube``) of the two-rate loop, host-side NumPy.
+    """The a-priori tube (``Tube``) of the two-rate loop, host-side NumPy: at every instant
+    the smaller of the exact recursion's bound (driven by M, the noise and delta_a) and the
+    design model's (driven by Omega_eta and delta_a).
 
     q, qd, qdd (S + 1, 3): the plan on the substep grid; m_per (n, 3): the mismatch bound
     M per period; eta_per (n, 3): Omega_eta's half-width per period (the sets' W);
@@ -135,6 +173,8 @@ def compute(cfg, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv, r, phi, gam, b_s, p
                       qd[1:] - qd[:-1] - dt * qdd[:-1]], axis=-1)[:s_len]
     taps = loop_taps(kp, kv, cfg.observer_alpha, cfg.observer_beta, dt, s_len, noise, d_sub, x0_box, eps_p0)
     m_sub = np.repeat(np.asarray(m_per, float), ns, axis=0)
+    eta_sub = np.repeat(np.asarray(eta_per, float), ns, axis=0)
+    lumped = [lumped_taps(kp[j], kv[j], dt) for j in range(3)]
     phi, gam, b_s, p_blocks = (np.asarray(a, float) for a in (phi, gam, b_s, p_blocks))
     pg = np.einsum("jab,jb->ja", p_blocks, gam)
     a_coef = np.einsum("ja,ja->j", gam, pg) + np.asarray(r, float)
@@ -163,7 +203,11 @@ def compute(cfg, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv, r, phi, gam, b_s, p
 
     da = np.zeros((n, 3))
     for it in range(1, max_iter + 1):
-        bounds = loop_bounds(taps, m_sub, np.repeat(da, ns, axis=0))
+        da_sub = np.repeat(da, ns, axis=0)
+        # two valid bounds under their premises: the exact recursion driven by M, and the
+        # design model (8) driven by Omega_eta; the smaller one at every instant
+        bounds = np.minimum(loop_bounds(taps, m_sub, da_sub),
+                            lumped_bounds([t[0] for t in lumped], [t[1] for t in lumped], x0_box, eta_sub + da_sub))
         box = set_boxes(bounds[:, :, 0], da)
         da_n = da_bound(box)
         if np.all(da_n <= da):  # the bounds used imply themselves: a valid tube

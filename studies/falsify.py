@@ -26,7 +26,7 @@ setup_host_devices()
 
 import jax  # noqa: E402
 
-OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "observer")
+OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "observer")
 
 
 def positive_float(text):
@@ -98,7 +98,10 @@ def load_baseline(path: pathlib.Path, cfg):
 def random_best(obj, arrays):
     import numpy as np
 
-    v = np.asarray(obj.exact(arrays), float)
+    try:
+        v = np.asarray(obj.exact(arrays), float)
+    except KeyError:  # a baseline saved before this objective existed
+        return None
     ok = arrays["finite"].astype(bool) & np.isfinite(v)
     if not ok.any():
         return None

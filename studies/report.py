@@ -34,7 +34,7 @@ def assumption_masks(a, cfg):
     kc_lo, kc_hi = cfg.kc_range
     r_lo, r_hi = cfg.rho_range
     sets_on = cfg.controller != "pd"
-    derived = cfg.eta_method == "derived" and sets_on
+    derived = cfg.eta_method in ("derived", "structured") and sets_on
     m = dict(samples_outside_soil_ranges=((a["kc_min"] < kc_lo) | (a["kc_max"] > kc_hi) | (a["rho_min"] < r_lo)
                                           | (a["rho_max"] > r_hi)) if "kc_max" in a else zero,
              samples_with_arm_mismatch=np.any(np.abs(a["mass_scale"] - 1.0) > 1e-12, axis=-1),
@@ -44,8 +44,11 @@ def assumption_masks(a, cfg):
              if derived else zero,
              samples_mismatch_premise_failed=a["mismatch_violations"] > 0 if derived else zero,
              samples_deeper_than_envelope=a["depth_violations"] > 0
-             if cfg.eta_method in ("envelope", "derived") and sets_on else zero,
-             samples_payload_above_cap=a["payload_cap_violations"] > 0 if derived else zero)
+             if cfg.eta_method in ("envelope", "derived", "structured") and sets_on else zero,
+             samples_payload_above_cap=a["payload_cap_violations"] > 0 if derived else zero,
+             samples_observer_error_above_stated=np.any(a["max_observer_err"] > np.deg2rad(np.stack(
+                 [cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg])), axis=(-2, -1))
+             if cfg.eta_method == "structured" and sets_on else zero)
     m["samples_delta_a_above_bound"] = a["da_violations"] > 0 if sets_on and "da_violations" in a else zero
     return m
 
@@ -63,16 +66,21 @@ def checked_premises(cfg, model, has_tube):
     out = [f"angle noise within +-{cfg.noise_deg:g} deg (every sample the loop uses)",
            "soil k_c and rho_s inside the controller's ranges, the true arm the nominal one (per sample)",
            "every disturbance w_k inside B_d Omega_eta (every control step)"]
-    if cfg.eta_method in ("envelope", "derived") and cfg.controller != "pd":
-        out.append(f"cut depth within the envelope's (the plan's +- {cfg.eta_window} periods + "
+    if cfg.eta_method in ("envelope", "derived", "structured") and cfg.controller != "pd":
+        out.append(f"cut depth of the true and the estimated state within the envelope's (the plan's +- {cfg.eta_window} periods + "
                    f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)")
-    if cfg.eta_method == "derived" and cfg.controller != "pd":
+    if cfg.eta_method in ("derived", "structured") and cfg.controller != "pd":
         acc = ", ".join(f"{v:g}" for v in cfg.accel_bound)
         out.append(f"|a - qdd| <= M, payload error <= {cfg.payload_error:g} kg, |a| <= ({acc}) rad/s^2 "
                    f"(every 1 ms substep)")
         out.append(f"payload <= {float(model.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step)")
+    if cfg.eta_method == "derived" and cfg.controller != "pd":
         rho = float(dist.contraction_factor(model, cfg, model.gains.kp, model.gains.kv))
         out.append(f"the friction fixed point contracts (rho = {rho:.3f} < 1, at build)")
+    if cfg.eta_method == "structured" and cfg.controller != "pd":
+        a0 = ", ".join(f"{v:g}" for v in cfg.observer_angle_bound_deg)
+        a1 = ", ".join(f"{v:g}" for v in cfg.observer_rate_bound_deg)
+        out.append(f"the inner observer's error within ({a0}) deg and ({a1}) deg/s (every 1 ms substep)")
     if has_tube:
         out.append("|e| and |e_dot| inside the a-priori tube and |delta_a| inside its bound (every 1 ms substep)")
     return out
@@ -87,7 +95,8 @@ def describe_broken(x):
                  samples_mismatch_premise_failed="|a - qdd| above its bound",
                  samples_deeper_than_envelope="cut deeper than the envelope assumed",
                  samples_payload_above_cap="payload above the |D^-1| grid's cap",
-                 samples_delta_a_above_bound="|delta_a| above the a-priori tube's bound")
+                 samples_delta_a_above_bound="|delta_a| above the a-priori tube's bound",
+                 samples_observer_error_above_stated="inner observer's error above the stated bound")
     return ", ".join(f"{names[k]}: {v}" for k, v in x.items() if k in names and v)
 
 
@@ -104,11 +113,12 @@ def intersample_counts(a, sel=None):
                                                      for i, j in enumerate(JOINTS)})
 
 
-def tightness(arrays, model, sources="random"):
+def tightness(arrays, model, sources="random", stepmax=None):
     """Each bound over the worst found, per joint (MODEL.md: targets <= 3, <= 5, <= 3).
 
     arrays: one dict of per-sample reductions, or several (random, adversarial) whose
-    finite samples are pooled. eta_halfwidth_ratio: median over control steps of Omega_eta's
+    finite samples are pooled; stepmax: their per-step maxima (``montecarlo.step_maxima``),
+    one dict or a list, where the per-step arrays are not kept per sample. eta_halfwidth_ratio: median over control steps of Omega_eta's
     half-width over the largest |eta| of any sample in that period (and its peak version:
     largest half-width over largest |eta|); edot_halfwidth_ratio: median over control
     steps of the largest e_dot half-width of any sample's Omega_r over the largest true
@@ -117,8 +127,12 @@ def tightness(arrays, model, sources="random"):
     """
     parts = arrays if isinstance(arrays, (list, tuple)) else [arrays]
     ok = [p["finite"].astype(bool) for p in parts]
-    cat = {k: np.concatenate([p[k][o] for p, o in zip(parts, ok)])
-           for k in ("step_eta", "step_edot", "step_edot_halfwidth", "peak_e_sub")}
+    from exjax.montecarlo import STEP_KEYS, step_maxima
+
+    cat = {"peak_e_sub": np.concatenate([p["peak_e_sub"][o] for p, o in zip(parts, ok)])}
+    sm = stepmax if stepmax is not None else [step_maxima(p) for p in parts]
+    sm = sm if isinstance(sm, (list, tuple)) else [sm]
+    cat.update({k: np.stack([x[k] for x in sm]) for k in STEP_KEYS})  # (sources, n, 3)
     hw = np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi))  # (n, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
         eta_step = hw / cat["step_eta"].max(axis=0)
@@ -137,7 +151,7 @@ def tightness(arrays, model, sources="random"):
     return out
 
 
-def summarise(a, cfg, args, model, timing):
+def summarise(a, cfg, args, model, timing, stepmax=None):
     """summary.json contents from the per-sample arrays."""
     from exjax.montecarlo import scenario_epsilon
 
@@ -196,7 +210,7 @@ def summarise(a, cfg, args, model, timing):
         digging_error=dict(max_cm=float(100 * a["max_tip_err"][sel].max()),
                            max_percent=float(100 * a["max_tip_err"][sel].max() / CUT_DEPTH_M)),
         tracking_bound_apriori_deg=apriori,
-        tightness=tightness(a, model) if sets_on else None,
+        tightness=tightness(a, model, stepmax=stepmax) if sets_on else None,
         tube=tube_facts,
         cost=dict(max_realised_over_bound=float(np.nanmax(a["max_cost_ratio"][sel])) if sets_on else None,
                   median_realised_over_bound=float(np.nanmedian(a["median_cost_ratio"][sel])) if sets_on else None,
@@ -227,6 +241,8 @@ OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", 
                       containment="smallest containment margin (below 0: set lost the true state)",
                       eta="largest eta over its bound (above 1: outside Omega_eta)",
                       cost="largest realised cost over its bound (above 1: violated)",
+                      tube="largest |e| or |e_dot| over the a-priori tube after 0.1 s (above 1: violated)",
+                      premise="largest realised value over its stated premise (above 1: premise broken)",
                       observer="inner observer's |Kp eps0 + Kv eps1| over its noise-only bound (1-1.3 s)")
 
 
@@ -266,6 +282,68 @@ def _objectives_table(s):
     return text + table(rows, head)
 
 
+def _apriori_section(s):
+    from exjax.report import table
+
+    adv = s.get("adversarial", {}).get("worst", {})
+    rand = s.get("objectives_random", {})
+    rows = []
+    for j in JOINTS:
+        b = s["tracking_bound_apriori_deg"][j]
+        worst = max(rand.get(j, 0.0), adv.get(j, 0.0) or 0.0)
+        rows.append([j, f"{b:.3g}", f"{rand.get(j, float('nan')):.3f}", f"{adv[j]:.3f}" if j in adv else "-",
+                     f"{b / worst:.1f}" if worst else "-",
+                     "-" if s["tracking_bound_deg"][j] is None else f'{s["tracking_bound_deg"][j]:.3f}',
+                     {"boom": 0.1, "stick": 0.2, "bucket": 1.0}[j]])
+    t = s.get("tightness") or {}
+    trows = [[k, *(f'{t[k][j]:.1f}' if t.get(k, {}).get(j) is not None else "-" for j in JOINTS),
+              t.get("targets", {}).get(k, "-")]
+             for k in ("eta_halfwidth_ratio", "eta_halfwidth_ratio_peak", "edot_halfwidth_ratio", "apriori_ratio")
+             if k in t]
+    c = s["cost"]
+    held = s["tube"]["samples_outside_tube"] == 0 if s.get("tube") else False
+    word = "held" if held else "VIOLATED"
+    return (table(rows, ["joint", "a-priori bound [deg]", "worst random, 1 ms [deg]", "worst adversarial [deg]",
+                         "bound / worst", "posterior set bound, 0.1 s [deg]", "paper [deg]"])
+            + f"<p>The a-priori bound ({word} in every sample: samples outside the tube "
+              f"{s['tube']['samples_outside_tube'] if s.get('tube') else '-'}) is known before any sample runs: "
+              "the largest |e| the tube allows over the dig, whatever the soil within its ranges and the noise within "
+              "its bound, as long as the premises listed in the verdict hold (each is checked at every 1 ms substep). "
+              "The posterior set bound is the e-extent of the information set after each measurement, at the "
+              "control steps only. 'Guarantee' on this page means these set-membership bounds, not the paper's "
+              "accuracy figures (last column).</p>"
+            + f"<p>Tightness ({t.get('sources', 'random')} samples): each bound over the worst found; a large ratio "
+              "is a defect, whatever the verdict.</p>"
+            + table(trows, ["ratio", *JOINTS, "target"])
+            + f"<p>Realised cost over its guaranteed bound: median {c.get('median_realised_over_bound', float('nan')):.2g}, "
+              f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1).</p>")
+
+
+def _ingredients_section(s, bnd, a, ok, fig_to_img, table):
+    import matplotlib.pyplot as plt
+
+    ing = s["omega_eta_ingredients"]
+    names = [k for k in ing["bound_max"] if k != "total"] + ["total"]
+    rows = [[k, *(f'{ing["bound_max"][k][j]:.1f}' for j in JOINTS)] for k in names]
+    rr = ing["realised_max_random"]
+    rows += [[f"realised |{k}| (random, max)", *(f"{rr[k][j]:.1f}" for j in JOINTS)] for k in rr]
+    tt = np.arange(bnd["part_total"].shape[0]) * s["config"]["ts"]
+    fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
+    for i, j in enumerate(JOINTS):
+        for k in names:
+            axs[i].semilogy(tt, np.maximum(bnd[f"part_{k}"][:, i], 1e-2), lw=2 if k == "total" else 1, label=k)
+        axs[i].semilogy(tt, bnd["stepmax_step_eta"][:, i], "k.", ms=3, label="realised |eta|, max")
+        axs[i].set_title(j), axs[i].set_xlabel("time t [s]")
+        axs[i].set_ylim(1e-1, None)
+    axs[0].set_ylabel("per period [rad/s^2]")
+    axs[0].legend(fontsize=6)
+    fig.tight_layout()
+    return (table(rows, ["part of Omega_eta's half-width (max over the dig) [rad/s^2]", *JOINTS]) + fig_to_img(fig)
+            + "<p>Each line is one part of the bound per control period; the parts add up to the half-width "
+              "(total). Dots: the largest |eta| of any sample in that period. docs/estimator.md explains each part; "
+              "python -m studies.ingredients splits the realised mismatch the same way.</p>")
+
+
 def write_report(out_dir: pathlib.Path):
     import matplotlib.pyplot as plt
 
@@ -283,9 +361,9 @@ def write_report(out_dir: pathlib.Path):
                        + table([["containment", s["containment"]["checks"], s["containment"]["violations"]],
                                 ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
                                 ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]],
-                                *([["|a - qdd| within the mismatch bound (premise of the derived Omega_eta)",
+                                *([["|a - qdd| within the mismatch bound M (premise of the structured and derived Omega_eta)",
                                     s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
-                                  if s["eta_bound"].get("method") == "derived" else []),
+                                  if s["eta_bound"].get("method") in ("derived", "structured") else []),
                                 *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}", s["samples"], v]
                                   for k, v in s.get("assumptions", {}).items()],
                                 ["containment while every earlier eta and all noise were in their bounds",
@@ -297,6 +375,11 @@ def write_report(out_dir: pathlib.Path):
                        + "<p>The last two rows test the set arithmetic itself: a violation there is a bug. "
                          "Violations in the first rows with none in the last two mean a broken assumption "
                          "(eta outside Omega_eta, or noise beyond its bound), which voids the guarantee.</p>")]
+    bnd = dict(np.load(out_dir / "bounds.npz")) if (out_dir / "bounds.npz").exists() else {}
+    if s.get("tracking_bound_apriori_deg"):
+        sec.append(("The a-priori guarantee against the worst found", _apriori_section(s)))
+    if s.get("omega_eta_ingredients") and "part_total" in bnd:
+        sec.append(("Where Omega_eta's width comes from", _ingredients_section(s, bnd, a, ok, fig_to_img, table)))
     rows = [[j, f'{s["tracking_error_deg"][j]["max"]:.3f}', f'{s["tracking_error_deg"][j]["p99"]:.3f}',
              f'{s["tracking_error_deg"][j]["mean"]:.3f}',
              "-" if s["tracking_bound_deg"][j] is None else f'{s["tracking_bound_deg"][j]:.3f}',
@@ -343,6 +426,19 @@ def write_report(out_dir: pathlib.Path):
         axs[i].set_ylabel(f"{j} [deg]")
     axs[0].legend(fontsize=7), axs[0].set_title(f"worst sample #{int(w['worst_index'])} (bucket error)")
     sec.append(("Worst sample: traces", fig_to_img(fig)))
+    if "tube_e" in bnd and "e_sub" in w and np.all(np.isfinite(bnd["tube_e"])) and bnd["tube_e"].max() > 0:
+        fig, axs = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
+        es = np.abs(w["e_sub"]).reshape(-1, 3)
+        ts = np.arange(es.shape[0]) * (t[1] - t[0]) / w["e_sub"].shape[1]
+        for i, j in enumerate(JOINTS):
+            axs[i].semilogy(ts, np.rad2deg(es[:, i]) + 1e-6, lw=0.6, label="|e| at 1 ms, worst sample")
+            axs[i].semilogy(ts, np.rad2deg(bnd["tube_e"][: es.shape[0], i]), "k", lw=1.2, label="a-priori tube")
+            axs[i].semilogy(t, np.rad2deg(w["track_bound"][:, i]), "r.", ms=3, label="posterior set bound (0.1 s)")
+            axs[i].set_ylabel(f"{j} [deg]")
+            axs[i].set_ylim(1e-3, None)
+        axs[0].legend(fontsize=7, ncol=3)
+        axs[-1].set_xlabel("time t [s]")
+        sec.append(("Worst sample against the a-priori tube (log scale)", fig_to_img(fig)))
     if np.isfinite(w["set_support"]).all():
         from exjax import sets
 
@@ -354,9 +450,20 @@ def write_report(out_dir: pathlib.Path):
             v = np.vstack([v, v[:1]])
             axs[i].plot(np.rad2deg(v[:, 0]), np.rad2deg(v[:, 1]), label="Omega_r")
             axs[i].plot(np.rad2deg(w["e"][k, i]), np.rad2deg(w["e_dot"][k, i]), "rx", label="true state")
-            axs[i].set_title(f"{j}, t = {t[k]:.1f} s"), axs[i].set_xlabel("e [deg]"), axs[i].set_ylabel("e_dot [deg/s]")
+            axs[i].set_title(f"{j}, t = {t[k]:.1f} s", fontsize=9)
+            axs[i].set_xlabel("e [deg]"), axs[i].set_ylabel("e_dot [deg/s]")
+            axs[i].ticklabel_format(useOffset=False)
+            axs[i].locator_params(nbins=4)
+            if "tube_e" in bnd and np.isfinite(bnd["tube_e"]).all() and bnd["tube_e"].max() > 0:
+                ns = w["e_sub"].shape[1] if "e_sub" in w else 1
+                axs[i].set_title(f"{j}, t = {t[k]:.1f} s\na-priori tube (beyond this view): "
+                                 f"|e| <= {np.rad2deg(bnd['tube_e'][k * ns, i]):.3g} deg, "
+                                 f"|e_dot| <= {np.rad2deg(bnd['tube_edot'][k * ns, i]):.3g} deg/s", fontsize=7)
         axs[0].legend(fontsize=7)
-        sec.append(("Worst sample: information sets against the true state (cf. paper Fig. 7)", fig_to_img(fig)))
+        fig.tight_layout()
+        sec.append(("Worst sample: information sets against the true state (cf. paper Fig. 7)", fig_to_img(fig)
+                    + "<p>Omega_r: the posterior information set (after the measurement at this control step) "
+                      "in the (e, e_dot) plane of each joint; the cross is the true state.</p>"))
     sc = s["scenario"]
     sec.append(("Scenario reading", table([[s["samples"], sc["beta"], f'{sc["epsilon"]:.3g}'],
                                            [s["samples"], sc["beta_6"], f'{sc["epsilon_6"]:.3g}']],

@@ -176,6 +176,10 @@ def main(argv=None):
         nonlocal done, ran
         ci, s0, s1, path, handle = job
         res = runner.fetch(handle, s0, s1)
+        # per-step figures are kept as this chunk's maxima, not per sample (memory flat in N)
+        res.update({f"stepmax_{k}": v[None] for k, v in mc.step_maxima(res).items()})
+        for k in mc.STEP_KEYS:
+            del res[k]
         tmp = path.with_suffix(".part")  # renamed when complete: an interrupt leaves no torn chunk
         with open(tmp, "wb") as f:
             np.savez(f, index=np.arange(s0, s1), **res)
@@ -207,6 +211,9 @@ def main(argv=None):
     parts = [dict(np.load(f)) for f in sorted(chunk_dir.glob("chunk_*.npz"))]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     del parts  # the per-sample results are the only memory that grows with N: one copy
+    if any(f"stepmax_{k}" not in arrays for k in mc.STEP_KEYS):
+        raise CliError(f"the chunks in {chunk_dir} predate this version (no per-step maxima): rerun without --resume")
+    stepmax = {k: arrays.pop(f"stepmax_{k}").max(axis=0) for k in mc.STEP_KEYS}  # over the chunks
     if np.any(np.diff(arrays["index"]) < 0):  # file names sort by index, so normally in order
         order = np.argsort(arrays["index"])
         arrays = {k: v[order] for k, v in arrays.items()}
@@ -227,7 +234,7 @@ def main(argv=None):
                   total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
     from studies.report import intersample_counts, summarise, write_report
 
-    summary = summarise(arrays, cfg, args, model, timing)
+    summary = summarise(arrays, cfg, args, model, timing, stepmax)
     out_dir.mkdir(parents=True, exist_ok=True)
     from exjax import falsify as fz
 
@@ -255,9 +262,24 @@ def main(argv=None):
         summary["adversarial"] = facts
         if cfg.controller != "pd":
             from studies.report import tightness
-            summary["tightness"] = tightness([arrays, red], model, sources="random and adversarial")
+            summary["tightness"] = tightness([arrays, red], model, sources="random and adversarial",
+                                             stepmax=[stepmax, mc.step_maxima(red)])
         n_adv = (facts["containment_violations"] + facts["cost_violations"] + facts["eta_violations"]
                  + facts["tube_violations"] + facts["failed_samples"])
+        if cfg.controller != "pd":
+            from studies.report import broken_assumptions, describe_broken
+
+            kc, rho = np.asarray(best.kc), np.asarray(best.rho)
+            meta = dict(kc_min=kc.min(-1), kc_max=kc.max(-1), rho_min=rho.min(-1), rho_max=rho.max(-1),
+                        mass_scale=np.asarray(best.mass_scale))
+            facts["assumptions"] = broken_assumptions({**red, **meta}, cfg)
+            n_prem = facts["assumptions"]["samples_any_broken"]
+            if n_prem and not n_adv:  # a searched realisation inside the ranges broke a premise
+                summary["guarantee_held"] = False
+                summary["verdict"] = (f"guarantee not claimed: {n_prem} of {args.adversarial} searched realisations "
+                                      f"(inside the ranges) broke a premise ({describe_broken(facts['assumptions'])}); "
+                                      f"no containment, cost, eta-bound or tube violation among them or the "
+                                      f"{summary['samples']} random samples")
         if n_adv and cfg.controller != "pd":  # a searched realisation inside the ranges that breaks a
             summary["guarantee_held"] = False  # bound, or diverges, voids the guarantee
             summary["verdict"] += (f"; the adversarial search found {facts['containment_violations']} containment, "
@@ -268,6 +290,26 @@ def main(argv=None):
         o = args.adversarial_objective
         print(f"[worst_case] adversarial worst {o}: {fmt(facts['worst'][o])} against the random "
               f"{fmt(summary['objectives_random'][o])} ({facts['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    bounds = dict(tube_e=np.asarray(model.tube_e), tube_edot=np.asarray(model.tube_edot),
+                  eta_halfwidth=np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi)),
+                  mismatch_bound=np.asarray(model.mismatch_bound))
+    if cfg.eta_method in ("structured", "derived") and cfg.controller != "pd":
+        from exjax import disturbance as dist
+
+        parts = dist.ingredients(model, cfg)
+        bounds.update({f"part_{k}": v for k, v in parts.items()})
+        realised = dict(mismatch=arrays["max_mismatch"], observer=arrays["max_observer_part"],
+                        total=arrays["max_eta_peak"])
+        sel = arrays["finite"].astype(bool)
+        summary["omega_eta_ingredients"] = dict(
+            units="rad/s^2", bound_max={k: dict(zip(("boom", "stick", "bucket"), map(float, v.max(axis=0))))
+                                        for k, v in parts.items()},
+            realised_max_random={k: dict(zip(("boom", "stick", "bucket"), map(float, v[sel].max(axis=0))))
+                                 for k, v in realised.items()},
+            note="bound parts add up to the half-width (total); mismatch = every part but the observer's; "
+                 "studies.ingredients splits the realised mismatch into its parts")
+    bounds.update({f"stepmax_{k}": v for k, v in stepmax.items()})
+    np.savez(out_dir / "bounds.npz", **bounds)
     np.savez(out_dir / "samples.npz", **arrays)
     np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.eta_lo),
              eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), vertex_maps=np.asarray(model.vertex_maps), **trace)

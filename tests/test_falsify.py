@@ -152,8 +152,9 @@ def test_saved_boundary_realisation_stays_within_round_off():
     drove the containment margin to -8.2e-13 at t = 0 (boom), with the angle noise at
     exactly its bound and the initial error at its edge: the true state sits on the
     boundary of the strip and the initial set, which are exact, and round-off puts it a
-    hair outside. The containment check's round-off allowance (1e-9 rad, A20) covers it;
-    a margin below that would be a real loss of the true state."""
+    hair outside. The containment check's round-off allowance (1e-9 rad, A20) covered it;
+    since session 6 the strip and the initial set are rounded outward by 1e-12
+    (simulate.ROUND_OUT), so the margin there is positive, by about that much."""
     import pathlib
 
     cfg = two_rate_config()
@@ -164,11 +165,18 @@ def test_saved_boundary_realisation_stays_within_round_off():
     out, red = fz.replay(model, spec, s)
     m = out["margin"]
     k, j = np.unravel_index(np.argmin(m), m.shape)
-    # the same figure as the search reported (a 2-step program rounds like the 100-step one to 1e-9)
-    assert float(m[k, j]) == pytest.approx(meta["value"], rel=1e-9)
-    half_extent = np.deg2rad(cfg.noise_deg)  # Omega_r's e half-extent is at most the strip's
-    assert -1e-12 < float(m[k, j]) * half_extent < 0.0  # below 0 only by round-off [rad]
+    assert meta["value"] < 0  # what the search found before the outward rounding
+    half_extent = np.deg2rad(cfg.noise_deg)  # the margin's scale: the strip's half-width
+    assert 0.0 <= float(m[k, j]) * half_extent < 1e-11  # on the boundary, now inside it [rad]
     assert bool(np.all(out["contained"])) and int(red["containment_violations"]) == 0
     assert abs(float(np.asarray(s.noise)[k, 0, j])) == pytest.approx(np.deg2rad(cfg.noise_deg), rel=1e-12)
     mid, half = fz.box(cfg, model, sim.spec_of(cfg))
     assert fz.inside(mid, half, s)
+
+
+def test_cli_lists_every_objective():
+    """studies.falsify names its objectives without importing JAX (fast --help): the list
+    must be the library's."""
+    from studies import falsify as cli
+
+    assert set(cli.OBJ_NAMES) == set(fz.OBJECTIVES)

@@ -131,7 +131,9 @@ def test_broken_assumptions_are_counted_per_sample():
     a = dict(finite=np.ones(n, bool), kc_min=np.full(n, 150e3), kc_max=np.full(n, 200e3),
              rho_min=np.full(n, 1700.0), rho_max=np.full(n, 1800.0), mass_scale=np.ones((n, 3)),
              max_payload_err=np.zeros(n), peak_accel=np.zeros((n, 3)), mismatch_violations=np.zeros(n, int),
-             noise_violations=np.zeros(n, int))
+             noise_violations=np.zeros(n, int), depth_violations=np.zeros(n, int),
+             payload_cap_violations=np.zeros(n, int), max_observer_err=np.zeros((n, 2, 3)),
+             da_violations=np.zeros(n, int), max_tube_ratio=np.zeros((n, 2, 3)))
     a["noise_violations"][4] = 2  # noise beyond its bound in two periods
     a["kc_max"][1] = 300e3  # soil above the assumed k_c range
     a["mass_scale"][2, 0] = 1.1  # heavier boom than the controller's model
@@ -142,6 +144,16 @@ def test_broken_assumptions_are_counted_per_sample():
     assert (x["samples_payload_error_above_stated"], x["samples_accel_above_stated"]) == (1, 1)
     assert x["samples_noise_above_bound"] == 1
     assert x["samples_mismatch_premise_failed"] == 0 and x["samples_any_broken"] == 4
+    # the premises checked since session 6: the envelope's depth, the payload cap, the
+    # inner observer's error, delta_a's bound (the tube's)
+    a["depth_violations"][0] = 1
+    a["max_observer_err"][0, 1, 1] = np.deg2rad(cfg.observer_rate_bound_deg[1]) * 1.01
+    a["da_violations"][1] = 3
+    a["payload_cap_violations"][3] = 1
+    x = broken_assumptions(a, cfg)
+    assert (x["samples_deeper_than_envelope"], x["samples_observer_error_above_stated"]) == (1, 1)
+    assert (x["samples_delta_a_above_bound"], x["samples_payload_above_cap"]) == (1, 1)
+    assert x["samples_any_broken"] == 5
 
 
 def test_shipped_two_rate_config_is_the_documented_default():

@@ -1,0 +1,121 @@
+"""The a-priori tube (exjax.tube): its recursion is the loop's, its l1 bound is attained,
+and every sample stays inside it."""
+import dataclasses
+
+import numpy as np
+import pytest
+from conftest import make_batch
+
+from exjax import observer as obs_mod
+from exjax import simulate as sim
+from exjax import tube
+from exjax.config import two_rate_config
+
+
+@pytest.fixture(scope="module")
+def two_rate_diag():
+    cfg = two_rate_config(mode="bucket")
+    model = sim.build_model(cfg)
+    return cfg, model, dataclasses.replace(sim.spec_of(cfg), diagnostics=True)
+
+
+def test_recursion_is_the_loops_and_tube_holds(two_rate_diag, batched_rollout):
+    """The recursion's two halves, (e, e_dot) and the observer's error, both driven by the
+    same unknown u_i = (int (dt - s) m ds, int m ds): solving the first for u_i from the
+    loop's recorded states and feeding it to the second must reproduce the observer's
+    recorded error at the next substep. This fails for a wrong sign, matrix or index."""
+    cfg, model, spec = two_rate_diag
+    batch = make_batch(model, 2, seed=7, spec=spec)
+    out = {k: np.asarray(v) for k, v in batched_rollout(model, batch, spec).items()}
+    dt = cfg.ts / cfg.n_sub
+    f, g = np.array([[1.0, dt], [0.0, 1.0]]), np.array([dt**2 / 2, dt])
+    a_o, k_o, b_n = obs_mod.matrices(cfg.observer_alpha, cfg.observer_beta, dt)
+    q, qd, qdd = (np.asarray(a) for a in (model.ref_q, model.ref_qd, model.ref_qdd))
+    for s in range(2):
+        x = np.stack([out["e_sub"][s], out["edot_sub"][s]], -2).reshape(-1, 2, 3)  # (S, 2, 3)
+        eps = out["eps_sub"][s].reshape(-1, 2, 3)
+        noise = np.asarray(batch.noise[s]).reshape(-1, 3)
+        da = np.repeat(out["delta_a"][s], cfg.n_sub, axis=0)
+        worst = 0.0
+        for j in range(3):
+            k = np.array([cfg.kp[j], cfg.kv[j]])
+            for i in range(0, x.shape[0] - 1, 7):
+                d = np.array([q[i + 1, j] - q[i, j] - dt * qd[i, j] - dt**2 / 2 * qdd[i, j],
+                              qd[i + 1, j] - qd[i, j] - dt * qdd[i, j]])
+                u = x[i + 1, :, j] - (f - np.outer(g, k)) @ x[i, :, j] - np.outer(g, k) @ eps[i, :, j] + g * da[i, j] - d
+                pred = a_o @ eps[i, :, j] + k_o @ u + b_n * noise[i + 1, j]
+                worst = max(worst, np.max(np.abs(pred - eps[i + 1, :, j]) / (np.abs(eps[i + 1, :, j]) + 1e-6)))
+        assert worst < 1e-6, worst
+    # every state inside the a-priori tube, at every substep, and delta_a inside its bound
+    te, tv = np.asarray(model.tube_e), np.asarray(model.tube_edot)
+    s_len = out["e_sub"].shape[1] * cfg.n_sub
+    assert np.all(np.abs(out["e_sub"].reshape(2, -1, 3)) <= te[:s_len])
+    assert np.all(np.abs(out["edot_sub"].reshape(2, -1, 3)) <= tv[:s_len])
+    assert out["da_in"].all() and np.all(out["tube_ratio"] <= 1)
+
+
+def test_l1_bound_attained_by_sign_matched_mismatch():
+    """The tube's mismatch term at an instant is the l1 sum of its taps; a mismatch constant
+    within each substep with the sign of the tap reaches it (to the two components' sign
+    agreement), run through the recursion itself, not through the taps."""
+    dt, kp, kv = 1e-3, 900.0, 60.0
+    t, b_u, _, _ = tube.loop_matrices(kp, kv, 0.05, 0.002, dt)
+    taps = tube.loop_taps(np.full(3, kp), np.full(3, kv), 0.05, 0.002, dt, 3000, np.zeros(3),
+                          np.zeros((3000, 3, 2)), np.zeros((3, 2)), np.zeros((3, 2)))
+    bound = taps.g_u[0][:, 0].sum()  # per unit |m|, e at steady state
+    rows = np.stack([np.linalg.matrix_power(t, l)[0] for l in range(taps.g_u[0].shape[0])])
+    sign = np.sign(rows @ b_u @ np.array([dt**2 / 2, dt]))
+    m = sign[::-1][:3000] if len(sign) >= 3000 else np.concatenate([np.zeros(3000 - len(sign)), sign[::-1]])
+    x = np.zeros(4)
+    for i in range(3000):
+        x = t @ x + b_u @ (np.array([dt**2 / 2, dt]) * m[i])
+    assert 0.95 * bound <= abs(x[0]) <= bound * (1 + 1e-9), (abs(x[0]), bound)
+
+
+def test_soil_bound_attained_by_a_reversal_and_never_exceeded(arm):
+    """The structured method's soil part at one pose: the plant's force at k_c's maximum and the
+    controller's at nominal k_c, at the same depth, with the estimated tip velocity
+    opposite the true one and the force along the row's worst direction, reach the bound
+    (to the force fade at 10 m/s); random velocity pairs, k_c and payloads stay below it."""
+    import jax
+    import jax.numpy as jnp
+
+    from exjax import disturbance as dist
+    from exjax import dynamics as dyn
+    from exjax import kinematics as kin
+    from exjax import soil as soil_mod
+    from exjax.params import default_soil, replace
+
+    soil = replace(default_soil(), ground_z=jnp.asarray(-1.8))
+    q = jnp.array([0.35, -1.6, -1.4])  # a digging pose
+    tip = kin.tip_position(arm, q)
+    soil = replace(soil, ground_z=tip[1] + 0.3)  # teeth 0.3 m deep
+    h = float(soil_mod.cut_depth(soil, tip))
+    kc_hi, kc_nom = 245000.0, 181300.0
+    for joint in range(3):
+        bound = float(dist.soil_row_bound(arm, soil, q, jnp.zeros(1), kc_hi, kc_nom, h)[joint])
+        jt = kin.tip_jacobian(arm, q).T
+        row = jnp.linalg.solve(dyn.mass_matrix(arm, q, 0.0), jt)[joint]
+        # the force direction is the velocity's opposite turned by atan(psi): pick the
+        # velocity whose force points along the row
+        ang = jnp.arctan2(row[1], row[0]) + jnp.pi - jnp.arctan(soil.psi)
+        v = 10.0 * jnp.array([jnp.cos(ang), jnp.sin(ang)])
+        f_true = soil_mod.soil_force(soil, tip, v, kc_hi)
+        f_hat = soil_mod.soil_force(soil, tip, -v, kc_nom)
+        acc = jnp.linalg.solve(dyn.mass_matrix(arm, q, 0.0), -jt @ f_true + jt @ f_hat)  # D^-1 (tau_L - tau_L^)
+        assert abs(float(acc[joint])) <= bound * (1 + 1e-12)
+        assert abs(float(acc[joint])) >= 0.999 * bound, (joint, float(acc[joint]), bound)
+    keys = jax.random.split(jax.random.key(3), 4)
+    v1, v2 = (jax.random.normal(k, (500, 2)) * 2 for k in keys[:2])
+    kc = jax.random.uniform(keys[2], (500,), minval=117600.0, maxval=kc_hi)
+    pay = jax.random.uniform(keys[3], (500,), minval=0.0, maxval=3000.0)
+    grid = jnp.linspace(0.0, 3000.0, 5)
+    bound = dist.soil_row_bound(arm, soil, q, grid, kc_hi, kc_nom, h)
+
+    def realised(a, b, k, m):
+        jt = kin.tip_jacobian(arm, q).T
+        d = soil_mod.soil_force(soil, tip, a, k) - soil_mod.soil_force(soil, tip, b, kc_nom)
+        return jnp.abs(jnp.linalg.solve(dyn.mass_matrix(arm, q, m), -jt @ d))
+
+    r = jax.vmap(realised)(v1, v2, kc, pay)
+    assert bool(jnp.all(r <= bound * (1 + 1e-9)))
