@@ -542,14 +542,14 @@ def rollout(model: Model, sample: Sample, spec: LoopSpec):
             finite=finite, noise_in=noise_in, e_sub=e_s, tip_err_sub=tip_s, tip_err_peak=jnp.max(tip_s),
             e_peak=jnp.maximum(jnp.max(jnp.abs(e_s), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
             eta_ratio=eta_ratio, tube_ratio=jnp.max(tube_s, axis=0), eps_peak=prem_peak[:2],
-            payload_err_peak=prem_peak[2, 0], depth_peak=prem_peak[3, 0], depth_in=prem_peak[3, 0] <= model.depth_bound[k],
-            payload_in=y1.payload <= model.payload_cap,
+            payload_err_peak=prem_peak[2, 0], depth_peak=prem_peak[3, 0], depth_in=~(prem_peak[3, 0] > model.depth_bound[k]),
+            payload_in=~(y1.payload > model.payload_cap),  # NaN (a failed sample) is counted as failed, not here
             # the largest realised value over its stated premise (above 1: the premise broke)
             premise_ratio=jnp.max(jnp.stack([
                 jnp.max(prem_peak[:2] / model.premise_scale), prem_peak[2, 0] / model.payload_error,
                 prem_peak[3, 0] / model.depth_bound[k], jnp.max(jnp.max(jnp.abs(a_s), 0) / model.accel_bound),
                 jnp.max(jnp.max(jnp.abs(mis_s), 0) / model.mismatch_bound[k]), y1.payload / model.payload_cap])),
-            da_in=jnp.abs(da) <= model.da_bound[k] * (1 + 1e-9), observer_ratio=model.free_space[k] * jnp.max(jnp.abs(eta_s - mis_s), 0) / model.observer_noise_bound,
+            da_in=~(jnp.abs(da) > model.da_bound[k] * (1 + 1e-9)), observer_ratio=model.free_space[k] * jnp.max(jnp.abs(eta_s - mis_s), 0) / model.observer_noise_bound,
         )
         if spec.diagnostics:
             out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6],

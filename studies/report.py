@@ -178,7 +178,8 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
     n_broken = assumptions["samples_any_broken"]
     held = clean and n_broken == 0
     checked = checked_premises(cfg, model, has_tube)
-    found = f"{cont_v} containment, {cost_v} cost, {eta_v} eta-bound" + (f", {tube_v} a-priori-tube" if has_tube else "")
+    found = (f"{cont_v} containment, {cost_v} cost and {eta_v} eta-bound violations (of the checks)"
+             + (f", {tube_v} samples outside the a-priori tube" if has_tube else ""))
     if not sets_on:
         verdict = "no guarantee claimed (pd controller has no information sets)"
     elif clean and n_broken:
@@ -189,7 +190,7 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
         verdict = ("guarantee held: no containment, cost, eta-bound" + (" or a-priori-tube" if has_tube else "")
                    + " violation; checked and inside their ranges: " + "; ".join(checked))
     else:
-        verdict = (f"guarantee NOT held: {found} violations (samples), {failed} failed samples"
+        verdict = (f"guarantee NOT held: {found}, {failed} failed samples"
                    + (f"; assumptions broken in {n_broken} samples ({describe_broken(assumptions)})" if n_broken else ""))
     tube_facts = None
     if has_tube:
