@@ -329,11 +329,15 @@ def _ingredients_section(s, bnd, a, ok, fig_to_img, table):
     rr = ing["realised_max_random"]
     rows += [[f"realised |{k}| (random, max)", *(f"{rr[k][j]:.1f}" for j in JOINTS)] for k in rr]
     tt = np.arange(bnd["part_total"].shape[0]) * s["config"]["ts"]
+    # per-step maxima over the samples (older runs kept them per sample)
+    realised = (bnd["stepmax_step_eta"] if "stepmax_step_eta" in bnd
+                else a["step_eta"][ok].max(axis=0) if "step_eta" in a else None)
     fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
     for i, j in enumerate(JOINTS):
         for k in names:
             axs[i].semilogy(tt, np.maximum(bnd[f"part_{k}"][:, i], 1e-2), lw=2 if k == "total" else 1, label=k)
-        axs[i].semilogy(tt, bnd["stepmax_step_eta"][:, i], "k.", ms=3, label="realised |eta|, max")
+        if realised is not None:
+            axs[i].semilogy(tt, realised[:, i], "k.", ms=3, label="realised |eta|, max")
         axs[i].set_title(j), axs[i].set_xlabel("time t [s]")
         axs[i].set_ylim(1e-1, None)
     axs[0].set_ylabel("per period [rad/s^2]")
