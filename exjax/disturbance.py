@@ -191,7 +191,7 @@ def derived_eta_parts(model, cfg: Config, kp, kv):
     def friction_term(e1):  # |tanh(a) - tanh(b)| <= 2: the Coulomb part, affine in E1
         return jnp.einsum("kjl,kl->kj", model.dinv_abs, 2 * arm.coulomb + arm.viscous * e1)
 
-    rho = contraction_factor(model, cfg, kp, kv)
+    rho = contraction_factor(model, cfg)
     m0 = base + friction_term(e1_bound(base))
     m = m0
     for _ in range(3):
@@ -223,7 +223,7 @@ def premise_limits(arm: Arm, soil: Soil, q, m_nom, cfg: Config):
     return out
 
 
-def contraction_factor(model, cfg: Config, kp, kv):
+def contraction_factor(model, cfg: Config):
     """rho of the derived method's friction fixed point (must be < 1 for the bound to exist)."""
     _, g_m1 = obs_mod.l1_gains(model.obs_resp, jnp.zeros(3), jnp.ones(3), cfg.ts / cfg.n_sub)
     return jnp.max(jnp.einsum("kjl,l->kj", model.dinv_abs, model.arm_nom.viscous * g_m1))

@@ -10,6 +10,11 @@ class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+# the adversarial objectives (exjax.falsify.OBJECTIVES, tested equal), named here so that
+# --help needs no JAX
+OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "observer")
+
+
 class Parser(argparse.ArgumentParser):
     """argparse with one-line errors (status 2) and every default shown in --help."""
 

@@ -19,14 +19,13 @@ import pathlib
 import sys
 import time
 
-from studies._cli import (CliError, Parser, check_out_dir, enable_compile_cache, positive_int, run_cli,
+from studies._cli import (OBJ_NAMES, CliError, Parser, check_out_dir, enable_compile_cache, positive_int, run_cli,
                           setup_host_devices)
 
 setup_host_devices()
 
 import jax  # noqa: E402
 
-OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "observer")
 
 
 def positive_float(text):

@@ -13,6 +13,13 @@ import numpy as np
 
 from studies._cli import CliError, Parser, run_cli
 
+
+def _falsifiable():
+    """The objectives that can falsify the guarantee (the library's, not a copy of the list)."""
+    from exjax import falsify as fz
+
+    return {k for k, o in fz.OBJECTIVES.items() if o.falsified is not None}
+
 JOINTS = ("boom", "stick", "bucket")
 COLORS = dict(gradient="tab:red", cmaes="tab:blue", random="tab:gray")
 
@@ -35,7 +42,7 @@ def _convergence(plt, entries, unit):
     if o["objective"] == "containment":
         ax.axhline(0.0, color="tab:red", ls=":", lw=1, label="set lost the true state below")
         ax.set_yscale("symlog", linthresh=1e-9)  # margins run from O(1) down to round-off
-    elif o["objective"] in ("eta", "cost"):
+    elif o["objective"] in _falsifiable() and o["sense"] == "max":  # ratios to a bound: broken above 1
         ax.axhline(1.0, color="tab:red", ls=":", lw=1, label="bound exceeded above")
     ax.set_xlabel("simulation-equivalents")
     ax.set_ylabel(f"best {o['objective']} found [{unit}]")
@@ -124,7 +131,7 @@ def write_report(out_dir: pathlib.Path):
         ratio = e.get("found_over_random") if e["sense"] == "max" else None  # a ratio of margins means nothing
         rows.append([e["objective"], e["method"], e["runs"], f"{e['budget']:.0f}", f"{e['best']:.4g} {e['unit']}",
                      f"{np.nanmedian(e['best_per_run']):.4g}",
-                     e["falsified_runs"] if e["objective"] in ("containment", "eta", "cost") else "-",
+                     e["falsified_runs"] if e["objective"] in _falsifiable() else "-",
                      "-" if e["median_sims_to_falsify"] is None else f"{e['median_sims_to_falsify']:.0f}",
                      "-" if rb is None else f"{rb:.4g}", "-" if ratio is None else f"{ratio:.2f}",
                      e.get("reproduced"), e.get("npz_rerun_bitwise")])

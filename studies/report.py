@@ -75,7 +75,7 @@ def checked_premises(cfg, model, has_tube):
                    f"(every 1 ms substep)")
         out.append(f"payload <= {float(model.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step)")
     if cfg.eta_method == "derived" and cfg.controller != "pd":
-        rho = float(dist.contraction_factor(model, cfg, model.gains.kp, model.gains.kv))
+        rho = float(dist.contraction_factor(model, cfg))
         out.append(f"the friction fixed point contracts (rho = {rho:.3f} < 1, at build)")
     if cfg.eta_method == "structured" and cfg.controller != "pd":
         a0 = ", ".join(f"{v:g}" for v in cfg.observer_angle_bound_deg)
@@ -113,6 +113,12 @@ def intersample_counts(a, sel=None):
                                                      for i, j in enumerate(JOINTS)})
 
 
+def _has_tube(model):
+    """Whether the model carries an a-priori tube (inf or zeros where none was computed)."""
+    tube = np.asarray(model.tube_e)
+    return bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
+
+
 def tightness(arrays, model, sources="random", stepmax=None):
     """Each bound over the worst found, per joint (MODEL.md: targets <= 3, <= 5, <= 3).
 
@@ -138,7 +144,7 @@ def tightness(arrays, model, sources="random", stepmax=None):
         eta_step = hw / cat["step_eta"].max(axis=0)
         edot_step = cat["step_edot_halfwidth"].max(axis=0) / cat["step_edot"].max(axis=0)
     tube = np.asarray(model.tube_e)
-    has_tube = bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
+    has_tube = _has_tube(model)
     worst_e = cat["peak_e_sub"].max(axis=0)
     out = dict(sources=sources, samples=int(sum(o.sum() for o in ok)),
                eta_halfwidth_ratio={}, eta_halfwidth_ratio_peak={}, edot_halfwidth_ratio={}, apriori_ratio={},
@@ -169,7 +175,7 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
     cost_v = int(a["cost_violations"].sum()) if sets_on else 0
     eta_v = int(a["eta_violations"].sum()) if sets_on else 0
     tube = np.asarray(model.tube_e)
-    has_tube = sets_on and bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
+    has_tube = sets_on and _has_tube(model)
     apriori = {j: float(np.rad2deg(tube[:, i].max())) for i, j in enumerate(JOINTS)} if has_tube else None
     tube_v = int((a["max_tube_ratio"].max(axis=(-2, -1)) > 1 + 1e-9).sum()) if has_tube else 0
     da_v = int(a["da_violations"].sum()) if has_tube else 0
@@ -461,7 +467,7 @@ def write_report(out_dir: pathlib.Path):
             axs[i].locator_params(nbins=4)
             if "tube_e" in bnd and np.isfinite(bnd["tube_e"]).all() and bnd["tube_e"].max() > 0:
                 ns = w["e_sub"].shape[1] if "e_sub" in w else 1
-                axs[i].set_title(f"{j}, t = {t[k]:.1f} s\na-priori tube (beyond this view): "
+                axs[i].set_title(f"{j}, t = {t[k]:.1f} s; a-priori tube (beyond this view):\n"
                                  f"|e| <= {np.rad2deg(bnd['tube_e'][k * ns, i]):.3g} deg, "
                                  f"|e_dot| <= {np.rad2deg(bnd['tube_edot'][k * ns, i]):.3g} deg/s", fontsize=7)
         axs[0].legend(fontsize=7)

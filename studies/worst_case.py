@@ -23,7 +23,7 @@ import pathlib
 import sys
 import time
 
-from studies._cli import (CliError, Parser, check_out_dir, enable_compile_cache, positive_int, run_cli,
+from studies._cli import (OBJ_NAMES, CliError, Parser, check_out_dir, enable_compile_cache, positive_int, run_cli,
                           setup_host_devices)
 
 setup_host_devices()
@@ -51,7 +51,7 @@ def parse(argv):
                     help="append K realisations searched by gradient ascent from the K worst random samples "
                          "(exjax.falsify), reported apart from the random ones")
     ap.add_argument("--adversarial-objective", default="bucket",
-                    choices=("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "observer"),
+                    choices=OBJ_NAMES,
                     help="what the adversarial search maximises (containment: minimises the margin)")
     ap.add_argument("--adversarial-budget", type=positive_int, default=2000,
                     help="simulation-equivalents for the whole adversarial search")
