@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import pathlib
 import sys
+import time
 
 
 class CliError(Exception):
@@ -29,8 +32,6 @@ class Parser(argparse.ArgumentParser):
 def check_out_dir(path):
     """The output directory can be made and written: checked before any compute, so a bad
     --out is a one-line error (status 2), not a traceback after the run."""
-    import pathlib
-
     path = pathlib.Path(path)
     if path.exists() and not path.is_dir():
         raise CliError(f"--out {path} exists and is not a directory")
@@ -41,6 +42,101 @@ def check_out_dir(path):
         probe.unlink()
     except OSError as e:
         raise CliError(f"--out {path} cannot be written: {e.strerror or e}") from None
+
+
+def add_out_options(ap, study, resume=False):
+    """--out and --force, with the never-overwrite-silently policy of ``output_dir``."""
+    ap.add_argument("--out", type=pathlib.Path, default=None,
+                    help=f"output directory; default: a new reports/{study}/<date>-<time>-<tag>/, with "
+                         f"reports/{study}/latest pointing to the last finished run")
+    ap.add_argument("--force", action="store_true", help="write into an existing non-empty --out (overwrites)")
+
+
+def output_dir(args, study, tag="run"):
+    """Where a run writes, checked before any compute.
+
+    Runs never overwrite silently: without --out each run gets its own directory under
+    reports/STUDY/ (``mark_latest`` points reports/STUDY/latest at it when it is done); an
+    explicit --out that exists and holds files needs --force (or --resume, where the study
+    has it: then --out defaults to reports/STUDY/latest)."""
+    resume = getattr(args, "resume", False)
+    if args.out is None and resume:
+        latest = pathlib.Path("reports") / study / "latest"
+        if not latest.exists():
+            raise CliError(f"--resume without --out: no {latest} to resume")
+        args.out = latest.resolve()
+    if args.out is None:
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in tag)
+        base = pathlib.Path("reports") / study / f"{stamp}-{safe}"
+        out, k = base, 1
+        while out.exists():
+            k += 1
+            out = base.with_name(f"{base.name}-{k}")
+        args.out = out
+    elif args.out.is_dir() and any(args.out.iterdir()) and not (args.force or resume):
+        raise CliError(f"--out {args.out} is not empty: pass --force to overwrite it"
+                       + (" or --resume to continue its run" if hasattr(args, "resume") else "")
+                       + ", or leave --out out for a new directory")
+    check_out_dir(args.out)
+    return args.out
+
+
+def mark_latest(out, study):
+    """reports/STUDY/latest -> out, where out lies in reports/STUDY (a finished default run)."""
+    root = pathlib.Path("reports") / study
+    out = pathlib.Path(out)
+    if out.resolve().parent != root.resolve():
+        return
+    link = root / "latest"
+    tmp = root / ".latest.tmp"
+    try:
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        tmp.symlink_to(out.name, target_is_directory=True)
+        tmp.replace(link)
+    except OSError:  # no symlinks here (some file systems): say where the run is instead
+        (root / "LATEST").write_text(out.name + "\n")
+
+
+class Progress:
+    """Progress of long work on stderr: a tqdm bar on a terminal, plain lines otherwise
+    (logs, CI, pipes), at most one per ``every`` seconds and always the last."""
+
+    def __init__(self, total, desc, unit="sample", every=5.0):
+        self.total, self.desc, self.unit, self.every = total, desc, unit, every
+        self.n, self._last = 0, -math.inf
+        self._t0 = time.perf_counter()
+        self._bar = None
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
+
+    def update(self, k=1, note=""):
+        self.n += k
+        if self._bar is not None:
+            self._bar.update(k)
+            if note:
+                self._bar.set_postfix_str(note, refresh=False)
+            return
+        now = time.perf_counter()
+        if now - self._last >= self.every or self.n >= self.total:
+            self._last = now
+            rate = self.n / max(now - self._t0, 1e-9)
+            print(f"[{self.desc}] {self.n}/{self.total} {self.unit}s, {rate:.3g} {self.unit}s/s"
+                  + (f", {note}" if note else ""), file=sys.stderr, flush=True)
+
+    def write(self, line):
+        """A line of its own (a finished run, say), above the bar on a terminal."""
+        if self._bar is not None:
+            self._bar.write(line, file=sys.stderr)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    def close(self):
+        if self._bar is not None:
+            self._bar.close()
 
 
 def positive_int(text):

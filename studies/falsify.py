@@ -2,14 +2,16 @@
 
     python -m studies.falsify [--config FILE.toml] [--gains gains.json]
         [--objective bucket ...] [--method gradient cmaes random] [--budget 2000]
-        [--runs 10] [--seed 0] [--baseline DIR] [--out reports/falsify]
+        [--runs 10] [--seed 0] [--baseline DIR] [--out DIR [--force]]
 
 Each (objective, method) pair runs ``--runs`` seeded searches of ``--budget``
 simulation-equivalents each (exjax.falsify). Writes DIR/summary.json (a list
 ``results``), DIR/best_<objective>_<method>.npz (the worst realisation found, re-run
 in a fresh forward simulation) and DIR/report.html. ``--baseline`` names a
 ``studies.worst_case`` output of the same configuration, whose random samples give
-``random_best_10000``. Run time: about 20 s per run of 2000 on the two-rate loop here.
+``random_best_10000``. Run time: about 20 s per run of 2000 on the two-rate loop here, so
+the defaults (one objective, three methods, 10 runs) take about 10-15 minutes. Without --out
+each run writes a new reports/falsify/<date>-<time>-<tag>/ (latest: the last).
 """
 from __future__ import annotations
 
@@ -19,8 +21,8 @@ import pathlib
 import sys
 import time
 
-from studies._cli import (OBJ_NAMES, CliError, Parser, check_out_dir, enable_compile_cache, positive_int, run_cli,
-                          setup_host_devices)
+from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, enable_compile_cache, mark_latest,
+                          output_dir, positive_int, run_cli, setup_host_devices)
 
 setup_host_devices()
 
@@ -68,7 +70,7 @@ def parse(argv):
                          "0: start from the nominal realisation, starts differing in step size")
     ap.add_argument("--full-budget", action="store_true",
                     help="keep searching after a run has falsified (default: a falsified run stops there)")
-    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/falsify"), help="output directory")
+    add_out_options(ap, "falsify")
     return ap.parse_args(argv)
 
 
@@ -114,8 +116,11 @@ def main(argv=None):
 
     cfg = load_config(args.config, None, args.gains)
     baseline = load_baseline(args.baseline, cfg) if args.baseline else None
-    check_out_dir(args.out)
+    output_dir(args, "falsify", f"{args.config.stem if args.config else 'default'}-{'-'.join(args.objective)}")
     jax.config.update("jax_enable_x64", True)
+    from exjax import provenance
+
+    args.provenance = provenance.collect("studies.falsify", argv, args.config, args.seed)
     enable_compile_cache()
     from exjax import falsify as fz
     from exjax import simulate as sim
@@ -142,14 +147,22 @@ def main(argv=None):
 
 def search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces):
     """Every (objective, method) entry in turn, appended to ``results`` as it finishes."""
+    progress = Progress(len(args.objective) * len(args.method) * args.runs, "falsify", unit="run", every=0.0)
+    try:
+        _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces, progress)
+    finally:
+        progress.close()
+
+
+def _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces, progress):
     for oname in args.objective:
         obj = fz.OBJECTIVES[oname]
         grad_cost = None
         if "gradient" in args.method:
             t0 = time.perf_counter()
             grad_cost = ev.measure_grad_cost(obj)
-            print(f"[falsify] {oname}: gradient costs {grad_cost:.1f} simulations "
-                  f"({time.perf_counter() - t0:.0f} s to compile and measure)", file=sys.stderr, flush=True)
+            progress.write(f"[falsify] {oname}: gradient costs {grad_cost:.1f} simulations "
+                           f"({time.perf_counter() - t0:.0f} s to compile and measure)")
         for method in args.method:
             runs = []
             for r in range(args.runs):
@@ -160,8 +173,8 @@ def search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces):
                 fals = "" if obj.falsified is None else (
                     f", falsified after {res.sims_to_falsify:.0f}" if res.sims_to_falsify is not None else
                     ", not falsified")
-                print(f"[falsify] {oname} / {method} run {r + 1}/{args.runs}: {res.best_value:.6g} {obj.unit}"
-                      f"{fals} ({res.sims_used:.0f} sims, {res.wall_s:.1f} s)", file=sys.stderr, flush=True)
+                progress.update(1, f"{oname} / {method} run {r + 1}/{args.runs}: {res.best_value:.6g} {obj.unit}"
+                                   f"{fals} ({res.sims_used:.0f} sims, {res.wall_s:.1f} s)")
             results.append(summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, replay_fn,
                                            baseline, traces))
 
@@ -171,7 +184,7 @@ def write_outputs(args, cfg, ev, results, traces, t_start, interrupted):
 
     import numpy as np
 
-    summary = dict(interrupted=interrupted, config=json.loads(json.dumps(dataclasses.asdict(cfg))),
+    summary = dict(provenance=getattr(args, "provenance", None), interrupted=interrupted, config=json.loads(json.dumps(dataclasses.asdict(cfg))),
                    config_file=str(args.config) if args.config else None, seed=args.seed,
                    budget=args.budget, runs=args.runs, results=results,
                    device=f"{len(jax.devices())} x {jax.devices()[0].device_kind} ({jax.devices()[0].platform})",
@@ -185,6 +198,7 @@ def write_outputs(args, cfg, ev, results, traces, t_start, interrupted):
     for e in results:
         print(f"[falsify] {e['objective']} / {e['method']}: best {e['best']:.6g} {e['unit']}, "
               f"random_best_10000 {e['random_best_10000']}, falsified in {e['falsified_runs']}/{e['runs']} runs")
+    mark_latest(args.out, "falsify")
     print(f"[falsify] report: {args.out / 'report.html'} ({time.perf_counter() - t_start:.0f} s)")
 
 

@@ -135,7 +135,7 @@ def write_report(out_dir: pathlib.Path):
                      "-" if e["median_sims_to_falsify"] is None else f"{e['median_sims_to_falsify']:.0f}",
                      "-" if rb is None else f"{rb:.4g}", "-" if ratio is None else f"{ratio:.2f}",
                      e.get("reproduced"), e.get("npz_rerun_bitwise")])
-    intro = (f"<p>Configuration: {html.escape(str(s.get('config_file') or 'defaults'))}; {s['runs']} seeded runs "
+    intro = (f"<p>Configuration file: {html.escape(str(s.get('config_file') or 'defaults'))}; {s['runs']} seeded runs "
              f"per method, at most {s['budget']:.0f} simulation-equivalents each (a gradient evaluation counts its "
              f"measured time over a forward one). Device: {html.escape(s['device'])}. Every value is exact, from a "
              f"plain forward run; 'best' is re-simulated from the saved realisation. A falsified run stops there "
@@ -159,12 +159,40 @@ def write_report(out_dir: pathlib.Path):
                             f"{oname} / {best['method']}"):
                 body += fig_to_img(f)
         sections.append((f"Objective: {oname}", body))
-    (out_dir / "report.html").write_text(page("exjax: adversarial worst-case search", sections))
+    prov = dict(s.get("provenance") or {"note": "not recorded: this run predates the provenance block"})
+    (out_dir / "report.html").write_text(page("exjax: adversarial worst-case search", sections,
+                                              verdict=falsify_verdict(s), provenance=prov, config=cfg))
+
+
+def falsify_verdict(s):
+    """Falsified or not: the searches against every bound the guarantee claims."""
+    from exjax.report import GUARANTEE_MEANING, Verdict
+
+    fals = [e for e in s["results"] if e["objective"] in _falsifiable()]
+    hits = [e for e in fals if e["falsified_runs"]]
+    n_runs = sum(e["runs"] for e in fals)
+    if hits:
+        status = "violated"
+        head = "Guarantee FALSIFIED: " + "; ".join(f"{e['objective']} by {e['method']} in {e['falsified_runs']} of "
+                                                   f"{e['runs']} runs" for e in hits)
+    elif fals:
+        status, head = "held", (f"Not falsified: no bound broken in {n_runs} searched runs on "
+                                + ", ".join(sorted({e['objective'] for e in fals})))
+    else:
+        status, head = "info", "Worst cases searched (no objective of this run can falsify the guarantee)"
+    details = ["Searched realisations stay inside the assumed soil, noise and initial-state ranges; a search "
+               "that finds none is evidence, not proof: no scenario epsilon applies to them."]
+    for e in s["results"]:
+        if e["objective"] not in _falsifiable():
+            details.append(f"{e['objective']} / {e['method']}: worst {e['best']:.4g} {e['unit']}"
+                           + (f" (random baseline {e['random_best_10000']:.4g})" if e.get("random_best_10000")
+                              is not None else ""))
+    return Verdict(head, status, details, [], GUARANTEE_MEANING)
 
 
 def main(argv=None):
     ap = Parser(prog="python -m studies.falsify_report", description=__doc__.splitlines()[0])
-    ap.add_argument("dir", type=pathlib.Path)
+    ap.add_argument("dir", type=pathlib.Path, help="output folder of the run (holds summary.json)")
     args = ap.parse_args(argv)
     if not (args.dir / "summary.json").exists():
         raise CliError(f"no summary.json in {args.dir}")

@@ -2,7 +2,7 @@
 realised peak of the same quantity over random and adversarial samples (docs/estimator.md).
 
     python -m studies.ingredients [--config configs/two_rate.toml] [--samples 256]
-        [--adversarial 4] [--budget 1000] [--seed 21] [--out reports/ingredients]
+        [--adversarial 4] [--budget 1000] [--seed 21] [--out DIR [--force]] [--replot]
 
 Writes DIR/ingredients.json (the table), DIR/ingredients.npz (per-period arrays) and
 DIR/ingredients.png (one panel per joint). About 3 minutes on 2 CPU cores at the defaults.
@@ -17,7 +17,7 @@ import time
 
 import jax
 
-from studies._cli import CliError, Parser, check_out_dir, run_cli
+from studies._cli import CliError, Parser, add_out_options, mark_latest, output_dir, run_cli
 
 jax.config.update("jax_enable_x64", True)
 
@@ -45,7 +45,7 @@ def parse(argv):
     p.add_argument("--adversarial", type=nonneg_int, default=4, help="adversarial starts on the eta objective")
     p.add_argument("--budget", type=nonneg_int, default=1000, help="their budget in simulation-equivalents")
     p.add_argument("--seed", type=int, default=21, help="seed of the random samples")
-    p.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/ingredients"), help="output directory")
+    add_out_options(p, "ingredients")
     p.add_argument("--replot", action="store_true", help="only redraw DIR/ingredients.png from its saved arrays")
     return p.parse_args(argv)
 
@@ -76,6 +76,7 @@ def main(argv=None):
     if cfg.eta_method not in ("structured", "derived") or cfg.controller == "pd":
         raise CliError("ingredients are split for the structured and derived Omega_eta (two-rate, paper or ctc)")
     if args.replot:
+        args.out = args.out or pathlib.Path("reports/ingredients/latest")
         if not (args.out / "ingredients.npz").exists():
             raise CliError(f"{args.out / 'ingredients.npz'} is missing: nothing to redraw")
         replot(args.out, cfg)
@@ -83,8 +84,7 @@ def main(argv=None):
         return 0
     if args.samples == 0:
         raise CliError("--samples must be at least 1")
-    check_out_dir(args.out)
-    out_dir = args.out
+    out_dir = output_dir(args, "ingredients", f"{args.config.stem}-n{args.samples}-s{args.seed}")
     t0 = time.perf_counter()
     model = sim.build_model(cfg)
     spec = dataclasses.replace(sim.spec_of(cfg), diagnostics=True)
@@ -133,6 +133,7 @@ def main(argv=None):
              **{f"part_{k}": v for k, v in parts.items()}, **{f"random_{k}": v for k, v in real_r.items()},
              **({f"adversarial_{k}": v for k, v in real_a.items()} if real_a is not None else {}))
     plot(out_dir, bound, real_r, real_a, cfg)
+    mark_latest(out_dir, "ingredients")
     print(f"[ingredients] wrote {out_dir / 'ingredients.json'} ({summary['wall_s']:.0f} s)")
     return 0
 

@@ -12,6 +12,7 @@ import sys
 import numpy as np
 
 from exjax import disturbance as dist
+from exjax.report import PAPER_DEG
 from studies._cli import CliError, Parser, run_cli
 
 JOINTS = ("boom", "stick", "bucket")
@@ -253,6 +254,36 @@ OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", 
                       observer="inner observer's |Kp eps0 + Kv eps1| over its noise-only bound (1-1.3 s)")
 
 
+def objective_na(k, s):
+    """Why an objective means nothing for this run (None where it applies)."""
+    cfg = s["config"]
+    if k == "tube" and not s.get("tube"):
+        return "n/a (no a-priori tube)"
+    if k == "observer" and cfg["structure"] != "two_rate":
+        return "n/a (no inner observer)"
+    if k == "premise" and (cfg["eta_method"] not in ("derived", "structured") or cfg["controller"] == "pd"):
+        return f"n/a (the {cfg['eta_method']} Omega_eta states no such premises)"
+    if k in ("containment", "eta", "cost") and cfg["controller"] == "pd":
+        return "n/a (pd: no sets)"
+    return None
+
+
+def premise_applies(name, cfg):
+    """Whether a premise of assumption_masks is one of this configuration's (cfg: a dict)."""
+    sets_on = cfg["controller"] != "pd"
+    m = cfg["eta_method"]
+    if name in ("samples_payload_error_above_stated", "samples_accel_above_stated", "samples_mismatch_premise_failed",
+                "samples_payload_above_cap"):
+        return sets_on and m in ("derived", "structured")
+    if name == "samples_deeper_than_envelope":
+        return sets_on and m in ("envelope", "derived", "structured")
+    if name == "samples_observer_error_above_stated":
+        return sets_on and m == "structured"
+    if name == "samples_delta_a_above_bound":
+        return sets_on and cfg["structure"] == "two_rate" and m in ("derived", "structured")
+    return True
+
+
 def _objectives_table(s):
     """Random worst of every falsification objective, and the adversarial one beside it."""
     from exjax.report import table
@@ -260,6 +291,10 @@ def _objectives_table(s):
     adv = s.get("adversarial")
     rows, inter = [], []
     for k, v in s["objectives_random"].items():
+        na = objective_na(k, s)
+        if na:
+            rows.append([OBJECTIVE_TEXT.get(k, k), na, *([] if adv is None else ["-", "-"])])
+            continue
         w = None if adv is None else adv["worst"].get(k)
         ratio = "-" if (w is None or v in (None, 0) or k == "containment") else f"{w / v:.2f}"
         rows.append([OBJECTIVE_TEXT.get(k, k), "-" if v is None else f"{v:.4g}",
@@ -289,7 +324,7 @@ def _objectives_table(s):
     return text + table(rows, head)
 
 
-def _apriori_section(s):
+def _apriori_section(s, st):
     from exjax.report import table
 
     adv = s.get("adversarial", {}).get("worst", {})
@@ -298,27 +333,24 @@ def _apriori_section(s):
     for j in JOINTS:
         b = s["tracking_bound_apriori_deg"][j]
         worst = max(rand.get(j, 0.0), adv.get(j, 0.0) or 0.0)
-        rows.append([j, f"{b:.3g}", f"{rand.get(j, float('nan')):.3f}", f"{adv[j]:.3f}" if j in adv else "-",
-                     f"{b / worst:.1f}" if worst else "-",
-                     "-" if s["tracking_bound_deg"][j] is None else f'{s["tracking_bound_deg"][j]:.3f}',
-                     {"boom": 0.1, "stick": 0.2, "bucket": 1.0}[j]])
+        rows.append([j, bound_cell(b, st["tube"], "{:.3g}"), f"{rand.get(j, float('nan')):.3f}",
+                     f"{adv[j]:.3f}" if j in adv else "-", f"{b / worst:.1f}" if worst else "-",
+                     bound_cell(s["tracking_bound_deg"][j], st["set"]), PAPER_DEG[j]])
     t = s.get("tightness") or {}
     trows = [[k, *(f'{t[k][j]:.1f}' if t.get(k, {}).get(j) is not None else "-" for j in JOINTS),
               t.get("targets", {}).get(k, "-")]
              for k in ("eta_halfwidth_ratio", "eta_halfwidth_ratio_peak", "edot_halfwidth_ratio", "apriori_ratio")
              if k in t]
     c = s["cost"]
-    held = s["tube"]["samples_outside_tube"] == 0 if s.get("tube") else False
-    word = "held" if held else "VIOLATED"
+    word = st["tube"] or "-"
     return (table(rows, ["joint", "a-priori bound [deg]", "worst random, 1 ms [deg]", "worst adversarial [deg]",
                          "bound / worst", "posterior set bound, 0.1 s [deg]", "paper [deg]"])
-            + f"<p>The a-priori bound ({word} in every sample: samples outside the tube "
+            + f"<p>The a-priori bound ({word}; samples outside the tube "
               f"{s['tube']['samples_outside_tube'] if s.get('tube') else '-'}) is known before any sample runs: "
               "the largest |e| the tube allows over the dig, whatever the soil within its ranges and the noise within "
               "its bound, as long as the premises listed in the verdict hold (each is checked at every 1 ms substep). "
               "The posterior set bound is the e-extent of the information set after each measurement, at the "
-              "control steps only. 'Guarantee' on this page means these set-membership bounds, not the paper's "
-              "accuracy figures (last column).</p>"
+              "control steps only.</p>"
             + f"<p>Tightness ({t.get('sources', 'random')} samples): each bound over the worst found; a large ratio "
               "is a defect, whatever the verdict.</p>"
             + table(trows, ["ratio", *JOINTS, "target"])
@@ -355,143 +387,306 @@ def _ingredients_section(s, bnd, a, ok, fig_to_img, table):
               "python -m studies.ingredients splits the realised mismatch the same way.</p>")
 
 
+def bound_states(s):
+    """Per bound the page may draw: 'held', 'VIOLATED' or 'not claimed' (premises broken, or
+    no finite sample), None where the controller has none. A bound is drawn only where held."""
+    if s["controller"] == "pd":
+        return dict(set=None, cost=None, eta=None, tube=None)
+    adv = s.get("adversarial") or {}
+    claimed = s["guarantee_held"] or s.get("violations_found")
+    premise_broken = s.get("assumptions", {}).get("samples_any_broken", 0) > 0 or (
+        adv.get("assumptions", {}).get("samples_any_broken", 0) > 0)
+
+    def state(n_viol):
+        if n_viol:
+            return "VIOLATED"
+        if premise_broken or s["failed_samples"] or not claimed and not s["guarantee_held"]:
+            return "not claimed"
+        return "held"
+
+    tube = s.get("tube")
+    return dict(set=state(s["containment"]["violations"] + adv.get("containment_violations", 0)),
+                cost=state(s["cost"]["violations"] + adv.get("cost_violations", 0)),
+                eta=state(s["eta_bound"]["violations"] + adv.get("eta_violations", 0)),
+                tube=None if not tube else state(tube["samples_outside_tube"] + adv.get("tube_violations", 0)))
+
+
+def bound_cell(value, state, fmt="{:.3f}"):
+    """A table cell for a bound: the value where it held, else what became of it."""
+    if state is None or value is None:
+        return "-"
+    v = fmt.format(value)
+    return v if state == "held" else f"{state} ({v})"
+
+
+def page_verdict(s):
+    """The verdict box of the worst-case page."""
+    from exjax.report import GUARANTEE_MEANING, Verdict, paper_accuracy
+
+    adv = s.get("adversarial")
+    if s["controller"] == "pd":
+        status, head = "info", "No guarantee claimed: the pd controller has no information sets"
+    elif s["guarantee_held"]:
+        status, head = "held", "Guarantee held"
+    elif s.get("violations_found") or (adv and (adv.get("containment_violations") or adv.get("cost_violations")
+                                                or adv.get("eta_violations") or adv.get("tube_violations")
+                                                or adv.get("failed_samples"))):
+        status, head = "violated", "Guarantee NOT held: violations found"
+    else:
+        status, head = "unclaimed", "Guarantee not claimed: premises broken (no bound violated)"
+    text = s["verdict"]
+    if "; checked and inside their ranges: " in text:
+        text = text.split("; checked and inside their ranges: ")[0] + "."
+    worst = {j: s["tracking_error_deg"][j]["max"] for j in JOINTS}
+    searched = f" and {adv['k']} searched realisations" if adv else ""
+    details = [text,
+               f"{s['samples']} random samples (seed {s['seed']}, controller {s['controller']}, structure "
+               f"{s['structure']}){searched}; "
+               f"{s['failed_samples']} failed (NaN or diverged) samples: counted, marked in the plots, never dropped.",
+               paper_accuracy(worst, s["digging_error"]["max_cm"], "worst of the random samples at the control steps")]
+    if max(worst.values()) > 180:
+        details.append(f"Errors up to {max(worst.values()):.0f} deg: the arm was lost (the joints wound past half a "
+                       "turn); these are not tracking errors of a working loop.")
+    return Verdict(head, status, details, s.get("checked", []), GUARANTEE_MEANING)
+
+
+def _hist(ax, x, unit, label, paper=None, bound=None, bound_state=None, failed=0, log_x=None):
+    """A histogram with its axis labels, log bins where the values span decades, the paper's
+    threshold (green), a bound only where it held (red; else named in the legend as not
+    drawn) and the failed samples named."""
+    import matplotlib.ticker as mt
+
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    pos = x[x > 0]
+    if log_x is None:
+        log_x = pos.size > 1 and pos.max() / max(np.percentile(pos, 1), 1e-300) > 100
+    if x.size == 0:
+        ax.text(0.5, 0.5, "no finite sample", ha="center", transform=ax.transAxes)
+    elif log_x and pos.size:
+        lo, hi = np.log10(pos.min()), np.log10(pos.max())
+        ax.hist(pos, bins=np.logspace(lo, hi + 1e-9 + (hi == lo), 40))
+        ax.set_xscale("log")
+        ax.xaxis.set_major_locator(mt.LogLocator(numticks=6))
+    else:
+        ax.hist(x, bins=40)
+    if paper is not None:
+        ax.axvline(paper, color="tab:green", ls="--", label=f"paper: {paper:g} {unit}")
+    if bound is not None and bound_state == "held":
+        ax.axvline(bound, color="r", label=f"{label} {bound:.3g} {unit}")
+    elif bound is not None and bound_state is not None:
+        ax.plot([], [], " ", label=f"{label}: {bound_state}, not drawn")
+    if failed:
+        ax.plot([], [], " ", label=f"{failed} failed samples (not finite) not shown")
+    ax.set_ylabel("samples")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+
+
 def write_report(out_dir: pathlib.Path):
+    import datetime
+
     import matplotlib.pyplot as plt
 
-    from exjax.report import fig_to_img, page, table
+    from exjax.report import Section, fig_to_img, page, table
+    from exjax.tuning import TORQUE_LIMITS
 
     s = json.loads((out_dir / "summary.json").read_text())
     a = dict(np.load(out_dir / "samples.npz"))
     w = dict(np.load(out_dir / "worst.npz"))
     ok = a["finite"].astype(bool)
-    cls = "good" if s["guarantee_held"] else "bad"
-    sec = [("Verdict", f'<p class="{cls}">{s["verdict"]}</p><p>{s["samples"]} samples, controller '
-                       f'<b>{s["controller"]}</b>, structure <b>{s["structure"]}</b>, seed {s["seed"]}; '
-                       f'{s["failed_samples"]} failed (NaN or diverged) samples, counted and shown, never dropped; '
-                       f'{s["empty_sets"]} empty information sets (data contradicting the bounds).</p>'
-                       + table([["containment", s["containment"]["checks"], s["containment"]["violations"]],
-                                ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
-                                ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]],
-                                *([["|a - qdd| within the mismatch bound M (premise of the structured and derived Omega_eta)",
-                                    s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
-                                  if s["eta_bound"].get("method") in ("derived", "structured") else []),
-                                *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}", s["samples"], v]
-                                  for k, v in s.get("assumptions", {}).items()],
-                                ["containment while every earlier eta and all noise were in their bounds",
-                                 s["containment"]["steps_with_assumptions_held"],
-                                 s["containment"]["violations_while_assumptions_held"]],
-                                ["cost <= bound while the assumptions held", "-",
-                                 s["cost"]["violations_while_assumptions_held"]]],
-                               ["check", "checks", "violations"])
-                       + "<p>The last two rows test the set arithmetic itself: a violation there is a bug. "
-                         "Violations in the first rows with none in the last two mean a broken assumption "
-                         "(eta outside Omega_eta, or noise beyond its bound), which voids the guarantee.</p>")]
+    n_fail = int((~ok).sum())
+    st = bound_states(s)
+    checks = [["containment (true state in its set)", s["containment"]["checks"], s["containment"]["violations"]],
+              ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
+              ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]],
+              *([["|a - qdd| within the mismatch bound M (premise of the structured and derived Omega_eta)",
+                  s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
+                if s["eta_bound"].get("method") in ("derived", "structured") else []),
+              *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}", s["samples"], v]
+                for k, v in s.get("assumptions", {}).items() if premise_applies(k, s["config"])],
+              ["containment while every earlier eta and all noise were in their bounds",
+               s["containment"]["steps_with_assumptions_held"], s["containment"]["violations_while_assumptions_held"]],
+              ["cost <= bound while the assumptions held", "-", s["cost"]["violations_while_assumptions_held"]]]
+    sec = [Section("Checks", table(checks, ["check", "checks", "violations"]) + (
+        "<p>Every check here can fail: each compares a simulated quantity with a bound computed before the "
+        "sample ran. The last two rows test the set arithmetic itself: a violation there is a bug. Violations "
+        "in the first rows with none in the last two mean a broken premise (eta outside Omega_eta, or noise "
+        "beyond its bound), which voids the guarantee. Premises of other Omega_eta methods than this run's are not "
+        "listed. "
+        f"{s['empty_sets']} empty information sets (data contradicting the bounds).</p>"))]
     bnd = dict(np.load(out_dir / "bounds.npz")) if (out_dir / "bounds.npz").exists() else {}
     if s.get("tracking_bound_apriori_deg"):
-        sec.append(("The a-priori guarantee against the worst found", _apriori_section(s)))
+        sec.append(Section("The a-priori guarantee against the worst found", (_apriori_section(s, st))))
     if s.get("omega_eta_ingredients") and "part_total" in bnd:
-        sec.append(("Where Omega_eta's width comes from", _ingredients_section(s, bnd, a, ok, fig_to_img, table)))
+        sec.append(Section("Where Omega_eta's width comes from",
+                           (_ingredients_section(s, bnd, a, ok, fig_to_img, table))))
     rows = [[j, f'{s["tracking_error_deg"][j]["max"]:.3f}', f'{s["tracking_error_deg"][j]["p99"]:.3f}',
-             f'{s["tracking_error_deg"][j]["mean"]:.3f}',
-             "-" if s["tracking_bound_deg"][j] is None else f'{s["tracking_bound_deg"][j]:.3f}',
-             {"boom": 0.1, "stick": 0.2, "bucket": 1.0}[j]] for j in JOINTS]
-    sec.append(("Tracking error at the control steps against the posterior set bound",
-                table(rows, ["joint", "max [deg]", "p99 [deg]", "mean [deg]", "set bound [deg]", "paper [deg]"])
-                + "<p>Errors and the set bound (the largest e-extent of the information sets) at the 0.1 s control "
-                  "steps. The set bound is a posterior bound at those instants only, not a bound on the error "
-                  "between them (see the plant-rate objectives below).</p>"
-                + f'<p>Digging error: max {s["digging_error"]["max_cm"]:.2f} cm = {s["digging_error"]["max_percent"]:.1f} % '
-                  f'of the 0.34 m cut (paper: below 1.2 cm, 3.5 %).</p>'))
+             f'{s["tracking_error_deg"][j]["mean"]:.3f}', bound_cell(s["tracking_bound_deg"][j], st["set"]),
+             PAPER_DEG[j]] for j in JOINTS]
+    dig = s["digging_error"]
+    sec.append(Section("Tracking error at the control steps against the posterior set bound", table(
+        rows, ["joint", "max [deg]", "p99 [deg]", "mean [deg]", "set bound [deg]", "paper [deg]"]) + (
+        "<p>Errors and the set bound (the largest e-extent of the information sets) at the 0.1 s control "
+        "steps, over the finite samples. The set bound is a posterior bound at those instants only, not a bound on "
+        "the error between them (see the plant-rate objectives below); it is shown as a number only where it "
+        "held.</p>"
+        f"<p>Digging error: max {dig['max_cm']:.2f} cm = {dig['max_percent']:.1f} % of the 0.34 m cut "
+        "(paper: below 1.2 cm, 3.5 %).</p>")))
     if "objectives_random" in s:
-        sec.append(("Objectives at the plant's rate", _objectives_table(s)))
+        sec.append(Section("Objectives at the plant's rate", (_objectives_table(s))))
+    lim = np.asarray(s["config"].get("torque_limit", [float("inf")] * 3), float)
+    trows = [[j, f'{s["peak_torque_kNm"][j]:.0f}', f"{TORQUE_LIMITS[i] / 1e3:.0f}",
+              f'{s["peak_torque_kNm"][j] / (TORQUE_LIMITS[i] / 1e3):.2f}',
+              "off" if not np.isfinite(lim[i]) else f"{lim[i] / 1e3:.0f}"] for i, j in enumerate(JOINTS)]
+    fig, ax = plt.subplots(figsize=(7, 2.8))
+    pk = a["peak_tau"][ok] / 1e3
+    log_tau = pk.size > 0 and pk.min() > 0 and pk.max() / pk.min() > 30
+    bins = np.logspace(np.log10(pk.min()), np.log10(pk.max()) + 1e-9, 60) if log_tau else 40
+    for i, j in enumerate(JOINTS):
+        _ = ax.hist(pk[:, i], bins=bins, alpha=0.6, label=j, color=f"C{i}")
+        ax.axvline(TORQUE_LIMITS[i] / 1e3, color=f"C{i}", ls="--", lw=1)
+    if log_tau:
+        ax.set_xscale("log")
+    ax.set_xlabel("per-sample peak |tau| [kN m] (dashed: A22 reference limit)"), ax.set_ylabel("samples")
+    ax.legend(fontsize=7)
+    sec.append(Section("Peak torques against the limits", table(
+        trows, ["joint", "peak |tau| [kN m]", "reference limit, A22 [kN m]", "peak / limit",
+                "limit enforced in the loop [kN m]"]) + fig_to_img(fig, "peak torques") + (
+        "<p>The reference limits are docs/assumptions.md A22 (a 20 t excavator's cylinder forces times their "
+        "levers), used by the tuner's penalty; the loop saturates torque only where the configuration's "
+        "torque_limit is set. A ratio above 1 is a torque no such machine delivers.</p>")))
     fig, axs = plt.subplots(1, 3, figsize=(11, 3))
     for i, j in enumerate(JOINTS):
-        axs[i].hist(np.rad2deg(a["max_e"][ok, i]), bins=40)
-        if s["tracking_bound_deg"][j] is not None:
-            axs[i].axvline(s["tracking_bound_deg"][j], color="r", label="set bound (control steps)")
-        axs[i].set_title(f"{j}: per-sample max |e| [deg]"), axs[i].legend(fontsize=7)
-    sec.append(("Distributions", fig_to_img(fig)))
+        _hist(axs[i], np.rad2deg(a["max_e"][ok, i]), "deg", "set bound", paper=PAPER_DEG[j],
+              bound=s["tracking_bound_deg"][j], bound_state=st["set"], failed=n_fail)
+        axs[i].set_title(j), axs[i].set_xlabel("per-sample max |e| at the control steps [deg]")
+    fig.tight_layout()
+    sec.append(Section("Distributions", fig_to_img(fig, "error histograms")))
     fig, axs = plt.subplots(1, 2, figsize=(10, 3))
     if s["cost"]["max_realised_over_bound"] is not None:
-        axs[0].hist(a["max_cost_ratio"][ok], bins=40)
-        axs[0].axvline(1.0, color="r")
-    axs[0].set_title("max realised cost / guaranteed bound")
-    axs[1].hist(100 * a["max_tip_err"][ok], bins=40)
-    axs[1].set_title("digging error [cm]")
-    sec.append(("Cost and digging error", fig_to_img(fig)))
+        _hist(axs[0], a["max_cost_ratio"][ok], "", "bound (ratio 1)", bound=1.0, bound_state=st["cost"],
+              failed=n_fail, log_x=True)
+    else:
+        axs[0].text(0.5, 0.5, "no cost bound (pd)", ha="center", transform=axs[0].transAxes)
+    axs[0].set_xlabel("per-sample max realised cost / guaranteed bound")
+    _hist(axs[1], 100 * a["max_tip_err"][ok], "cm", "", paper=1.2, failed=n_fail)
+    axs[1].set_xlabel("per-sample max digging (tip-path) error [cm]")
+    fig.tight_layout()
+    sec.append(Section("Cost and digging error", fig_to_img(fig, "cost and digging histograms")))
     fig, axs = plt.subplots(1, 2, figsize=(10, 3))
-    axs[0].scatter(a["kc_mean"][ok] / 1e3, np.rad2deg(a["max_e"][ok, 2]), s=3)
-    axs[0].set_xlabel("mean k_c along the cut [kN/m^2]"), axs[0].set_ylabel("bucket max |e| [deg]")
-    axs[1].scatter(a["rho_mean"][ok], np.rad2deg(a["max_e"][ok, 2]), s=3)
-    axs[1].set_xlabel("mean rho_s [kg/m^3]")
+    eb = np.rad2deg(a["max_e"][:, 2])
+    top = float(np.nanmax(eb[ok])) if ok.any() else 1.0
+    for k, (key, xl, sc) in enumerate((("kc_mean", "mean k_c along the cut [kN/m^2]", 1e-3),
+                                       ("rho_mean", "mean rho_s along the cut [kg/m^3]", 1.0))):
+        axs[k].scatter(a[key][ok] * sc, eb[ok], s=3, label="finite samples")
+        if n_fail:
+            axs[k].scatter(a[key][~ok] * sc, np.full(n_fail, top), marker="x", color="r", s=12,
+                           label=f"failed ({n_fail}), drawn at the top")
+        axs[k].set_xlabel(xl), axs[k].set_ylabel("bucket max |e| [deg]")
+        axs[k].legend(fontsize=7)
     corr = [float(np.corrcoef(a[k][ok], a["max_e"][ok, 2])[0, 1]) if ok.sum() > 2 else float("nan")
             for k in ("kc_mean", "rho_mean")]
-    sec.append(("What drives the worst cases", fig_to_img(fig) +
-                f"<p>Correlation with the bucket's max error: mean k_c {corr[0]:+.2f}, mean rho_s {corr[1]:+.2f}.</p>"))
+    fig.tight_layout()
+    sec.append(Section("What drives the worst cases", fig_to_img(fig, "drivers") + (
+        f"<p>Correlation with the bucket's max error (finite samples): mean k_c {corr[0]:+.2f}, mean rho_s "
+        f"{corr[1]:+.2f}.</p>")))
     t = w["t"]
     fig, axs = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
     for i, j in enumerate(JOINTS):
         axs[i].plot(t, np.rad2deg(w["e"][:, i]), label="true e")
-        axs[i].plot(t, np.rad2deg(w["track_bound"][:, i]), "r--", lw=0.8, label="set extent")
-        axs[i].plot(t, -np.rad2deg(w["track_bound"][:, i]), "r--", lw=0.8)
-        axs[i].set_ylabel(f"{j} [deg]")
+        if st["set"] == "held":
+            axs[i].plot(t, np.rad2deg(w["track_bound"][:, i]), "r--", lw=0.8, label="set extent (held)")
+            axs[i].plot(t, -np.rad2deg(w["track_bound"][:, i]), "r--", lw=0.8)
+        axs[i].set_ylabel(f"{j} e [deg]")
+    axs[-1].set_xlabel("time t [s]")
     axs[0].legend(fontsize=7), axs[0].set_title(f"worst sample #{int(w['worst_index'])} (bucket error)")
-    sec.append(("Worst sample: traces", fig_to_img(fig)))
+    sec.append(Section("Worst sample: traces", fig_to_img(fig, "worst sample traces")))
     if "tube_e" in bnd and "e_sub" in w and np.all(np.isfinite(bnd["tube_e"])) and bnd["tube_e"].max() > 0:
         fig, axs = plt.subplots(3, 1, figsize=(8, 6.5), sharex=True)
         es = np.abs(w["e_sub"]).reshape(-1, 3)
         ts = np.arange(es.shape[0]) * (t[1] - t[0]) / w["e_sub"].shape[1]
         for i, j in enumerate(JOINTS):
             axs[i].semilogy(ts, np.rad2deg(es[:, i]) + 1e-6, lw=0.6, label="|e| at 1 ms, worst sample")
-            axs[i].semilogy(ts, np.rad2deg(bnd["tube_e"][: es.shape[0], i]), "k", lw=1.2, label="a-priori tube")
-            axs[i].semilogy(t, np.rad2deg(w["track_bound"][:, i]), "r.", ms=3, label="posterior set bound (0.1 s)")
-            axs[i].set_ylabel(f"{j} [deg]")
+            tube_label = "a-priori tube" + ("" if st["tube"] == "held" else f" ({st['tube']})")
+            axs[i].semilogy(ts, np.rad2deg(bnd["tube_e"][: es.shape[0], i]), "k", lw=1.2, label=tube_label)
+            if st["set"] == "held":
+                axs[i].semilogy(t, np.rad2deg(w["track_bound"][:, i]), "r.", ms=3, label="posterior set bound (0.1 s)")
+            axs[i].set_ylabel(f"{j} |e| [deg]")
             axs[i].set_ylim(1e-3, None)
         axs[0].legend(fontsize=7, ncol=3)
         axs[-1].set_xlabel("time t [s]")
-        sec.append(("Worst sample against the a-priori tube (log scale)", fig_to_img(fig)))
+        sec.append(Section("Worst sample against the a-priori tube (log scale)", fig_to_img(fig, "tube")))
     if np.isfinite(w["set_support"]).all():
-        from exjax import sets
-
-        k = int(np.nanargmax(np.abs(w["e"][:, 2])))
-        tmpl = sets.Template(w["normals"], w["vertex_maps"])
-        fig, axs = plt.subplots(1, 3, figsize=(11, 3))
-        for i, j in enumerate(JOINTS):
-            v = np.asarray(sets.vertices(tmpl, w["set_support"][k, i]))
-            v = np.vstack([v, v[:1]])
-            axs[i].plot(np.rad2deg(v[:, 0]), np.rad2deg(v[:, 1]), label="Omega_r")
-            axs[i].plot(np.rad2deg(w["e"][k, i]), np.rad2deg(w["e_dot"][k, i]), "rx", label="true state")
-            axs[i].set_title(f"{j}, t = {t[k]:.1f} s", fontsize=9)
-            axs[i].set_xlabel("e [deg]"), axs[i].set_ylabel("e_dot [deg/s]")
-            axs[i].ticklabel_format(useOffset=False)
-            axs[i].locator_params(nbins=4)
-            if "tube_e" in bnd and np.isfinite(bnd["tube_e"]).all() and bnd["tube_e"].max() > 0:
-                ns = w["e_sub"].shape[1] if "e_sub" in w else 1
-                axs[i].set_title(f"{j}, t = {t[k]:.1f} s; a-priori tube (beyond this view):\n"
-                                 f"|e| <= {np.rad2deg(bnd['tube_e'][k * ns, i]):.3g} deg, "
-                                 f"|e_dot| <= {np.rad2deg(bnd['tube_edot'][k * ns, i]):.3g} deg/s", fontsize=7)
-        axs[0].legend(fontsize=7)
-        fig.tight_layout()
-        sec.append(("Worst sample: information sets against the true state (cf. paper Fig. 7)", fig_to_img(fig)
-                    + "<p>Omega_r: the posterior information set (after the measurement at this control step) "
-                      "in the (e, e_dot) plane of each joint; the cross is the true state.</p>"))
+        sec.append(Section("Worst sample: information sets against the true state (cf. paper Fig. 7)",
+                           (_fig7(w, bnd, t, fig_to_img))))
     sc = s["scenario"]
-    sec.append(("Scenario reading", table([[s["samples"], sc["beta"], f'{sc["epsilon"]:.3g}'],
-                                           [s["samples"], sc["beta_6"], f'{sc["epsilon_6"]:.3g}']],
-                                          ["N", "beta", "eps"])
-                + "<p>With no violation in N independent samples, P(violation) &gt; eps has confidence at most beta. "
-                  "The set bounds are the guarantee, valid while eta and the noise stay inside their bounds.</p>"))
-    sec.append(("Configuration", "<pre>" + json.dumps(s["config"], indent=1) + "</pre>"))
+    if s["guarantee_held"]:
+        scen = table([[s["samples"], sc["beta"], f'{sc["epsilon"]:.3g}'], [s["samples"], sc["beta_6"],
+                                                                           f'{sc["epsilon_6"]:.3g}']],
+                     ["N", "beta", "eps"]) + (
+            "<p>With no violation in N independent samples, P(violation) &gt; eps has confidence at most beta. "
+            "The set bounds are the guarantee, valid while the premises of the verdict hold.</p>")
+    else:
+        scen = ("<p>Not applicable: the scenario reading needs N samples with no violation, no failed "
+                      "sample and every premise held; this run has not.</p>")
+    sec.append(Section("Scenario reading", scen))
     tm = s["timing"]
-    sec.append(("Timing", table([[tm["device"], f'{tm["compile_s"]:.1f}', f'{tm["run_s"]:.1f}',
-                                  f'{tm["samples_per_s"]:.0f}', f'{(tm["total_s"] or 0):.1f}']],
-                                ["device", "compile [s]", "run [s]", "samples/s", "total [s]"])))
-    (out_dir / "report.html").write_text(page("exjax worst-case analysis", sec))
+    total = tm.get("analysis_s", tm.get("total_s")) or 0.0
+    sec.append(Section("Timing", table([[tm["device"], f'{tm["compile_s"]:.1f}', f'{tm["run_s"]:.1f}',
+                                         f'{tm["samples_per_s"]:.0f}', f"{total:.1f}"]],
+                                       ["device", "compile [s]", "run [s]", "samples/s",
+                                        "start to summary [s] (the console's 'analysis')"])))
+    prov = dict(s.get("provenance") or {"note": "not recorded: this run predates the provenance block"})
+    prov["page_generated"] = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    html_text = page("exjax worst-case analysis", sec, verdict=page_verdict(s), provenance=prov, config=s["config"])
+    (out_dir / "report.html").write_text(html_text)
+
+
+def _fig7(w, bnd, t, fig_to_img):
+    """Paper Fig. 7: each joint's posterior set at the bucket's worst step, the true state marked,
+    and said in words when it lies outside."""
+    import matplotlib.pyplot as plt
+
+    from exjax import sets
+
+    k = int(np.nanargmax(np.abs(w["e"][:, 2])))
+    tmpl = sets.Template(w["normals"], w["vertex_maps"])
+    fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
+    outside = []
+    has_tube = "tube_e" in bnd and np.isfinite(bnd["tube_e"]).all() and bnd["tube_e"].max() > 0
+    for i, j in enumerate(JOINTS):
+        v = np.asarray(sets.vertices(tmpl, w["set_support"][k, i]))
+        v = np.vstack([v, v[:1]])
+        axs[i].plot(np.rad2deg(v[:, 0]), np.rad2deg(v[:, 1]), label="Omega_r (posterior set)")
+        axs[i].plot(np.rad2deg(w["e"][k, i]), np.rad2deg(w["e_dot"][k, i]), "rx", label="true state")
+        out = "margin" in w and np.isfinite(w["margin"][k, i]) and w["margin"][k, i] < 0
+        if out:
+            outside.append(j)
+        title = f"{j}, t = {t[k]:.1f} s" + (": true state OUTSIDE its set" if out else "")
+        if has_tube:
+            ns = w["e_sub"].shape[1] if "e_sub" in w else 1
+            title += (f"\na-priori tube (beyond this view):\n|e| <= {np.rad2deg(bnd['tube_e'][k * ns, i]):.3g} deg, "
+                      f"|e_dot| <= {np.rad2deg(bnd['tube_edot'][k * ns, i]):.3g} deg/s")
+        axs[i].set_title(title, fontsize=8, color="r" if out else "k")
+        axs[i].set_xlabel("e [deg]"), axs[i].set_ylabel("e_dot [deg/s]")
+        axs[i].ticklabel_format(useOffset=False)
+        axs[i].locator_params(nbins=4)
+    axs[0].legend(fontsize=7)
+    fig.tight_layout()
+    words = (f'<p class="bad">The true state lies outside its information set at this step for: '
+             f'{", ".join(outside)}.</p>' if outside else
+             "<p>The true state lies inside its information set at this step for every joint.</p>")
+    return (fig_to_img(fig, "information sets") + words
+            + "<p>Omega_r: the posterior information set of each joint, the set of (e, e_dot) consistent with "
+              "every measurement so far and the bounds on noise and disturbance (after the measurement at this "
+              "control step), an R-function set drawn through its template vertices; the cross is the true "
+              "state.</p>")
 
 
 def main(argv=None):
     ap = Parser(prog="python -m studies.report", description=__doc__.splitlines()[0])
-    ap.add_argument("dir", type=pathlib.Path)
+    ap.add_argument("dir", type=pathlib.Path, help="output folder of the run (holds summary.json)")
     args = ap.parse_args(argv)
     for f in ("summary.json", "samples.npz", "worst.npz"):
         if not (args.dir / f).exists():

@@ -1,22 +1,24 @@
 """The paper's configuration, side by side with the paper's numbers, and what moves them.
 
-    python -m studies.reproduce_paper [--samples 16] [--out reports/reproduce_paper]
+    python -m studies.reproduce_paper [--samples 16] [--out DIR [--force]]
 
 For each controller variant (paper, ctc, pd) in both loop structures (single-rate, the
 paper read literally; two-rate, CTC at 1 ms) a batch of sampled digs; then the
 two-rate paper controller with one assumption changed at a time (bucket width,
 friction, centre of mass, inner-loop rate). Figures 6, 7 (the information sets at
-t = 4 s against the true state, drawn from their R-functions) and 8 of the paper.
+t = 4 s against the true state, drawn from their R-functions) and 8 of the paper. The
+defaults take about 3-4 minutes here (16 rollouts of each of 16 configurations, each
+compiled). Without --out each run writes a new reports/reproduce_paper/<date>-<time>-<tag>/.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
-import pathlib
 import sys
 import time
 
-from studies._cli import Parser, enable_compile_cache, positive_int, run_cli, setup_host_devices
+from studies._cli import (Parser, add_out_options, enable_compile_cache, mark_latest, output_dir, positive_int, run_cli,
+                          setup_host_devices)
 
 setup_host_devices()
 
@@ -32,7 +34,7 @@ from exjax import montecarlo as mc  # noqa: E402
 from exjax import sets  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
 from exjax.config import TWO_RATE, Config  # noqa: E402
-from exjax.report import fig_to_img, page, table  # noqa: E402
+from exjax.report import GUARANTEE_MEANING, Verdict, fig_to_img, page, paper_accuracy, table  # noqa: E402
 
 JOINTS = ("boom", "stick", "bucket")
 PAPER = dict(boom=0.1, stick=0.2, bucket=1.0, dig_cm=1.2, dig_pct=3.5)
@@ -85,6 +87,23 @@ def headline(cfg, out):
                 eta_v=int((~out["w_in"]).sum()) if sets_on else None)
 
 
+def reproduce_verdict(results, n):
+    """Whether the paper's numbers are reproduced: its controller, read literally and two-rate."""
+    details = []
+    met = False
+    for name in ("paper, single", "paper, two_rate"):
+        h = results[name]
+        line = paper_accuracy(dict(zip(JOINTS, map(float, h["e"]))), float(h["dig_cm"]),
+                              f"{name.replace('_', '-')}, worst of {n} digs")
+        met |= "NOT met" not in line
+        viol = sum(h[k] or 0 for k in ("contain_v", "cost_v", "eta_v"))
+        details.append(line + f" {h['failed']} failed digs, {viol} violated set checks.")
+    head = ("The paper's accuracy is reproduced" if met else
+            "The paper's accuracy is NOT reproduced by its controller, read literally or two-rate")
+    details.append("The configuration table below is the two-rate one; each row of the tables states its change.")
+    return Verdict(head, "held" if met else "violated", details, [], GUARANTEE_MEANING)
+
+
 def fmt_row(name, h):
     v = lambda x: "-" if x is None else x  # noqa: E731
     return [name, *(f"{x:.3g}" for x in h["e"]), f"{h['dig_cm']:.3g}", f"{h['dig_pct']:.3g}", h["failed"],
@@ -133,10 +152,14 @@ def fig7(model, out, t_s=4.0):
 
 def main(argv=None):
     ap = Parser(prog="python -m studies.reproduce_paper", description=__doc__.splitlines()[0])
-    ap.add_argument("--samples", type=positive_int, default=16)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/reproduce_paper"))
+    ap.add_argument("--samples", type=positive_int, default=16, help="sampled digs per configuration")
+    ap.add_argument("--seed", type=int, default=0, help="sample i is a function of (seed, i) alone")
+    add_out_options(ap, "reproduce_paper")
     args = ap.parse_args(argv)
+    output_dir(args, "reproduce_paper", f"n{args.samples}-s{args.seed}")
+    from exjax import provenance
+
+    prov = provenance.collect("studies.reproduce_paper", argv, None, args.seed)
     enable_compile_cache()
     t0 = time.perf_counter()
     rows, results, figs = [], {}, []
@@ -161,7 +184,6 @@ def main(argv=None):
         results["sensitivity: " + name] = h
         print(f"[reproduce_paper] {name}: max |e| {np.round(h['e'], 3)} deg, digging {h['dig_cm']:.2f} cm",
               file=sys.stderr, flush=True)
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(
         {k: {kk: (vv.tolist() if isinstance(vv, np.ndarray) else vv) for kk, vv in v.items()} for k, v in results.items()},
         indent=1))
@@ -175,7 +197,10 @@ def main(argv=None):
     ] + figs
     sections.append(("Run", f"<p>{time.perf_counter() - t0:.0f} s on {len(jax.devices())} x "
                             f"{jax.devices()[0].device_kind}.</p>"))
-    (args.out / "index.html").write_text(page("exjax: reproducing Gurko et al. (2015)", sections))
+    (args.out / "index.html").write_text(page("exjax: reproducing Gurko et al. (2015)", sections,
+                                              verdict=reproduce_verdict(results, args.samples), provenance=prov,
+                                              config=dataclasses.asdict(Config(**TWO_RATE))))
+    mark_latest(args.out, "reproduce_paper")
     print(f"wrote {args.out / 'index.html'}")
     return 0
 

@@ -12,7 +12,6 @@ delta_a as one rollout. Reported: area(ours) / area(exact) and the e-widths, per
 from __future__ import annotations
 
 import json
-import pathlib
 import sys
 
 import jax
@@ -27,7 +26,7 @@ from exjax import control as ctl  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
 from exjax.config import TWO_RATE, Config  # noqa: E402
-from studies._cli import CliError, Parser, positive_int, run_cli  # noqa: E402
+from studies._cli import CliError, Parser, add_out_options, mark_latest, output_dir, positive_int, run_cli  # noqa: E402
 
 
 def hull_points(points):
@@ -50,12 +49,13 @@ def bang_bang_points(b_s, ts, lo, hi, n_switch=200):
 
 def main(argv=None):
     ap = Parser(prog="python -m studies.tightness", description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=positive_int, default=30)
-    ap.add_argument("--structure", choices=("single", "two_rate"), default="two_rate")
-    ap.add_argument("--joint", type=int, choices=(0, 1, 2), default=2)
+    ap.add_argument("--steps", type=positive_int, default=30, help="control steps compared")
+    ap.add_argument("--structure", choices=("single", "two_rate"), default="two_rate", help="loop structure")
+    ap.add_argument("--joint", type=int, choices=(0, 1, 2), default=2, help="joint (0 boom, 1 stick, 2 bucket)")
     ap.add_argument("--n-dirs", type=positive_int, default=32, help="template directions (multiple of 4)")
-    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/tightness"))
+    add_out_options(ap, "tightness")
     args = ap.parse_args(argv)
+    output_dir(args, "tightness", f"{args.structure}-joint{args.joint}-dirs{args.n_dirs}")
     kw = TWO_RATE if args.structure == "two_rate" else {}
     cfg = Config(**{**kw, "n_dirs": args.n_dirs})
     try:
@@ -98,8 +98,8 @@ def main(argv=None):
                    width_e_ratio_max=float(max(r["width_e_ours"] / r["width_e_exact"] for r in rows)),
                    width_edot_ratio_max=float(max(r["width_edot_ours"] / r["width_edot_exact"] for r in rows)),
                    rows=rows)
-    args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"tightness_{args.structure}_joint{j}_dirs{args.n_dirs}.json").write_text(json.dumps(summary, indent=1))
+    mark_latest(args.out, "tightness")
     print(json.dumps({k: v for k, v in summary.items() if k != "rows"}))
     return 0
 

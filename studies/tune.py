@@ -1,7 +1,7 @@
 """Tune K_p, K_v, P and R by gradient descent through the closed loop, then validate.
 
     python -m studies.tune [--train-samples 16] [--iters 60] [--seed 0]
-        [--optimizer adam:0.03] [--val-samples 1000] [--config FILE.toml] [--out reports/tune]
+        [--optimizer adam:0.03] [--val-samples 1000] [--config FILE.toml] [--out DIR [--force]]
 
 Writes DIR/gains.json (accepted by ``python -m studies.worst_case --gains``),
 DIR/history.json and DIR/report.html. Training samples come from --seed, validation
@@ -15,7 +15,8 @@ import pathlib
 import sys
 import time
 
-from studies._cli import CliError, Parser, enable_compile_cache, positive_int, run_cli, setup_host_devices
+from studies._cli import (CliError, Parser, Progress, add_out_options, enable_compile_cache, mark_latest, output_dir,
+                          positive_int, run_cli, setup_host_devices)
 
 setup_host_devices()
 
@@ -65,14 +66,15 @@ def validate(model, cfg, gains, n, seed, chunk=500):
 def main(argv=None):
     ap = Parser(prog="python -m studies.tune", description=__doc__.splitlines()[0]
                 + " The defaults take about 7 minutes on a 2-core CPU (README).")
-    ap.add_argument("--train-samples", type=positive_int, default=16)
-    ap.add_argument("--iters", type=positive_int, default=60)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train-samples", type=positive_int, default=16, help="samples in the training batch")
+    ap.add_argument("--iters", type=positive_int, default=60, help="optimiser iterations")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (validation: seed + 1000)")
     ap.add_argument("--optimizer", default="adam:0.03", help="optax optimizer NAME:LR (adam, sgd, adamw, lion)")
-    ap.add_argument("--val-samples", type=positive_int, default=1000)
+    ap.add_argument("--val-samples", type=positive_int, default=1000, help="fresh validation samples per gain set")
     ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML of exjax.Config keys (default two-rate)")
-    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/tune"))
+    add_out_options(ap, "tune")
     args = ap.parse_args(argv)
+    output_dir(args, "tune", f"{args.config.stem if args.config else 'two_rate'}-s{args.seed}")
     optimizer, opt_name = parse_optimizer(args.optimizer)
     jax.config.update("jax_enable_x64", True)
     enable_compile_cache()
@@ -98,20 +100,21 @@ def main(argv=None):
     opt_state = init(params)
     history = []
     best = (np.inf, params)
+    progress = Progress(args.iters, "tune", unit="iteration", every=10.0)
     for it in range(args.iters):
         t1 = time.perf_counter()
         new, opt_state, terms, gnorm = step(params, opt_state, batch)
         terms = {k: float(v) for k, v in terms.items()}
         finite = all(np.isfinite(list(terms.values()))) and np.isfinite(float(gnorm))
         history.append(dict(iter=it, grad_norm=float(gnorm), seconds=time.perf_counter() - t1, **terms))
-        print(f"[tune] {it + 1}/{args.iters} loss {terms['loss']:.4g} |grad| {float(gnorm):.3g}", file=sys.stderr,
-              flush=True)
+        progress.update(1, f"loss {terms['loss']:.4g} |grad| {float(gnorm):.3g}")
         if not finite:
             print("[tune] non-finite loss or gradient: stopping, keeping the best gains so far", file=sys.stderr)
             break
         if terms["loss"] < best[0]:
             best = (terms["loss"], params)  # the loss reported is that of `params`, before the update
         params = new
+    progress.close()
     train_s = time.perf_counter() - t0
     tuned = tu.gains_from_params(best[1])
     args.out.mkdir(parents=True, exist_ok=True)
@@ -128,12 +131,16 @@ def main(argv=None):
         print(f"[tune] validation {name}: max {np.round(rows[name]['max_deg'], 3)} deg", file=sys.stderr, flush=True)
     from exjax.montecarlo import scenario_epsilon
 
-    summary = dict(train_samples=args.train_samples, iters=args.iters, optimizer=opt_name, seed=args.seed,
+    from exjax import provenance
+
+    summary = dict(provenance=provenance.collect("studies.tune", argv, args.config, args.seed),
+                   config=dataclasses.asdict(cfg), train_samples=args.train_samples, iters=args.iters, optimizer=opt_name, seed=args.seed,
                    validation_seed=val_seed, train_s=train_s, validation=rows,
                    epsilon_beta_1e3=scenario_epsilon(args.val_samples, 1e-3),
                    start=tu.gains_to_json(model.gains), tuned=tu.gains_to_json(tuned))
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     write_report(args.out, summary, history)
+    mark_latest(args.out, "tune")
     print(f"[tune] wrote {args.out / 'gains.json'} and {args.out / 'report.html'} ({train_s:.0f} s training)")
     return 0
 
@@ -145,7 +152,10 @@ def write_report(out, summary, history):
 
     fig, axs = plt.subplots(1, 2, figsize=(10, 3))
     axs[0].plot([h["loss"] for h in history]), axs[0].set_title("objective"), axs[0].set_xlabel("iteration")
+    axs[0].set_ylabel("training loss [-]")
     axs[1].semilogy([h["grad_norm"] for h in history]), axs[1].set_title("gradient norm")
+    axs[1].set_xlabel("iteration"), axs[1].set_ylabel("|gradient| [-]")
+    fig.tight_layout()
     g_rows = [[k, ", ".join(f"{v:.4g}" for v in summary["start"][k]), ", ".join(f"{v:.4g}" for v in summary["tuned"][k])]
               for k in summary["start"]]
     v_rows = []
@@ -163,7 +173,31 @@ def write_report(out, summary, history):
                 ("Validation on fresh samples", f"<p>Seed {summary['validation_seed']}, never used in training; "
                  f"errors in degrees; eps at beta = 1e-3: {summary['epsilon_beta_1e3']:.3g}.</p>"
                  + table(v_rows, head))]
-    (out / "report.html").write_text(page("exjax gain tuning", sections))
+    (out / "report.html").write_text(page("exjax gain tuning", sections, verdict=tune_verdict(summary),
+                                          provenance=summary.get("provenance"), config=summary.get("config")))
+
+
+def tune_verdict(summary):
+    """The tuning page's verdict: the tuned gains on fresh samples, guarantee and accuracy."""
+    from exjax.report import GUARANTEE_MEANING, Verdict, paper_accuracy
+
+    r = summary["validation"]["tuned gains"]
+    n_viol = r["containment_violations"] + r["cost_violations"] + r["eta_violations"] + r.get("mismatch_violations", 0)
+    worst = dict(zip(("boom", "stick", "bucket"), r["max_deg"]))
+    if r["failed"] or n_viol:
+        status, head = "violated", (f"Tuned gains: guarantee NOT held on {r['samples']} fresh samples "
+                                    f"({n_viol} violated checks, {r['failed']} failed samples)")
+    else:
+        status, head = "held", f"Tuned gains: no violation on {r['samples']} fresh validation samples"
+    start = summary["validation"].get("start (config) gains")
+    details = [paper_accuracy(worst, r["dig_max_cm"], "tuned gains, worst of the validation samples")]
+    if start:
+        details.append("Against the start gains: max |e| " + " / ".join(f"{a:.3g} -> {b:.3g}" for a, b in
+                                                                         zip(start["max_deg"], r["max_deg"]))
+                       + f" deg, digging {start['dig_max_cm']:.3g} -> {r['dig_max_cm']:.3g} cm.")
+    details.append("Validation checks containment, cost and eta at every control step and |a - qdd| <= M at "
+                   "every substep; python -m studies.worst_case --gains DIR/gains.json checks every premise.")
+    return Verdict(head, status, details, [], GUARANTEE_MEANING)
 
 
 if __name__ == "__main__":

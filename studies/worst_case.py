@@ -1,8 +1,12 @@
 """Batch Monte-Carlo robustness analysis: does the controller keep its guarantees?
 
     python -m studies.worst_case [--samples 10000] [--seed 0] [--controller paper|ctc|pd]
-        [--config FILE.toml] [--out reports/worst_case] [--chunk 250]
+        [--config FILE.toml] [--out DIR [--force]] [--chunk 250]
         [--dtype float64|float32] [--resume] [--adversarial K]
+
+Without --out each run writes a new reports/worst_case/<date>-<time>-<tag>/ and
+reports/worst_case/latest points to the last finished one; an existing non-empty --out
+needs --force (or --resume).
 
 Writes DIR/summary.json, DIR/samples.npz (per-sample worst figures and the
 uncertainty behind them), DIR/worst.npz (traces of the worst sample) and
@@ -23,8 +27,8 @@ import pathlib
 import sys
 import time
 
-from studies._cli import (OBJ_NAMES, CliError, Parser, check_out_dir, enable_compile_cache, positive_int, run_cli,
-                          setup_host_devices)
+from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, enable_compile_cache, mark_latest,
+                          output_dir, positive_int, run_cli, setup_host_devices)
 
 setup_host_devices()
 
@@ -38,15 +42,15 @@ def parse(argv):
     ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default=None,
                     help="controller variant; %(default)s: the config's own ('paper' unless it says otherwise)")
     ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML file of exjax.Config keys")
-    ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("reports/worst_case"),
-                    help="output directory (summary.json, samples.npz, worst.npz, report.html)")
+    add_out_options(ap, "worst_case")
     ap.add_argument("--chunk", type=positive_int, default=250,
                     help="samples per compiled batch (250: fastest here of 100-4000, measured; README)")
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64",
                     help="floating-point type of the whole loop")
     ap.add_argument("--gains", type=pathlib.Path, default=None,
                     help="gains.json written by studies.tune (replaces kp, kv, p11, p12, p22, r)")
-    ap.add_argument("--resume", action="store_true", help="keep finished chunks of an interrupted run")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep finished chunks of an interrupted run in --out (default: reports/worst_case/latest)")
     ap.add_argument("--adversarial", type=nonneg_int, default=0, metavar="K",
                     help="append K realisations searched by gradient ascent from the K worst random samples "
                          "(exjax.falsify), reported apart from the random ones")
@@ -115,6 +119,12 @@ def config_hash(cfg, args):
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def run_tag(args, cfg):
+    """The default output folder's tag: config, controller, N, seed."""
+    name = args.config.stem if args.config else "default"
+    return f"{name}-{cfg.controller}-n{args.samples}-s{args.seed}"
+
+
 def main(argv=None):
     args = parse(argv)
     t_start = time.perf_counter()
@@ -128,8 +138,10 @@ def main(argv=None):
     cfg = load_config(args.config, args.controller, args.gains)
     if args.adversarial and cfg.controller == "pd" and args.adversarial_objective in ("containment", "cost"):
         raise CliError("the pd controller has no information sets: no containment or cost objective to search")
-    out_dir = args.out
-    check_out_dir(out_dir)
+    out_dir = output_dir(args, "worst_case", run_tag(args, cfg))
+    from exjax import provenance
+
+    prov = provenance.collect("studies.worst_case", argv, args.config, args.seed)
     chunk_dir = out_dir / "chunks"
     h = config_hash(cfg, args)
     meta_path = chunk_dir / "meta.json"
@@ -169,6 +181,8 @@ def main(argv=None):
     print(f"[worst_case] batch of {runner.padded} compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
     starts = list(range(0, n, chunk))
     done = ran = 0
+    progress = Progress(n, "worst_case")
+    failed = [0]
     t_run = time.perf_counter()
     pending = None  # the chunk in flight: the next one is dispatched before it is saved
 
@@ -186,9 +200,8 @@ def main(argv=None):
         tmp.replace(path)
         done += s1 - s0
         ran += s1 - s0
-        rate = ran / max(time.perf_counter() - t_run, 1e-9)
-        print(f"[worst_case] {done}/{n} samples ({ci + 1}/{len(starts)} chunks), "
-              f"{rate:.0f} samples/s", file=sys.stderr, flush=True)
+        failed[0] += int((~res["finite"].astype(bool)).sum())
+        progress.update(s1 - s0, f"chunk {ci + 1}/{len(starts)}, {failed[0]} failed so far")
 
     try:
         for ci, s0 in enumerate(starts):
@@ -196,6 +209,7 @@ def main(argv=None):
             path = chunk_dir / f"chunk_{s0:08d}_{s1:08d}.npz"
             if path.exists():
                 done += s1 - s0
+                progress.update(s1 - s0, "kept from the interrupted run")
                 continue
             job = (ci, s0, s1, path, runner.dispatch(s0, s1))
             if pending is not None:
@@ -204,8 +218,10 @@ def main(argv=None):
         if pending is not None:
             finish(pending)
     except KeyboardInterrupt:
-        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun with --resume", file=sys.stderr)
+        progress.close()
+        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun with --resume --out {out_dir}", file=sys.stderr)
         return 130
+    progress.close()
     run_s = time.perf_counter() - t_run  # the chunk loop's wall time, saving included
 
     parts = [dict(np.load(f)) for f in sorted(chunk_dir.glob("chunk_*.npz"))]
@@ -235,6 +251,7 @@ def main(argv=None):
     from studies.report import intersample_counts, summarise, write_report
 
     summary = summarise(arrays, cfg, args, model, timing, stepmax)
+    summary["provenance"] = prov
     out_dir.mkdir(parents=True, exist_ok=True)
     from exjax import falsify as fz
 
@@ -313,15 +330,17 @@ def main(argv=None):
     np.savez(out_dir / "samples.npz", **arrays)
     np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.eta_lo),
              eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), vertex_maps=np.asarray(model.vertex_maps), **trace)
-    summary["timing"]["total_s"] = time.perf_counter() - t_start
+    summary["timing"]["analysis_s"] = time.perf_counter() - t_start  # start to summary, what the report shows
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     t_report = time.perf_counter()
     write_report(out_dir)
     summary["timing"]["report_s"] = time.perf_counter() - t_report
     summary["timing"]["total_s"] = time.perf_counter() - t_start
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    v = summary["verdict"]
-    print(f"[worst_case] {v}; report: {out_dir / 'report.html'} ({summary['timing']['total_s']:.1f} s)")
+    mark_latest(out_dir, "worst_case")
+    tm = summary["timing"]
+    print(f"[worst_case] {summary['verdict']}; report: {out_dir / 'report.html'} (analysis {tm['analysis_s']:.1f} s "
+          f"+ report {tm['report_s']:.1f} s)")
     return 0
 
 

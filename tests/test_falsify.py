@@ -24,6 +24,7 @@ def short():
     return cfg, model, spec
 
 
+@pytest.mark.slow
 def test_sampler_makes_the_realisation_the_loop_consumes(short):
     cfg, model, spec = short
     s = mc.sample_one(model, cfg, jax.random.key(0), 3, spec)
@@ -37,6 +38,7 @@ def test_sampler_makes_the_realisation_the_loop_consumes(short):
     assert not np.array_equal(s.noise, other.noise)
 
 
+@pytest.mark.slow
 def test_saved_realisation_reruns_bit_for_bit(short, tmp_path):
     cfg, model, spec = short
     s = mc.sample_one(model, cfg, jax.random.key(1), 0, spec)
@@ -54,6 +56,7 @@ def test_saved_realisation_reruns_bit_for_bit(short, tmp_path):
     assert float(jnp.max(jnp.abs(u.noise))) <= 1.0
 
 
+@pytest.mark.slow
 def test_objective_gradients_match_finite_differences(short):
     cfg, model, spec = short
     mid, half = fz.box(cfg, model, spec)
@@ -101,6 +104,7 @@ class _Recording(fz.Evaluator):
         return super().grad(objective, u)
 
 
+@pytest.mark.slow
 def test_every_searched_realisation_stays_in_its_ranges(short):
     cfg, model, spec = short
     ev = _Recording(model, cfg, spec, batch=4, starts=2)
@@ -147,6 +151,7 @@ def test_gradient_attains_the_observer_l1_bound_and_beats_random():
     assert r.best_value < 0.8 * bound and g.best_value > r.best_value
 
 
+@pytest.mark.slow
 def test_saved_boundary_realisation_stays_within_round_off():
     """A finding of the adversarial search (README): on configs/two_rate.toml the gradient
     drove the containment margin to -8.2e-13 at t = 0 (boom), with the angle noise at

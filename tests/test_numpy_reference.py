@@ -3,12 +3,14 @@ over the approach and the start of the cut (the literal loop later diverges, whi
 amplifies round-off)."""
 import jax
 import numpy as np
+import pytest
 from conftest import make_batch
 
 from benchmarks.numpy_baseline import numpy_rollout
 from exjax import simulate as sim
 
 
+@pytest.mark.slow
 def test_numpy_loop_agrees_with_jax_rollout(model, spec):
     s = jax.tree_util.tree_map(lambda a: a[0], make_batch(model, 1, seed=7))
     out = {k: np.asarray(v) for k, v in jax.jit(sim.rollout, static_argnums=2)(model, s, spec).items()}

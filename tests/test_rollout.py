@@ -19,6 +19,7 @@ def two_rate():
     return sim.build_model(cfg), sim.spec_of(cfg)
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop_of_single_rollouts(two_rate, batched_rollout):
     # The two-rate loop tracks (the literal 10 Hz loop loses the arm, and a diverging run
     # amplifies round-off differences between fused batched and single programs); even the
@@ -35,15 +36,15 @@ def test_vmap_equals_loop_of_single_rollouts(two_rate, batched_rollout):
 
 
 def test_rollout_outputs_and_no_recompile(model, spec, batched_rollout):
-    b1 = make_batch(model, 3, seed=2)
+    b1 = make_batch(model, 8, seed=2)  # 8: the batch shape test_soundness_implication_literal_config reuses
     out = as_np(batched_rollout(model, b1, spec))
     n = spec.n_steps
-    assert out["q"].shape == (3, n, 3) and out["tip"].shape == (3, n, 2)
+    assert out["q"].shape == (8, n, 3) and out["tip"].shape == (8, n, 2)
     for key in ("q_des", "q_meas", "tau", "tau_load", "depth", "payload", "tip_err", "cost", "cost_bound",
                 "contained", "eta_in", "delta_a", "set_support"):
         assert key in out
     size = batched_rollout._cache_size()
-    b2 = make_batch(model, 3, seed=3, kc_range=(120000.0, 130000.0))  # new soil values
+    b2 = make_batch(model, 8, seed=3, kc_range=(120000.0, 130000.0))  # new soil values
     batched_rollout(model, b2, spec)
     assert batched_rollout._cache_size() == size
     # the measurement noise stays inside its bound (the literal loop may diverge to NaN)
@@ -88,6 +89,7 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     assert (~bad["contained"]).sum() > 0
 
 
+@pytest.mark.slow
 def test_plant_step_convergence():
     """10 ms RK4 substeps against 1 ms, same controller samples (PD, no noise).
 

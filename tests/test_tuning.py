@@ -31,6 +31,7 @@ def test_gains_parametrisation_round_trip(model):
         np.testing.assert_allclose(getattr(g, k), getattr(model.gains, k), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences(cfg, model, short):
     spec, batch = short
     p = tu.params_from_gains(model.gains)
@@ -49,6 +50,7 @@ def test_gradient_matches_finite_differences(cfg, model, short):
         np.testing.assert_allclose(float(ad), float(fd), rtol=2e-3)
 
 
+@pytest.mark.slow
 def test_few_iterations_lower_the_objective(cfg, model, short):
     spec, batch = short
     opt = optax.adam(0.05)
@@ -62,6 +64,7 @@ def test_few_iterations_lower_the_objective(cfg, model, short):
     assert losses[-1] < losses[0], losses
 
 
+@pytest.mark.slow
 def test_gains_file_round_trips_into_worst_case(tmp_path, model):
     g = tu.gains_to_json(dataclasses.replace(model.gains, kp=model.gains.kp * 2.0))
     f = tmp_path / "gains.json"

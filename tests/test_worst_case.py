@@ -19,9 +19,18 @@ def run(args):
 
 @pytest.fixture(scope="module")
 def four(tmp_path_factory):
-    d = tmp_path_factory.mktemp("wc4")
-    assert run(["--samples", 4, "--chunk", 4, "--out", d, "--seed", 3]) == 0
-    return d
+    """The literal configuration, 4 samples, run as a new user runs it: no --out, from a
+    fresh folder (test_default_out_is_a_new_folder_each_run runs a second one there)."""
+    import os
+
+    home = tmp_path_factory.mktemp("wc4")
+    cwd = os.getcwd()
+    os.chdir(home)
+    try:
+        assert run(["--samples", 4, "--chunk", 4, "--seed", 3]) == 0
+    finally:
+        os.chdir(cwd)
+    return (home / "reports" / "worst_case" / "latest").resolve()
 
 
 def test_summary_keys_and_values(four):
@@ -54,6 +63,7 @@ def test_report_self_contained_html(four):
     assert run_cli(report.main, [str(four)]) == 0
 
 
+@pytest.mark.slow
 def test_chunking_gives_the_same_samples_and_summary(tmp_path):
     # The two-rate loop tracks; the literal 10 Hz loop diverges, and a diverging run
     # amplifies the round-off differences between batch shapes.
@@ -165,6 +175,7 @@ def test_shipped_two_rate_config_is_the_documented_default():
     assert cfg == two_rate_config()
 
 
+@pytest.mark.slow
 def test_falsify_and_adversarial_command_lines(four, tmp_path):
     """studies.falsify against a worst_case baseline of the same configuration, and
     worst_case --adversarial: summaries, saved realisations that re-run, ranges kept."""
@@ -199,3 +210,79 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
     assert sa["adversarial"]["steps"] >= 1 and "warning" not in sa["adversarial"]  # really searched
     assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (2, 3)
     assert "adversarial" in (adv / "report.html").read_text()
+
+
+def test_report_in_a_real_browser(four):
+    """The page as a reader meets it in headless Chromium: every image decodes, the console
+    shows no error, and the verdict box is on the first screen (1280 x 900)."""
+    from studies import _browser
+
+    try:
+        with _browser.browser(1280, 900) as drv:
+            f = _browser.inspect(drv, four / "report.html")
+    except _browser.BrowserUnavailable as e:
+        pytest.skip(f"no headless Chromium here: {e}")
+    assert len(f["images"]) >= 4
+    assert all(i["complete"] and i["width"] > 0 for i in f["images"]), f["images"]
+    assert f["console_errors"] == []
+    assert f["verdict_visible"] and 0 <= f["verdict_top"] < f["viewport_height"]
+    s = json.loads((four / "summary.json").read_text())
+    assert f["verdict_headline"].startswith("Guarantee held" if s["guarantee_held"] else "Guarantee NOT held")
+
+
+def test_report_frame_provenance_and_configuration(four):
+    """Verdict first, a bound shown only where it held, provenance and the configuration
+    table with units."""
+    s = json.loads((four / "summary.json").read_text())
+    p = s["provenance"]
+    assert p["command"].startswith("python -m studies.worst_case") and p["seed"] == 3
+    assert {"date", "exjax_version", "git_commit", "jax_version", "devices"} <= set(p)
+    text = (four / "report.html").read_text()
+    assert text.index('id="verdict"') < text.index("<h2>")  # the verdict before any section
+    assert 'id="provenance"' in text and 'id="configuration"' in text
+    assert "<td><code>kc_range</code></td><td>117600, 245000</td><td>N/m^2</td>" in text
+    if s["containment"]["violations"]:  # the set bound is named violated, not shown as a bound
+        assert "VIOLATED (" in text
+
+
+def test_every_config_field_has_a_topic_and_unit():
+    import dataclasses
+
+    from exjax.config import FIELD_INFO, Config
+
+    assert set(FIELD_INFO) == {f.name for f in dataclasses.fields(Config)}
+    assert all(len(v) == 3 and v[0] and v[2] for v in FIELD_INFO.values())
+
+
+def test_non_empty_out_needs_force(four, capsys):
+    """An existing non-empty --out is refused before any compute; nothing in it changes."""
+    before = {f.name: f.stat().st_mtime_ns for f in four.iterdir()}
+    assert run(["--samples", 4, "--out", four]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --out") and "--force" in err and "\n" not in err
+    assert {f.name: f.stat().st_mtime_ns for f in four.iterdir()} == before
+
+
+def test_default_out_is_a_new_folder_each_run(four, monkeypatch):
+    """Without --out, two runs write two folders under reports/worst_case and latest points
+    to the second: nothing is overwritten."""
+    root = four.parent
+    monkeypatch.chdir(root.parents[1])
+    first = (four / "summary.json").read_text()
+    assert run(["--samples", 4, "--chunk", 4, "--seed", 3]) == 0
+    assert (four / "summary.json").read_text() == first
+    runs = sorted(p for p in root.iterdir() if p.name != "latest")
+    assert len(runs) == 2 and all((r / "report.html").exists() for r in runs)
+    assert all(r.name.endswith("default-paper-n4-s3") or "default-paper-n4-s3-" in r.name for r in runs)
+    assert (root / "latest").resolve() == runs[-1].resolve()  # names sort by start time, then -2
+
+
+def test_progress_is_plain_lines_off_a_terminal(capsys):
+    from studies._cli import Progress
+
+    p = Progress(3, "demo", every=0.0)
+    for _ in range(3):
+        p.update(1, "note")
+    p.close()
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("[demo] 3/3 samples") and "\r" not in "".join(lines) and len(lines) == 3
