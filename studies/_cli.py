@@ -124,7 +124,8 @@ class Progress:
         if now - self._last >= self.every or self.n >= self.total:
             self._last = now
             rate = self.n / max(now - self._t0, 1e-9)
-            print(f"[{self.desc}] {self.n}/{self.total} {self.unit}s, {rate:.3g} {self.unit}s/s"
+            speed = f"{rate:.3g} {self.unit}s/s" if rate >= 1 else f"{1 / rate:.3g} s per {self.unit}"
+            print(f"[{self.desc}] {self.n}/{self.total} {self.unit}s, {speed}"
                   + (f", {note}" if note else ""), file=sys.stderr, flush=True)
 
     def write(self, line):

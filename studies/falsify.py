@@ -51,8 +51,12 @@ def fraction(text):
 
 
 def parse(argv):
-    ap = Parser(prog="python -m studies.falsify", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML file of exjax.Config keys")
+    ap = Parser(prog="python -m studies.falsify", description=__doc__.splitlines()[0],
+                epilog="Run time here: about 20-30 s per run of 2000 simulation-equivalents on the two-rate loop; "
+                       "the defaults (one objective, three methods, 10 runs each) take about 10-15 minutes.")
+    ap.add_argument("--config", type=pathlib.Path, default=None,
+                    help="TOML file of exjax.Config keys on top of Config's defaults; default: the two-rate "
+                         "configuration (exjax.config.TWO_RATE), as studies.worst_case")
     ap.add_argument("--gains", type=pathlib.Path, default=None, help="gains.json written by studies.tune")
     ap.add_argument("--objective", nargs="+", choices=OBJ_NAMES, default=["bucket"], help="objectives to search")
     ap.add_argument("--method", nargs="+", choices=("gradient", "cmaes", "random"),
@@ -114,7 +118,9 @@ def main(argv=None):
     t_start = time.perf_counter()
     from studies.worst_case import load_config
 
-    cfg = load_config(args.config, None, args.gains)
+    from exjax.config import TWO_RATE
+
+    cfg = load_config(args.config, None, args.gains, base=None if args.config else TWO_RATE)
     baseline = load_baseline(args.baseline, cfg) if args.baseline else None
     output_dir(args, "falsify", f"{args.config.stem if args.config else 'default'}-{'-'.join(args.objective)}")
     jax.config.update("jax_enable_x64", True)

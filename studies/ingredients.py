@@ -38,7 +38,8 @@ MATCH = dict(soil="m_soil_peak", friction="m_fric_peak", payload_state="m_rest_p
 def parse(argv):
     from studies.worst_case import nonneg_int
 
-    p = Parser(prog="python -m studies.ingredients", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="python -m studies.ingredients", description=__doc__.split("\n\n")[0],
+               epilog="Run time here at the defaults: about 3 minutes.")
     p.add_argument("--config", type=pathlib.Path, default=pathlib.Path("configs/two_rate.toml"),
                    help="TOML config (structured or derived Omega_eta)")
     p.add_argument("--samples", type=nonneg_int, default=256, help="random samples")

@@ -1,6 +1,6 @@
 """One dig with mid-range soil and noise: the pictures of the paper's Figures 3-6 and 8.
 
-    python -m studies.nominal [--out DIR [--force]] [--structure single|two_rate]
+    python -m studies.nominal [--out DIR [--force]] [--structure two_rate|single]
 
 Without --out each run writes a new reports/nominal/<date>-<time>-<tag>/ (latest: the last).
 """
@@ -111,7 +111,7 @@ def summary_rows(out):
 def main(argv=None):
     ap = Parser(prog="python -m studies.nominal", description=__doc__.splitlines()[0])
     add_out_options(ap, "nominal")
-    ap.add_argument("--structure", choices=("single", "two_rate"), default="single",
+    ap.add_argument("--structure", choices=("single", "two_rate"), default="two_rate",
                     help="single: everything at Ts; two_rate: computed torque at 1 ms")
     ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default="paper", help="controller variant")
     args = ap.parse_args(argv)

@@ -151,7 +151,8 @@ def fig7(model, out, t_s=4.0):
 
 
 def main(argv=None):
-    ap = Parser(prog="python -m studies.reproduce_paper", description=__doc__.splitlines()[0])
+    ap = Parser(prog="python -m studies.reproduce_paper", description=__doc__.splitlines()[0],
+                epilog="Run time here at the defaults: about 4 minutes (16 configurations, each compiled).")
     ap.add_argument("--samples", type=positive_int, default=16, help="sampled digs per configuration")
     ap.add_argument("--seed", type=int, default=0, help="sample i is a function of (seed, i) alone")
     add_out_options(ap, "reproduce_paper")

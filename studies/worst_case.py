@@ -1,5 +1,10 @@
 """Batch Monte-Carlo robustness analysis: does the controller keep its guarantees?
 
+Without --config it analyses the two-rate configuration (exjax.config.TWO_RATE:
+computed torque at 1 ms, estimator and delta_a at 0.1 s, the structured Omega_eta), the
+one whose guarantee the project claims; ``--config configs/literal.toml`` is the paper
+read literally, which loses the arm.
+
     python -m studies.worst_case [--samples 10000] [--seed 0] [--controller paper|ctc|pd]
         [--config FILE.toml] [--out DIR [--force]] [--chunk 250]
         [--dtype float64|float32] [--resume] [--adversarial K]
@@ -36,12 +41,17 @@ import jax  # noqa: E402
 
 
 def parse(argv):
-    ap = Parser(prog="python -m studies.worst_case", description=__doc__.splitlines()[0])
+    ap = Parser(prog="python -m studies.worst_case", description=__doc__.splitlines()[0],
+                epilog="Run time here at the defaults (two-rate, N = 10000): about 2 minutes; with "
+                       "--config configs/literal.toml about 30 s (README, Timings).")
     ap.add_argument("--samples", type=positive_int, default=10000, help="number of Monte-Carlo samples N")
     ap.add_argument("--seed", type=int, default=0, help="sample i is a function of (seed, i) alone")
     ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default=None,
                     help="controller variant; %(default)s: the config's own ('paper' unless it says otherwise)")
-    ap.add_argument("--config", type=pathlib.Path, default=None, help="TOML file of exjax.Config keys")
+    ap.add_argument("--config", type=pathlib.Path, default=None,
+                    help="TOML file of exjax.Config keys on top of Config's defaults (the paper read literally: "
+                         "configs/literal.toml); default: the two-rate configuration, exjax.config.TWO_RATE "
+                         "(= configs/two_rate.toml)")
     add_out_options(ap, "worst_case")
     ap.add_argument("--chunk", type=positive_int, default=250,
                     help="samples per compiled batch (250: fastest here of 100-4000, measured; README)")
@@ -114,6 +124,13 @@ def load_config(config_path=None, controller=None, gains_path=None, base=None):
     return cfg
 
 
+def resolve_config(args):
+    """The run's Config: --config on top of Config's defaults, or the two-rate default."""
+    from exjax.config import TWO_RATE
+
+    return load_config(args.config, args.controller, args.gains, base=None if args.config else TWO_RATE)
+
+
 def config_hash(cfg, args):
     blob = json.dumps([dataclasses.asdict(cfg), args.seed, args.dtype, args.chunk], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -135,7 +152,7 @@ def main(argv=None):
     from exjax import montecarlo as mc
     from exjax import simulate as sim
 
-    cfg = load_config(args.config, args.controller, args.gains)
+    cfg = resolve_config(args)
     if args.adversarial and cfg.controller == "pd" and args.adversarial_objective in ("containment", "cost"):
         raise CliError("the pd controller has no information sets: no containment or cost objective to search")
     out_dir = output_dir(args, "worst_case", run_tag(args, cfg))
@@ -248,7 +265,8 @@ def main(argv=None):
     timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=ran / run_s if ran > 0 else float("nan"),
                   device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})",
                   total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
-    from studies.report import intersample_counts, summarise, write_report
+    from studies.report import write_report
+    from studies.summary import intersample_counts, summarise
 
     summary = summarise(arrays, cfg, args, model, timing, stepmax)
     summary["provenance"] = prov
@@ -278,13 +296,13 @@ def main(argv=None):
                  "samples only")
         summary["adversarial"] = facts
         if cfg.controller != "pd":
-            from studies.report import tightness
+            from studies.summary import tightness
             summary["tightness"] = tightness([arrays, red], model, sources="random and adversarial",
                                              stepmax=[stepmax, mc.step_maxima(red)])
         n_adv = (facts["containment_violations"] + facts["cost_violations"] + facts["eta_violations"]
                  + facts["tube_violations"] + facts["failed_samples"])
         if cfg.controller != "pd":
-            from studies.report import broken_assumptions, describe_broken
+            from studies.summary import broken_assumptions, describe_broken
 
             kc, rho = np.asarray(best.kc), np.asarray(best.rho)
             meta = dict(kc_min=kc.min(-1), kc_max=kc.max(-1), rho_min=rho.min(-1), rho_max=rho.max(-1),

@@ -13,21 +13,24 @@ KEYS = {"samples", "seed", "controller", "tracking_error_deg", "tracking_bound_d
         "containment", "eta_bound", "failed_samples", "scenario", "timing"}
 
 
+LITERAL = pathlib.Path(__file__).parents[1] / "configs" / "literal.toml"
+
+
 def run(args):
     return run_cli(worst_case.main, [str(a) for a in args])
 
 
 @pytest.fixture(scope="module")
 def four(tmp_path_factory):
-    """The literal configuration, 4 samples, run as a new user runs it: no --out, from a
-    fresh folder (test_default_out_is_a_new_folder_each_run runs a second one there)."""
+    """The literal configuration, 4 samples (it fails: the NOT-held paths), run without
+    --out from a fresh folder (test_default_out_is_a_new_folder_each_run runs a second one there)."""
     import os
 
     home = tmp_path_factory.mktemp("wc4")
     cwd = os.getcwd()
     os.chdir(home)
     try:
-        assert run(["--samples", 4, "--chunk", 4, "--seed", 3]) == 0
+        assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--config", LITERAL]) == 0
     finally:
         os.chdir(cwd)
     return (home / "reports" / "worst_case" / "latest").resolve()
@@ -79,17 +82,17 @@ def test_chunking_gives_the_same_samples_and_summary(tmp_path):
 
 
 def test_resume_recomputes_only_missing_chunks(tmp_path):
-    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3]) == 0
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--config", LITERAL]) == 0
     first = json.loads((tmp_path / "summary.json").read_text())
     # an interrupted run: one chunk gone; --resume recomputes only that one
     chunks = sorted((tmp_path / "chunks").glob("chunk_*.npz"))
     assert len(chunks) == 2
     chunks[1].unlink()
-    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--resume"]) == 0
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--resume", "--config", LITERAL]) == 0
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["tracking_error_deg"] == first["tracking_error_deg"]
     # resume refuses another configuration
-    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 4, "--resume"]) == 2
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 4, "--resume", "--config", LITERAL]) == 2
 
 
 @pytest.mark.parametrize("args", [
@@ -134,7 +137,7 @@ def test_broken_assumptions_are_counted_per_sample():
     """Soil outside the controller's ranges, arm mismatch and the derived method's stated
     ingredients each count the samples that broke them; a clean sample counts nowhere."""
     from exjax.config import two_rate_config
-    from studies.report import broken_assumptions
+    from studies.summary import broken_assumptions
 
     cfg = two_rate_config()
     n = 5
@@ -166,6 +169,13 @@ def test_broken_assumptions_are_counted_per_sample():
     assert x["samples_any_broken"] == 5
 
 
+def test_default_is_two_rate_and_literal_toml_is_the_paper_read_literally():
+    from exjax.config import Config, two_rate_config
+
+    assert worst_case.resolve_config(worst_case.parse([])) == two_rate_config()
+    assert worst_case.resolve_config(worst_case.parse(["--config", str(LITERAL)])) == Config()
+
+
 def test_shipped_two_rate_config_is_the_documented_default():
     """configs/two_rate.toml repeats exjax.config.TWO_RATE (a TOML file cannot import it):
     they must not drift apart."""
@@ -183,7 +193,7 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
 
     out = tmp_path / "fz"
     assert run_cli(falsify.main, ["--objective", "bucket", "--method", "gradient", "random", "--budget", "80",
-                                  "--runs", "1", "--starts", "2", "--baseline", str(four), "--seed", "3",
+                                  "--runs", "1", "--starts", "2", "--baseline", str(four), "--seed", "3", "--config", str(LITERAL),
                                   "--out", str(out)]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert [e["method"] for e in s["results"]] == ["gradient", "random"]
@@ -203,7 +213,7 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
     cfg = pathlib.Path(__file__).parents[1] / "configs" / "two_rate.toml"
     assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
     adv = tmp_path / "adv"
-    assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--adversarial", 2,
+    assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--config", LITERAL, "--adversarial", 2,
                 "--adversarial-budget", 300]) == 0
     sa = json.loads((adv / "summary.json").read_text())
     assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
@@ -269,11 +279,11 @@ def test_default_out_is_a_new_folder_each_run(four, monkeypatch):
     root = four.parent
     monkeypatch.chdir(root.parents[1])
     first = (four / "summary.json").read_text()
-    assert run(["--samples", 4, "--chunk", 4, "--seed", 3]) == 0
+    assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--config", LITERAL]) == 0
     assert (four / "summary.json").read_text() == first
     runs = sorted(p for p in root.iterdir() if p.name != "latest")
     assert len(runs) == 2 and all((r / "report.html").exists() for r in runs)
-    assert all(r.name.endswith("default-paper-n4-s3") or "default-paper-n4-s3-" in r.name for r in runs)
+    assert all(r.name.endswith("literal-paper-n4-s3") or "literal-paper-n4-s3-" in r.name for r in runs)
     assert (root / "latest").resolve() == runs[-1].resolve()  # names sort by start time, then -2
 
 
@@ -286,3 +296,22 @@ def test_progress_is_plain_lines_off_a_terminal(capsys):
     p.close()
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines[-1].startswith("[demo] 3/3 samples") and "\r" not in "".join(lines) and len(lines) == 3
+
+
+@pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
+                                   "ingredients", "tightness", "report", "screenshots"])
+def test_every_study_has_help_with_defaults(study, capsys):
+    """--help names the study as it is run, shows every option's default, and states the
+    run time where the default run takes over a minute."""
+    import importlib
+
+    mod = importlib.import_module(f"studies.{study}")
+    with pytest.raises(SystemExit) as e:
+        mod.main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: python -m studies.{study}")
+    opts = [ln for ln in text.splitlines() if ln.startswith("  --") and not ln.startswith("  --help")]
+    assert text.count("(default:") >= len(opts) - sum("--force" in o or "--resume" in o for o in opts) - 1
+    if study in ("worst_case", "falsify", "tune", "reproduce_paper", "ingredients"):
+        assert "minute" in text

@@ -1,0 +1,183 @@
+"""The worst-case page's sections and figures (studies.report puts them in order)."""
+from __future__ import annotations
+
+import numpy as np
+
+from exjax.report import PAPER_DEG
+from studies.summary import JOINTS, OBJECTIVE_TEXT, bound_cell, objective_na
+
+def objectives_table(s):
+    """Random worst of every falsification objective, and the adversarial one beside it."""
+    from exjax.report import table
+
+    adv = s.get("adversarial")
+    rows, inter = [], []
+    for k, v in s["objectives_random"].items():
+        na = objective_na(k, s)
+        if na:
+            rows.append([OBJECTIVE_TEXT.get(k, k), na, *([] if adv is None else ["-", "-"])])
+            continue
+        w = None if adv is None else adv["worst"].get(k)
+        ratio = "-" if (w is None or v in (None, 0) or k == "containment") else f"{w / v:.2f}"
+        rows.append([OBJECTIVE_TEXT.get(k, k), "-" if v is None else f"{v:.4g}",
+                     *([] if adv is None else ["-" if w is None else f"{w:.4g}", ratio])])
+    head = ["objective (errors every 1 ms substep)", f"worst of {s['samples']} random samples"]
+    for name, x in (("random", s.get("intersample")), ("adversarial", (adv or {}).get("intersample"))):
+        if x:
+            n = x["samples_1ms_peak_above_own_set_bound"]
+            r = x["largest_1ms_peak_over_own_set_bound"]
+            text_is = ", ".join(f"{j} {n[j]} (up to {r[j]:.2f}x)" for j in JOINTS)
+            inter.append(f"<li>{name}: {text_is} of {x['samples']}</li>")
+    text = ("<p>Exact values of the falsification objectives (exjax.falsify), the tracking errors "
+            "measured at every 1 ms plant substep rather than only at the 0.1 s control steps.</p>")
+    if inter:
+        text += ("<p>The posterior set bound holds at the control steps only. Samples whose peak error "
+                 "<b>between</b> control steps exceeded the largest e-extent of their own sets (by joint):</p><ul>"
+                 + "".join(inter) + "</ul>")
+    if adv is not None:
+        head += [f"worst of {adv['k']} adversarial", "adversarial / random"]
+        text += (f"<p>The {adv['k']} adversarial realisations were searched by gradient ascent on "
+                 f"<b>{adv['objective']}</b> from the {adv['k']} worst random samples ({adv['sims_used']:.0f} "
+                 f"simulation-equivalents, a gradient counting {adv['grad_cost_sims']:.1f}). They are not "
+                 f"independent draws: the scenario epsilon below covers the random samples only. Among them: "
+                 f"{adv['containment_violations']} containment, {adv['cost_violations']} cost and "
+                 f"{adv['eta_violations']} eta-bound violations, {adv['failed_samples']} failed samples.</p>"
+                 + (f"<p class=\"bad\">{adv['warning']}</p>" if adv.get("warning") else ""))
+    return text + table(rows, head)
+
+
+def apriori_section(s, st):
+    from exjax.report import table
+
+    adv = s.get("adversarial", {}).get("worst", {})
+    rand = s.get("objectives_random", {})
+    rows = []
+    for j in JOINTS:
+        b = s["tracking_bound_apriori_deg"][j]
+        worst = max(rand.get(j, 0.0), adv.get(j, 0.0) or 0.0)
+        rows.append([j, bound_cell(b, st["tube"], "{:.3g}"), f"{rand.get(j, float('nan')):.3f}",
+                     f"{adv[j]:.3f}" if j in adv else "-", f"{b / worst:.1f}" if worst else "-",
+                     bound_cell(s["tracking_bound_deg"][j], st["set"]), PAPER_DEG[j]])
+    t = s.get("tightness") or {}
+    trows = [[k, *(f'{t[k][j]:.1f}' if t.get(k, {}).get(j) is not None else "-" for j in JOINTS),
+              t.get("targets", {}).get(k, "-")]
+             for k in ("eta_halfwidth_ratio", "eta_halfwidth_ratio_peak", "edot_halfwidth_ratio", "apriori_ratio")
+             if k in t]
+    c = s["cost"]
+    word = st["tube"] or "-"
+    return (table(rows, ["joint", "a-priori bound [deg]", "worst random, 1 ms [deg]", "worst adversarial [deg]",
+                         "bound / worst", "posterior set bound, 0.1 s [deg]", "paper [deg]"])
+            + f"<p>The a-priori bound ({word}; samples outside the tube "
+              f"{s['tube']['samples_outside_tube'] if s.get('tube') else '-'}) is known before any sample runs: "
+              "the largest |e| the tube allows over the dig, whatever the soil within its ranges and the noise within "
+              "its bound, as long as the premises listed in the verdict hold (each is checked at every 1 ms substep). "
+              "The posterior set bound is the e-extent of the information set after each measurement, at the "
+              "control steps only.</p>"
+            + f"<p>Tightness ({t.get('sources', 'random')} samples): each bound over the worst found; a large ratio "
+              "is a defect, whatever the verdict.</p>"
+            + table(trows, ["ratio", *JOINTS, "target"])
+            + f"<p>Realised cost over its guaranteed bound: median {c.get('median_realised_over_bound', float('nan')):.2g}, "
+              f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1).</p>")
+
+
+def ingredients_section(s, bnd, a, ok, fig_to_img, table):
+    import matplotlib.pyplot as plt
+
+    ing = s["omega_eta_ingredients"]
+    names = [k for k in ing["bound_max"] if k != "total"] + ["total"]
+    rows = [[k, *(f'{ing["bound_max"][k][j]:.1f}' for j in JOINTS)] for k in names]
+    rr = ing["realised_max_random"]
+    rows += [[f"realised |{k}| (random, max)", *(f"{rr[k][j]:.1f}" for j in JOINTS)] for k in rr]
+    tt = np.arange(bnd["part_total"].shape[0]) * s["config"]["ts"]
+    # per-step maxima over the samples (older runs kept them per sample)
+    realised = (bnd["stepmax_step_eta"] if "stepmax_step_eta" in bnd
+                else a["step_eta"][ok].max(axis=0) if "step_eta" in a else None)
+    fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
+    for i, j in enumerate(JOINTS):
+        for k in names:
+            axs[i].semilogy(tt, np.maximum(bnd[f"part_{k}"][:, i], 1e-2), lw=2 if k == "total" else 1, label=k)
+        if realised is not None:
+            axs[i].semilogy(tt, realised[:, i], "k.", ms=3, label="realised |eta|, max")
+        axs[i].set_title(j), axs[i].set_xlabel("time t [s]")
+        axs[i].set_ylim(1e-1, None)
+    axs[0].set_ylabel("per period [rad/s^2]")
+    axs[0].legend(fontsize=6)
+    fig.tight_layout()
+    return (table(rows, ["part of Omega_eta's half-width (max over the dig) [rad/s^2]", *JOINTS]) + fig_to_img(fig)
+            + "<p>Each line is one part of the bound per control period; the parts add up to the half-width "
+              "(total). Dots: the largest |eta| of any sample in that period. docs/estimator.md explains each part; "
+              "python -m studies.ingredients splits the realised mismatch the same way.</p>")
+
+
+def histogram(ax, x, unit, label, paper=None, bound=None, bound_state=None, failed=0, log_x=None):
+    """A histogram with its axis labels, log bins where the values span decades, the paper's
+    threshold (green), a bound only where it held (red; else named in the legend as not
+    drawn) and the failed samples named."""
+    import matplotlib.ticker as mt
+
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    pos = x[x > 0]
+    if log_x is None:
+        log_x = pos.size > 1 and pos.max() / max(np.percentile(pos, 1), 1e-300) > 100
+    if x.size == 0:
+        ax.text(0.5, 0.5, "no finite sample", ha="center", transform=ax.transAxes)
+    elif log_x and pos.size:
+        lo, hi = np.log10(pos.min()), np.log10(pos.max())
+        ax.hist(pos, bins=np.logspace(lo, hi + 1e-9 + (hi == lo), 40))
+        ax.set_xscale("log")
+        ax.xaxis.set_major_locator(mt.LogLocator(numticks=6))
+    else:
+        ax.hist(x, bins=40)
+    if paper is not None:
+        ax.axvline(paper, color="tab:green", ls="--", label=f"paper: {paper:g} {unit}")
+    if bound is not None and bound_state == "held":
+        ax.axvline(bound, color="r", label=f"{label} {bound:.3g} {unit}")
+    elif bound is not None and bound_state is not None:
+        ax.plot([], [], " ", label=f"{label}: {bound_state}, not drawn")
+    if failed:
+        ax.plot([], [], " ", label=f"{failed} failed samples (not finite) not shown")
+    ax.set_ylabel("samples")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+
+
+def fig7_section(w, bnd, t, fig_to_img):
+    """Paper Fig. 7: each joint's posterior set at the bucket's worst step, the true state marked,
+    and said in words when it lies outside."""
+    import matplotlib.pyplot as plt
+
+    from exjax import sets
+
+    k = int(np.nanargmax(np.abs(w["e"][:, 2])))
+    tmpl = sets.Template(w["normals"], w["vertex_maps"])
+    fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
+    outside = []
+    has_tube = "tube_e" in bnd and np.isfinite(bnd["tube_e"]).all() and bnd["tube_e"].max() > 0
+    for i, j in enumerate(JOINTS):
+        v = np.asarray(sets.vertices(tmpl, w["set_support"][k, i]))
+        v = np.vstack([v, v[:1]])
+        axs[i].plot(np.rad2deg(v[:, 0]), np.rad2deg(v[:, 1]), label="Omega_r (posterior set)")
+        axs[i].plot(np.rad2deg(w["e"][k, i]), np.rad2deg(w["e_dot"][k, i]), "rx", label="true state")
+        out = "margin" in w and np.isfinite(w["margin"][k, i]) and w["margin"][k, i] < 0
+        if out:
+            outside.append(j)
+        title = f"{j}, t = {t[k]:.1f} s" + (": true state OUTSIDE its set" if out else "")
+        if has_tube:
+            ns = w["e_sub"].shape[1] if "e_sub" in w else 1
+            title += (f"\na-priori tube (beyond this view):\n|e| <= {np.rad2deg(bnd['tube_e'][k * ns, i]):.3g} deg, "
+                      f"|e_dot| <= {np.rad2deg(bnd['tube_edot'][k * ns, i]):.3g} deg/s")
+        axs[i].set_title(title, fontsize=8, color="r" if out else "k")
+        axs[i].set_xlabel("e [deg]"), axs[i].set_ylabel("e_dot [deg/s]")
+        axs[i].ticklabel_format(useOffset=False)
+        axs[i].locator_params(nbins=4)
+    axs[0].legend(fontsize=7)
+    fig.tight_layout()
+    words = (f'<p class="bad">The true state lies outside its information set at this step for: '
+             f'{", ".join(outside)}.</p>' if outside else
+             "<p>The true state lies inside its information set at this step for every joint.</p>")
+    return (fig_to_img(fig, "information sets") + words
+            + "<p>Omega_r: the posterior information set of each joint, the set of (e, e_dot) consistent with "
+              "every measurement so far and the bounds on noise and disturbance (after the measurement at this "
+              "control step), an R-function set drawn through its template vertices; the cross is the true "
+              "state.</p>")
