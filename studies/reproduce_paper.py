@@ -116,13 +116,20 @@ HEADER = ["configuration", "boom [deg]", "stick [deg]", "bucket [deg]", "digging
 
 def fig6_8(out, title):
     t = out["t"][0]
+    ok = out["finite"].all(axis=1)  # a failed sample (NaN or diverged) would squash every axis: named, not drawn
     fig, axs = plt.subplots(4, 1, figsize=(7, 7), sharex=True)
     for j, n in enumerate(JOINTS):
-        axs[j].plot(t, np.rad2deg(out["e"][:, :, j]).T, lw=0.6)
+        axs[j].plot(t, np.rad2deg(out["e"][ok, :, j]).T, lw=0.6)
+        for sgn in (1, -1):
+            axs[j].axhline(sgn * PAPER[n], color="tab:green", ls="--", lw=0.8, label="paper" if sgn > 0 else None)
         axs[j].set_ylabel(f"{n} e [deg]")
-    axs[3].plot(t, 100 * out["tip_err"].T, lw=0.6)
-    axs[3].set_ylabel("digging error [cm]"), axs[3].set_xlabel("t [s]")
-    axs[0].set_title(f"Figs. 6 and 8: {title} (every sample)")
+    axs[3].plot(t, 100 * out["tip_err"][ok].T, lw=0.6)
+    axs[3].axhline(PAPER["dig_cm"], color="tab:green", ls="--", lw=0.8, label="paper: 1.2 cm")
+    axs[3].set_ylabel("digging error [cm]"), axs[3].set_xlabel("time t [s]")
+    axs[0].legend(fontsize=7, loc="upper left")
+    n_fail = int((~ok).sum())
+    axs[0].set_title(f"Figs. 6 and 8: {title} (every finite sample" + (f"; {n_fail} failed, not drawn)" if n_fail else ")"),
+                     color="r" if n_fail else "k")
     return fig_to_img(fig)
 
 
@@ -145,7 +152,7 @@ def fig7(model, out, t_s=4.0):
         axs[j].set_title(f"{n}, t = {t_s} s")
         axs[j].set_xlabel("e [deg]"), axs[j].set_ylabel("e_dot [deg/s]")
     axs[0].legend(fontsize=7)
-    fig.suptitle("Omega_r (filled: R-function >= 0) and the true state, first sample")
+    fig.suptitle("Omega_r, the posterior information set (filled: R-function >= 0), and the true state, first sample")
     fig.tight_layout()
     return fig_to_img(fig)
 

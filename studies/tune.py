@@ -165,7 +165,7 @@ def write_report(out, summary, history):
                        r["containment_violations"], r["cost_violations"], r["eta_violations"],
                        r.get("mismatch_violations", "-"), r["failed"]])
     head = ["gains", "max boom", "max stick", "max bucket", "p99 boom", "p99 stick", "p99 bucket", "dig max [cm]",
-            "peak torque [kN m]", "containment viol.", "cost viol.", "eta viol.", "|a - qdd| > M", "failed"]
+            "peak torque [kN m] (A22 limits 600, 350, 150)", "containment viol.", "cost viol.", "eta viol.", "|a - qdd| > M", "failed"]
     sections = [("Training", f"<p>{summary['train_samples']} training samples (seed {summary['seed']}), "
                              f"{summary['iters']} iterations of {summary['optimizer']}, {summary['train_s']:.0f} s.</p>"
                  + fig_to_img(fig)),
