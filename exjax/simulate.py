@@ -194,10 +194,17 @@ def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
                    da_bound=jnp.full_like(model.da_bound, inf))
 
 
+def tube_defined(cfg: Config) -> bool:
+    """Whether the configuration has an a-priori tube: two-rate, derived or structured
+    Omega_eta, with sets (it may still fail to settle: ``tube.TubeDiverged``)."""
+    return cfg.structure == "two_rate" and cfg.eta_method in ("derived", "structured") and cfg.controller != "pd"
+
+
 def apriori_tube(model: Model, cfg: Config):
     """The a-priori tube of the two-rate loop under the derived Omega_eta (``exjax.tube``),
-    or None where it is not defined (single-rate, the PD baseline, the stated methods)."""
-    if not (cfg.structure == "two_rate" and cfg.eta_method in ("derived", "structured") and cfg.controller != "pd"):
+    or None where it is not defined (single-rate, the PD baseline, the stated methods).
+    Raises ``tube.TubeDiverged`` where delta_a's bound has no fixed point."""
+    if not tube_defined(cfg):
         return None
     g = model.gains
     _, _, b_s = ctl.design_model(g.kp, g.kv, cfg.ts, True)
@@ -271,7 +278,10 @@ def build_model(cfg: Config) -> Model:
         accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3, float),
     )
     model = jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
-    tube = apriori_tube(model, cfg)
+    try:
+        tube = apriori_tube(model, cfg)
+    except tube_mod.TubeDiverged:  # no a-priori bound for these gains: the tube stays inf (unknown),
+        tube = None  # the loop and every other check run; the summary says the tube did not settle
     if tube is not None:
         model = replace(model, tube_e=jnp.asarray(tube.e), tube_edot=jnp.asarray(tube.edot),
                         da_bound=jnp.asarray(tube.da))

@@ -33,6 +33,11 @@ WRAP_ALLOWANCE = 1.2  # on delta_a's bound: the stored sets may exceed the exact
 # template's wrapping (studies.tightness: e_dot width ratio <= 1.12); checked at run time
 
 
+class TubeDiverged(ValueError):
+    """delta_a's bound and the tube do not settle on a fixed point: no a-priori tube exists
+    for these gains (the loop still runs; the guarantee then has no a-priori bound)."""
+
+
 class Tube(NamedTuple):
     """The a-priori tube of the two-rate loop (all per joint, last axis 3).
 
@@ -213,4 +218,4 @@ def compute(cfg, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv, r, phi, gam, b_s, p
         if np.all(da_n <= da):  # the bounds used imply themselves: a valid tube
             return Tube(e=bounds[:, :, 0], edot=bounds[:, :, 1], da=da, set_box=box, iterations=it)
         da = np.maximum(da_n, da * 1.0001)
-    raise ValueError(f"the a-priori tube did not settle in {max_iter} passes (delta_a's bound keeps growing)")
+    raise TubeDiverged(f"the a-priori tube did not settle in {max_iter} passes (delta_a's bound keeps growing)")

@@ -44,6 +44,8 @@ def page_verdict(s):
                f"{s['structure']}){searched}; "
                f"{s['failed_samples']} failed (NaN or diverged) samples: counted, marked in the plots, never dropped.",
                paper_accuracy(worst, s["digging_error"]["max_cm"], "worst of the random samples at the control steps")]
+    if str(s.get("apriori_tube", "")).startswith("did not settle"):
+        details.append(f"A-priori tube: it {s['apriori_tube']}.")
     if max(worst.values()) > 180:
         details.append(f"Errors up to {max(worst.values()):.0f} deg: the arm was lost (the joints wound past half a "
                        "turn); these are not tracking errors of a working loop.")
@@ -71,7 +73,8 @@ def write_report(out_dir: pathlib.Path):
                   s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
                 if s["eta_bound"].get("method") in ("derived", "structured") else []),
               *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}", s["samples"], v]
-                for k, v in s.get("assumptions", {}).items() if premise_applies(k, s["config"])],
+                for k, v in s.get("assumptions", {}).items() if premise_applies(k, s["config"])
+                and not (k == "samples_delta_a_above_bound" and s.get("apriori_tube", "established") != "established")],
               ["containment while every earlier eta and all noise were in their bounds",
                s["containment"]["steps_with_assumptions_held"], s["containment"]["violations_while_assumptions_held"]],
               ["cost <= bound while the assumptions held", "-", s["cost"]["violations_while_assumptions_held"]]]
@@ -83,6 +86,9 @@ def write_report(out_dir: pathlib.Path):
         "listed. "
         f"{s['empty_sets']} empty information sets (data contradicting the bounds).</p>"))]
     bnd = dict(np.load(out_dir / "bounds.npz")) if (out_dir / "bounds.npz").exists() else {}
+    if str(s.get("apriori_tube", "")).startswith("did not settle"):
+        sec.append(Section("The a-priori guarantee", f'<p class="bad">No a-priori tube: it {s["apriori_tube"]}. '
+                                                     "The set-membership checks still ran at every step.</p>"))
     if s.get("tracking_bound_apriori_deg"):
         sec.append(Section("The a-priori guarantee against the worst found", (apriori_section(s, st))))
     if s.get("omega_eta_ingredients") and "part_total" in bnd:

@@ -9,6 +9,7 @@ import dataclasses
 import numpy as np
 
 from exjax import disturbance as dist
+from exjax.simulate import tube_defined as sim_tube_defined
 
 JOINTS = ("boom", "stick", "bucket")
 CUT_DEPTH_M = 0.34  # the paper's 1.2 cm = 3.5 % implies percentages of the cut depth
@@ -213,6 +214,8 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
         digging_error=dict(max_cm=float(100 * a["max_tip_err"][sel].max()),
                            max_percent=float(100 * a["max_tip_err"][sel].max() / CUT_DEPTH_M)),
         tracking_bound_apriori_deg=apriori,
+        apriori_tube=("established" if has_tube else "did not settle: delta_a's bound has no fixed point for these "
+                      "gains, so there is no a-priori bound" if sets_on and sim_tube_defined(cfg) else "not defined"),
         tightness=tightness(a, model, stepmax=stepmax) if sets_on else None,
         tube=tube_facts,
         cost=dict(max_realised_over_bound=float(np.nanmax(a["max_cost_ratio"][sel])) if sets_on else None,

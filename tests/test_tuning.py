@@ -72,6 +72,8 @@ def test_gains_file_round_trips_into_worst_case(tmp_path, model):
     assert run_cli(worst_case.main, ["--samples", "2", "--gains", str(f), "--out", str(tmp_path / "o")]) == 0
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     np.testing.assert_allclose(s["config"]["kp"], g["kp"])
+    # the two-rate default with doubled Kp: its tube may not settle; that is said, not a traceback
+    assert s["apriori_tube"] == "established" or s["apriori_tube"].startswith("did not settle")
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     assert run_cli(worst_case.main, ["--samples", "2", "--gains", str(bad), "--out", str(tmp_path / "o2")]) == 2
