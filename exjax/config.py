@@ -8,10 +8,25 @@ recompile; the numbers become array leaves.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 
-from exjax.control import CONTROLLERS
-from exjax.trajectory import MODES
+
+class Controller(enum.Enum):
+    """The controller variant, as the traced loop sees it (``LoopSpec.controller``)."""
+    PAPER = "paper"  # computed torque + the min-max delta_a (17) on the information sets
+    CTC = "ctc"  # computed torque on the same sets, no delta_a
+    PD = "pd"  # the baseline: PD on the measurement, no sets
+
+
+class PayloadEstimate(enum.Enum):
+    """What payload the computed torque assumes (``LoopSpec.payload_estimate``)."""
+    PLAN = "plan"  # integrated along the desired path
+    ESTIMATED = "estimated"  # swept along the inner observer's estimated path (two-rate)
+
+
+CONTROLLERS = tuple(c.value for c in Controller)
+MODES = ("bucket", "stick", "combined")  # digging modes of the dig path (exjax.trajectory)
 
 STRUCTURES = ("single", "two_rate")
 ETA_METHODS = ("corner", "envelope", "derived", "structured")

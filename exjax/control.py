@@ -12,10 +12,10 @@ import numpy as np
 import scipy.linalg
 
 from exjax import dynamics as dyn
+from exjax.config import CONTROLLERS, Controller  # noqa: F401  (CONTROLLERS: the names, re-exported)
 from exjax import soil as soil_mod
 from exjax.params import Arm, Soil, pytree_dataclass
 
-CONTROLLERS = ("paper", "ctc", "pd")
 
 
 @pytree_dataclass
@@ -192,3 +192,18 @@ def computed_torque(arm_nom: Arm, soil: Soil, kc_nom, q_hat, qd_hat, acc, payloa
 def pd_torque(arm_nom: Arm, q_meas, e, e_dot, kp_t, kd_t, payload_nom):
     """(3,) plain PD with gravity compensation (Koivo et al. 1996): G^(q) + Kp e + Kd e_dot."""
     return dyn.gravity(arm_nom, q_meas, payload_nom) + kp_t * e + kd_t * e_dot
+
+
+def correction_minmax(verts, gam, p, r, limit):
+    """The paper's delta_a (17) per joint and the guaranteed cost bound it attains."""
+    return jax.vmap(min_max_correction, (0, 0, 0, 0, None, None))(verts, gam, p, r, 24, limit)
+
+
+def correction_none(verts, gam, p, r, limit):
+    """ctc: no correction; the cost bound is the worst x' P x over the predicted set."""
+    return jnp.zeros(verts.shape[0], verts.dtype), jnp.max(jnp.einsum("jki,jil,jkl->jk", verts, p, verts), axis=-1)
+
+
+CORRECTIONS = {Controller.PAPER: correction_minmax, Controller.CTC: correction_none}
+"""The outer correction of each controller with sets, chosen once when the loop is traced."""
+

@@ -1,7 +1,8 @@
 """Error dynamics of the two-rate inner alpha-beta observer, and the bounds they give.
 
 The inner loop (``simulate.rollout``, two-rate) predicts its angle and rate over one
-substep dt with the acceleration it commanded, then corrects with the noisy angle:
+substep dt with the acceleration it commanded, then corrects with the noisy angle
+(``predict`` and ``correct``, the one implementation the loop runs and ``matrices`` reads):
 
     th_p = th + dt thd + dt^2/2 a,   thd_p = thd + dt a
     th+  = th_p + alpha r,           thd+  = thd_p + beta/dt r,   r = q + n - th_p.
@@ -38,10 +39,24 @@ class Responses(NamedTuple):
     init: np.ndarray  # (L, 2, 2): A^l K, the response to the first predicted error
 
 
+def predict(th, thd, a, dt):
+    """The observer's prediction over one substep with the acceleration it commanded."""
+    return th + dt * thd + 0.5 * dt**2 * a, thd + dt * a
+
+
+def correct(th_p, thd_p, y, alpha, beta, dt):
+    """The correction with the measured angle y (the residual r = y - th_p)."""
+    r = y - th_p
+    return th_p + alpha * r, thd_p + beta / dt * r
+
+
 def matrices(alpha: float, beta: float, dt: float):
-    f = np.array([[1.0, dt], [0.0, 1.0]])
-    k = np.array([[1.0 - alpha, 0.0], [-beta / dt, 1.0]])
-    return k @ f, k, np.array([alpha, beta / dt])
+    """(A = K F, K, b_n) of the error dynamics, read off ``predict`` and ``correct`` (both
+    linear) on unit vectors: the loop and the bounds use one implementation of the filter."""
+    f = np.stack([np.array(predict(*e, 0.0, dt)) for e in np.eye(2)], axis=1)
+    k = np.stack([np.array(correct(*e, 0.0, alpha, beta, dt)) for e in np.eye(2)], axis=1)
+    bn = np.array(correct(0.0, 0.0, 1.0, alpha, beta, dt))
+    return k @ f, k, bn
 
 
 def responses(alpha: float, beta: float, dt: float, rel_tol: float = 1e-15, max_len: int = 100_000) -> Responses:

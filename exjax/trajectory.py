@@ -21,9 +21,9 @@ import numpy as np
 import scipy.optimize
 
 from exjax import kinematics as kin
+from exjax.config import MODES  # noqa: F401  (the modes' names live in the leaf config)
 from exjax.params import Arm
 
-MODES = ("bucket", "stick", "combined")
 
 
 @dataclasses.dataclass(frozen=True)

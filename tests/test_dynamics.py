@@ -7,7 +7,7 @@ import pytest
 import exjax
 from exjax import dynamics as dyn
 from exjax import kinematics as kin
-from exjax import simulate as sim
+from exjax import plant
 from exjax import soil as soil_mod
 from exjax.params import default_soil, replace
 
@@ -105,7 +105,7 @@ def test_energy_conserved_free_motion(arm):
 
     def deriv(y):
         qdd = exjax.forward_dynamics(free, y.q, y.qd, jnp.zeros(3), jnp.zeros(3))
-        return sim.PlantState(y.qd, qdd, jnp.zeros(())), None
+        return plant.PlantState(y.qd, qdd, jnp.zeros(())), None
 
     def energy(y):
         return dyn.kinetic_energy(free, y.q, y.qd) + dyn.potential_energy(free, y.q)
@@ -113,12 +113,12 @@ def test_energy_conserved_free_motion(arm):
     @jax.jit
     def run(y0):
         def body(y, _):
-            y, _ = sim.rk4_step(deriv, y, 1e-3)
+            y, _ = plant.rk4_step(deriv, y, 1e-3)
             return y, (energy(y), dyn.kinetic_energy(free, y.q, y.qd))
 
         return jax.lax.scan(body, y0, None, length=10000)[1]
 
-    y0 = sim.PlantState(jnp.array([0.4, -1.0, -1.0]), jnp.array([0.1, -0.3, 0.5]), jnp.zeros(()))
+    y0 = plant.PlantState(jnp.array([0.4, -1.0, -1.0]), jnp.array([0.1, -0.3, 0.5]), jnp.zeros(()))
     e, ke = run(y0)
     e0 = energy(y0)
     drift = float(jnp.abs(e - e0).max() / ke.max())

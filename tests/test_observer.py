@@ -109,3 +109,30 @@ def test_observer_pad_time_varying(resp):
 def test_unstable_observer_is_refused():
     with pytest.raises(ValueError, match="not stable"):
         ob.responses(0.05, 4.0, DT)  # outside 0 < beta < 4 - 2 alpha
+
+
+def test_error_matrices_are_the_filter_the_loop_runs():
+    """observer.matrices is read off predict/correct (the functions the loop runs); it must
+    equal the closed form of the module's docstring, and the error recursion it states must
+    follow a real predict/correct step on a moving joint."""
+    import numpy as np
+
+    from exjax import observer as ob
+
+    alpha, beta, dt = 0.05, 0.002, 1e-3
+    a, k, bn = ob.matrices(alpha, beta, dt)
+    f = np.array([[1.0, dt], [0.0, 1.0]])
+    k_ref = np.array([[1.0 - alpha, 0.0], [-beta / dt, 1.0]])
+    np.testing.assert_allclose(k, k_ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(a, k_ref @ f, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(bn, [alpha, beta / dt], rtol=0, atol=1e-15)
+    # one step on a joint with constant true acceleration qdd and commanded a: eps+ = A eps + K u + b_n n
+    rng = np.random.default_rng(0)
+    q, qd, qdd, acmd, n = rng.normal(size=5)
+    th, thd = q + 1e-3 * rng.normal(), qd + 1e-2 * rng.normal()
+    q1, qd1 = q + dt * qd + 0.5 * dt**2 * qdd, qd + dt * qdd
+    th1, thd1 = ob.correct(*ob.predict(th, thd, acmd, dt), q1 + n, alpha, beta, dt)
+    m = acmd - qdd
+    u = np.array([0.5 * dt**2 * m, dt * m])  # int (dt - s) m ds, int m ds
+    eps1 = a @ np.array([th - q, thd - qd]) + k @ u + bn * n
+    np.testing.assert_allclose([th1 - q1, thd1 - qd1], eps1, rtol=1e-9, atol=1e-12)

@@ -1,0 +1,292 @@
+"""The closed loop, wired from its stages (``rollout``): plant -> measurement ->
+information-set estimator -> controller -> inner loop and plant, with the monitor's
+soundness flags computed beside them from the true state.
+
+Each control period k (``spec.ts``):
+  measurement   ``measure``: the noisy angle, its strip |e - e_meas| <= N;
+  estimator     ``estimator.update``: Omega_r, the point estimate (``pd``: finite differences);
+  controller    ``command``: the outer feedback, delta_a on the predicted set
+                (``control.CORRECTIONS``), the estimator's prediction for k + 1;
+  inner loop    ``inner_period``: n_sub plant substeps; two-rate: the inner observer
+                (``observer.predict``/``correct``) and computed torque at every substep;
+  monitor       ``record``: containment, eta and w in their bounds, every premise, the tube.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from exjax import control as ctl
+from exjax import dynamics as dyn
+from exjax import estimator as est
+from exjax import kinematics as kin
+from exjax import monitor as mon
+from exjax import observer as obs_mod
+from exjax import plant
+from exjax import sets
+from exjax import soil as soil_mod
+from exjax.config import Controller, PayloadEstimate
+from exjax.params import replace
+
+ROUND_OUT = 1e-12  # [rad, rad/s] outward rounding of the exact sets (initial set, measurement strip)
+
+
+class Measurement(NamedTuple):
+    q_meas: jnp.ndarray  # (3,) the angle the estimator sees (the period's first noisy sample)
+    e_meas: jnp.ndarray  # (3,) q_des - q_meas
+    lo: jnp.ndarray  # (3,) the strip of e consistent with it, outward-rounded
+    hi: jnp.ndarray
+    qd_fd: jnp.ndarray  # (3,) finite-difference rate (the pd baseline's estimate)
+    noise_in: jnp.ndarray  # () every noise value of the period inside its bound (the strip's premise)
+
+
+class Command(NamedTuple):
+    da: jnp.ndarray  # (3,) delta_a
+    cost_bound: jnp.ndarray  # (3,) the guaranteed cost bound (nan without sets)
+    h_next: jnp.ndarray  # (3, M) the prediction for the next control step
+    c0: jnp.ndarray  # (3, 2) the design model's known input
+    acc: jnp.ndarray  # (3,) the outer loop's commanded acceleration (single-rate)
+    tau0: jnp.ndarray  # (3,) the torque held over the period (single-rate, pd)
+
+
+class Substeps(NamedTuple):
+    """Per-substep arrays of one period (leading axis n_sub)."""
+    eta: jnp.ndarray
+    mismatch: jnp.ndarray
+    tau: jnp.ndarray
+    tau_load: jnp.ndarray
+    accel: jnp.ndarray
+    e: jnp.ndarray
+    tip_err: jnp.ndarray
+    tube: jnp.ndarray  # (n_sub, 2, 3) |e|, |e_dot| over the a-priori tube
+    premise: jnp.ndarray  # (n_sub, P, 3) the premises' realised values (and diagnostics)
+
+
+def n_noise(spec) -> int:
+    """Angle-noise values per control period that the loop consumes."""
+    return spec.n_sub if spec.two_rate else 1
+
+
+def true_arm(model, sample):
+    """The plant's arm: the nominal one with the sample's mass and inertia scale."""
+    a = model.arm_nom
+    return replace(a, mass=a.mass * sample.mass_scale, inertia=a.inertia * sample.mass_scale)
+
+
+def measure(model, spec, y, noise, k, i0, q_meas_prev):
+    q_meas = y.q + noise[0]
+    e_meas = model.ref_q[i0] - q_meas
+    # outward-rounded by ROUND_OUT: a true state exactly on the strip's edge (noise at its
+    # bound) stays inside after round-off (the search finds that edge)
+    lo, hi = e_meas - model.noise - ROUND_OUT, e_meas + model.noise + ROUND_OUT
+    qd_fd = jnp.where(k > 0, (q_meas - q_meas_prev) / spec.ts, model.ref_qd[0])
+    return Measurement(q_meas, e_meas, lo, hi, qd_fd, jnp.all(jnp.abs(noise) <= model.noise))
+
+
+def estimate(model, spec, tmpl, h_pred, meas: Measurement, x_true, i0):
+    """(posterior, contained, margin): the estimator's Omega_r and the monitor's flags on it."""
+    if spec.controller is Controller.PD:  # no sets: the measurement and a finite-difference rate
+        nan = jnp.full(3, jnp.nan)
+        x_hat = jnp.stack([meas.e_meas, model.ref_qd[i0] - meas.qd_fd], axis=-1)
+        return est.Posterior(h_pred, jnp.zeros(3, bool), x_hat, nan, nan), jnp.ones(3, bool), nan
+    post = est.update(tmpl, h_pred, meas.lo, meas.hi)
+    contained, margin = mon.containment(tmpl, h_pred, x_true, meas.lo, meas.hi, model.noise, spec.containment_tol)
+    return post, contained, margin
+
+
+def command(model, spec, tmpl, post: est.Posterior, meas: Measurement, k, i0, h_pred):
+    """The outer controller: feedback on the estimate, delta_a on the predicted set, and the
+    torque a single-rate loop holds over the period."""
+    g = model.gains
+    e_hat, v_hat = post.x_hat[:, 0], post.x_hat[:, 1]
+    feedback = g.kp * e_hat + g.kv * v_hat
+    c0 = jnp.zeros((3, 2)) if spec.two_rate else -model.gam * feedback[:, None] + model.d_shift[k]
+    if spec.controller is Controller.PD:
+        da, bound_x, h_next = jnp.zeros(3), jnp.full(3, jnp.nan), h_pred
+        tau0 = ctl.pd_torque(model.arm_nom, meas.q_meas, meas.e_meas, model.ref_qd[i0] - meas.qd_fd, model.pd_kp,
+                             model.pd_kd, model.payload_nom[i0])
+    else:
+        h0 = est.predict(tmpl, post.h, model.phi, c0, model.w_support[k])
+        verts = jax.vmap(sets.vertices, (None, 0))(tmpl, h0)
+        da, bound_x = ctl.CORRECTIONS[spec.controller](verts, model.gam, ctl.p_blocks(g), g.r, model.da_limit)
+        h_next = est.shift(tmpl, h0, model.gam, da)
+        tau0 = _ctc(model, model.ref_q[i0] - e_hat, model.ref_qd[i0] - v_hat, model.ref_qdd[i0] + feedback + da,
+                    model.payload_nom[i0])
+    acc = model.ref_qdd[i0] + feedback + da
+    return Command(da, bound_x, h_next, c0, acc, jnp.clip(tau0, -model.torque_limit, model.torque_limit))
+
+
+def _ctc(model, qh, qdh, a, payload_hat):
+    return ctl.computed_torque(model.arm_nom, model.soil_ctl, model.kc_nom, qh, qdh, a, payload_hat)
+
+
+def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command):
+    """The period's n_sub plant substeps. Two-rate: the inner observer and computed torque
+    at every substep on their own angle samples; single-rate and pd: the held torque."""
+    g, soil, dt = model.gains, model.soil, spec.ts / spec.n_sub
+    inner = spec.two_rate and spec.controller is not Controller.PD
+
+    def sub(sc, j):
+        y, obs = sc
+        i = i0 + j
+        if inner:
+            th, thd, a_prev, m_hat = obs
+            th, thd = obs_mod.correct(*obs_mod.predict(th, thd, a_prev, dt), y.q + noise[j],
+                                      model.obs_alpha, model.obs_beta, dt)
+            a = model.ref_qdd[i] + g.kp * (model.ref_q[i] - th) + g.kv * (model.ref_qd[i] - thd) + cmd.da
+            if spec.payload_estimate is PayloadEstimate.ESTIMATED:
+                # payload swept along the estimated tip path, nominal rho (explicit Euler)
+                tip_h = kin.tip_position(model.arm_nom, th)
+                v_h = kin.tip_jacobian(model.arm_nom, th) @ thd
+                m_use = m_hat
+                m_hat = m_hat + dt * soil_mod.payload_rate(soil, tip_h, v_h, model.rho_nom)
+            else:
+                m_use = model.payload_nom[i]
+            tau = jnp.clip(_ctc(model, th, thd, a, m_use), -model.torque_limit, model.torque_limit)
+            obs = (th, thd, a, m_hat)
+        else:
+            a, tau = cmd.acc, cmd.tau0
+            m_use = model.payload_nom[i]
+        y_next, (qdd, tl, tip_i) = plant.step(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau, dt)
+        th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
+        return (y_next, obs), _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i,
+                                              cmd.da)
+
+    (y1, obs), subs = jax.lax.scan(sub, (y, obs), jnp.arange(spec.n_sub))
+    return y1, obs, Substeps(*subs)
+
+
+def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, da):
+    """The monitor at one substep: eta, the mismatch, the tube and the premises."""
+    g, soil = model.gains, model.soil
+    mismatch = a - qdd  # commanded minus realised acceleration
+    e_i = model.ref_q[i] - y.q
+    v_i = model.ref_qd[i] - y.qd
+    # the a-priori tube at this instant (inf where none: ratio 0)
+    tube_r = jnp.stack([jnp.abs(e_i) / model.tube_e[i], jnp.abs(v_i) / model.tube_edot[i]])
+    if spec.two_rate:
+        # eta of the continuous design model (8): e_dd = -Kp e - Kv e_dot - da + eta,
+        # = mismatch + the inner observer's error seen through (Kp, Kv)
+        eta = model.ref_qdd[i] - qdd + g.kp * e_i + g.kv * v_i + da
+    else:
+        eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
+    tip_err_i = jnp.linalg.norm(tip_i - model.ref_tip[i])
+    # premises checked at every substep: the observer's error (two-rate), the payload
+    # error, the true cut depth; with diagnostics, the mismatch split into the soil
+    # torque's and the friction's part (through the true D^-1) and the rest
+    # (payload and the rigid-body terms at the estimated state)
+    prem = jnp.stack([jnp.abs(th_i - y.q), jnp.abs(thd_i - y.qd),
+                      jnp.broadcast_to(jnp.abs(y.payload - m_use), (3,)),
+                      jnp.broadcast_to(jnp.maximum(soil_mod.cut_depth(soil, tip_i), soil_mod.cut_depth(
+                          soil, kin.tip_position(model.arm_nom, th_i))), (3,))])
+    if spec.diagnostics:
+        d_true = dyn.mass_matrix(arm, y.q, y.payload)
+        tl_hat = soil_mod.load_torque(model.arm_nom, model.soil_ctl, th_i, thd_i, model.kc_nom)
+        m_soil = dyn.solve3(d_true, tl - tl_hat)
+        m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
+        prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric), jnp.abs(mismatch - m_soil - m_fric),
+                                                 v_i, th_i - y.q, thd_i - y.qd])])
+    return eta, mismatch, tau, tl, a, e_i, tip_err_i, tube_r, prem
+
+
+def record(model, spec, tmpl, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior, contained,
+           margin, cmd: Command, s: Substeps):
+    """The monitor over the period, and every per-step output (``rollout``'s keys)."""
+    g = model.gains
+    p = ctl.p_blocks(g)
+    da = cmd.da
+    prem_peak = jnp.max(s.premise[:, :7], axis=0)
+    x_next = jnp.stack([model.ref_q[i0 + spec.n_sub] - y1.q, model.ref_qd[i0 + spec.n_sub] - y1.qd], axis=-1)
+    # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
+    # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
+    eta_ratio = jnp.max(jnp.maximum(s.eta / model.eta_hi[k], s.eta / model.eta_lo[k]), axis=0)
+    cost = jnp.einsum("ji,jil,jl->j", x_next, p, x_next) + g.r * da**2
+    w_true = x_next - jnp.einsum("jab,jb->ja", model.phi, x_true) - cmd.c0 + model.gam * da[:, None]
+    tip = kin.tip_position(arm, y.q)
+    tip_des = kin.tip_position(model.arm_nom, model.ref_q[i0])
+    finite = jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.qd)) & jnp.all(jnp.abs(y1.q) < 1e3)
+    mis_peak = jnp.max(jnp.abs(s.mismatch), 0)
+    out = dict(
+        t=k * spec.ts, q=y.q, qd=y.qd, q_des=model.ref_q[i0], q_meas=meas.q_meas, tau=s.tau[0],
+        tau_peak=jnp.max(jnp.abs(s.tau), 0), tau_chatter=jnp.sum(jnp.diff(s.tau, axis=0) ** 2, axis=0),
+        payload_hat=obs[3], tau_load=s.tau_load[0], depth=soil_mod.cut_depth(model.soil, tip), payload=y.payload,
+        tip=tip, tip_des=tip_des, tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1],
+        x_hat=post.x_hat, delta_a=da, cost_bound=cmd.cost_bound, cost=cost, contained=contained,
+        eta_in=mon.eta_in(s.eta, model.eta_lo[k], model.eta_hi[k]),
+        w_in=mon.disturbance_in(tmpl, model.w_support[k], w_true, spec.containment_tol),
+        eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= model.mismatch_bound[k],
+        accel_peak=jnp.max(jnp.abs(s.accel), 0),
+        payload_err=y.payload - (obs[3] if spec.payload_estimate is PayloadEstimate.ESTIMATED else model.payload_nom[i0]),
+        observer_peak=jnp.max(jnp.abs(s.eta - s.mismatch), 0), set_support=post.h, track_bound=post.track_bound,
+        edot_halfwidth=post.edot_halfwidth, empty=post.empty, finite=finite, noise_in=meas.noise_in, e_sub=s.e,
+        tip_err_sub=s.tip_err, tip_err_peak=jnp.max(s.tip_err),
+        e_peak=jnp.maximum(jnp.max(jnp.abs(s.e), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
+        eta_ratio=eta_ratio, tube_ratio=jnp.max(s.tube, axis=0), eps_peak=prem_peak[:2],
+        payload_err_peak=prem_peak[2, 0], depth_peak=prem_peak[3, 0],
+        depth_in=~(prem_peak[3, 0] > model.depth_bound[k]),
+        payload_in=~(y1.payload > model.payload_cap),  # NaN (a failed sample) is counted as failed, not here
+        # the largest realised value over its stated premise (above 1: the premise broke)
+        premise_ratio=jnp.max(jnp.stack([
+            jnp.max(prem_peak[:2] / model.premise_scale), prem_peak[2, 0] / model.payload_error,
+            prem_peak[3, 0] / model.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / model.accel_bound),
+            jnp.max(mis_peak / model.mismatch_bound[k]), y1.payload / model.payload_cap])),
+        da_in=~(jnp.abs(da) > model.da_bound[k] * (1 + 1e-9)),
+        observer_ratio=model.free_space[k] * jnp.max(jnp.abs(s.eta - s.mismatch), 0) / model.observer_noise_bound,
+    )
+    if spec.diagnostics:
+        out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6],
+                   edot_sub=s.premise[:, 7], eps_sub=s.premise[:, 8:10])
+    return out
+
+
+def rollout(model, sample, spec):
+    """One dig: a ``lax.scan`` over control periods that wires the stages. Returns a dict of per-control-step arrays (leading axis n_steps).
+
+    Keys: t, q, qd, q_des, q_meas, tau, tau_load, depth, payload, tip, tip_des,
+    tip_err, e, e_dot, delta_a, cost_bound, cost, contained, eta_in, w_in, eta_peak,
+    set_support (n, 3, M), track_bound, empty, finite; at the plant's rate (every
+    substep): e_sub (n, n_sub, 3) and tip_err_sub (n, n_sub), their per-period peaks
+    e_peak (n, 3) (the period's end state included) and tip_err_peak (n,); the signed
+    containment margin (n, 3) (the R-function of the true state in Omega_r over the
+    measurement strip's half-width: below 0 the set lost it) and eta_ratio (n, 3) (the largest eta over its
+    bound's edge on its side, per period: above 1 eta left Omega_eta); tube_ratio (n, 2, 3): the largest
+    |e| and |e_dot| over the a-priori tube at the substeps of the period (above 1 the tube failed; 0
+    where there is none) and da_in (n, 3): |delta_a| inside the bound the tube rests on; the
+    per-period peaks over every substep of the inner observer's error eps_peak (n, 2, 3) (angle,
+    rate; zero without it), the payload error payload_err_peak (n,) [kg], the cut depth of the
+    true and of the estimated state depth_peak (n,) [m] and depth_in (n,): inside the depth the envelope assumed, payload_in (n,): the payload inside the |D^-1| grid's cap; with ``spec.diagnostics`` the realised mismatch's parts m_soil_peak,
+    m_fric_peak, m_rest_peak (n, 3) [rad/s^2] (the soil torque's and the friction's through the
+    true D^-1, and the rest) and, at every substep, edot_sub (n, n_sub, 3) and the observer's error
+    after its correction eps_sub (n, n_sub, 2, 3).
+    """
+    if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
+        raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "
+                         f"({spec.n_steps}, {n_noise(spec)}, 3)")
+    tmpl = sets.Template(model.normals, model.vertex_maps)
+    arm = true_arm(model, sample)
+
+    def period(carry, xs):
+        y, h_pred, q_meas_prev, obs = carry
+        k, noise = xs  # noise: (n_noise, 3) this period's angle noise [rad]
+        i0 = k * spec.n_sub
+        x_true = jnp.stack([model.ref_q[i0] - y.q, model.ref_qd[i0] - y.qd], axis=-1)  # (3, 2), for the monitor
+        meas = measure(model, spec, y, noise, k, i0, q_meas_prev)
+        post, contained, margin = estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
+        cmd = command(model, spec, tmpl, post, meas, k, i0, h_pred)
+        y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd)
+        out = record(model, spec, tmpl, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs)
+        return (y1, cmd.h_next, meas.q_meas, obs1), out
+
+    q0 = model.ref_q[0] - sample.x0[:, 0]
+    y0 = plant.PlantState(q0, model.ref_qd[0] - sample.x0[:, 1], jnp.zeros((), q0.dtype))
+    # the inner observer starts from the plan (it does not know the initial error),
+    # one substep before t = 0 so that its first prediction lands on t = 0
+    dt = spec.ts / spec.n_sub
+    obs0 = (model.ref_q[0] - dt * model.ref_qd[0], model.ref_qd[0] - dt * model.ref_qdd[0], model.ref_qdd[0],
+            jnp.zeros((), q0.dtype))
+    body = jax.checkpoint(period) if spec.remat else period
+    _, out = jax.lax.scan(body, (y0, model.init_support, q0, obs0),
+                          (jnp.arange(spec.n_steps), sample.noise[: spec.n_steps]))
+    return out
