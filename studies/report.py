@@ -52,6 +52,13 @@ def page_verdict(s):
     return Verdict(head, status, details, s.get("checked", []), GUARANTEE_MEANING)
 
 
+def by_construction(name, cfg):
+    """Whether a premise row holds by construction: the sampler draws inside that range."""
+    return {"samples_outside_soil_ranges": cfg.get("sample_range_scale", 1.0) <= 1.0,
+            "samples_with_arm_mismatch": cfg.get("mass_mismatch", 0.0) == 0.0,
+            "samples_noise_above_bound": cfg.get("noise_sample_scale", 1.0) <= 1.0}.get(name, False)
+
+
 def write_report(out_dir: pathlib.Path):
     import datetime
 
@@ -72,15 +79,19 @@ def write_report(out_dir: pathlib.Path):
               *([["|a - qdd| within the mismatch bound M (premise of the structured and derived Omega_eta)",
                   s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
                 if s["eta_bound"].get("method") in ("derived", "structured") else []),
-              *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}", s["samples"], v]
+              *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}" + (
+                  " (cannot fail here: the sampler draws inside the assumed range)" if by_construction(k, s["config"])
+                  else ""), s["samples"], v]
                 for k, v in s.get("assumptions", {}).items() if premise_applies(k, s["config"])
                 and not (k == "samples_delta_a_above_bound" and s.get("apriori_tube", "established") != "established")],
               ["containment while every earlier eta and all noise were in their bounds",
                s["containment"]["steps_with_assumptions_held"], s["containment"]["violations_while_assumptions_held"]],
               ["cost <= bound while the assumptions held", "-", s["cost"]["violations_while_assumptions_held"]]]
     sec = [Section("Checks", table(checks, ["check", "checks", "violations"]) + (
-        "<p>Every check here can fail: each compares a simulated quantity with a bound computed before the "
-        "sample ran. The last two rows test the set arithmetic itself: a violation there is a bug. Violations "
+        "<p>Every check here can fail, except the rows marked 'cannot fail here' (the sampler draws the soil, "
+        "the arm and the noise inside what the controller assumes unless the configuration widens them on "
+        "purpose: sample_range_scale, mass_mismatch, noise_sample_scale): each compares a simulated quantity "
+        "with a bound computed before the sample ran. The last two rows test the set arithmetic itself: a violation there is a bug. Violations "
         "in the first rows with none in the last two mean a broken premise (eta outside Omega_eta, or noise "
         "beyond its bound), which voids the guarantee. Premises of other Omega_eta methods than this run's are not "
         "listed. "
