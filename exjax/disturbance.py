@@ -2,9 +2,8 @@
 
 ``METHODS`` maps each ``Config.eta_method`` to its two stages: ``base`` (what does not
 depend on the gains: the corner evaluation along the plan, the envelope, the payload
-error, |D^-1|) at build time, and ``pad`` (what the gains add: the inner observer's part)
-in ``simulate.with_gains``, differentiable for tuning. ``ingredients`` splits a built
-model's Omega_eta into its parts for the report.
+error, |D^-1|) at build time, and ``pad`` (the inner observer's part, from the gains) in
+``simulate.with_gains``, differentiable; ``ingredients`` splits Omega_eta into its parts.
 """
 from __future__ import annotations
 

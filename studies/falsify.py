@@ -209,9 +209,11 @@ def write_outputs(args, cfg, ev, results, traces, t_start, interrupted):
 
 
 def run_one(fz, ev, obj, method, args, seed, stop):
+    from exjax import search
+
     # a falsified run stops there unless --full-budget
-    return fz.RUNNERS[method](ev, obj, args.budget, seed, lr=args.lr, pool_fraction=args.pool_fraction,
-                              stop_on_falsify=stop)
+    return search.RUNNERS[method](ev, obj, args.budget, seed, lr=args.lr, pool_fraction=args.pool_fraction,
+                                  stop_on_falsify=stop)
 
 
 def summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, replay_fn, baseline, traces):

@@ -26,6 +26,7 @@ import numpy as np  # noqa: E402
 
 from exjax import disturbance as dist  # noqa: E402
 from exjax import falsify as fz  # noqa: E402
+from exjax import search  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
 
@@ -96,7 +97,7 @@ def main(argv=None):
     if args.adversarial:
         print(f"[ingredients] adversarial search on eta: {args.adversarial} starts, {args.budget} sim-eq",
               file=sys.stderr, flush=True)
-        _, best, _ = fz.adversarial_from(model, cfg, sim.spec_of(cfg), key, red, args.adversarial, "eta", args.budget)
+        _, best, _ = search.adversarial_from(model, cfg, sim.spec_of(cfg), key, red, args.adversarial, "eta", args.budget)
         real_a, _ = per_step_max(model, cfg, spec, best)
         np.savez(out_dir / "adversarial_realisations.npz", **{f: np.asarray(getattr(best, f)) for f in fz.FIELDS})
     parts = dist.ingredients(model, cfg)

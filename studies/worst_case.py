@@ -272,13 +272,14 @@ def main(argv=None):
     summary["provenance"] = prov
     out_dir.mkdir(parents=True, exist_ok=True)
     from exjax import falsify as fz
+    from exjax import search
 
     summary["objectives_random"] = fz.objective_worsts(arrays, cfg.controller)
     if args.adversarial:
         t_adv = time.perf_counter()
         print(f"[worst_case] adversarial search: {args.adversarial} starts on {args.adversarial_objective}, "
               f"{args.adversarial_budget} simulation-equivalents", file=sys.stderr, flush=True)
-        red, best, facts = fz.adversarial_from(model, cfg, spec, seed_key, arrays, args.adversarial,
+        red, best, facts = search.adversarial_from(model, cfg, spec, seed_key, arrays, args.adversarial,
                                                args.adversarial_objective, args.adversarial_budget)
         np.savez(out_dir / "adversarial.npz", **red)
         np.savez(out_dir / "adversarial_realisations.npz", **{f: np.asarray(getattr(best, f)) for f in fz.FIELDS})

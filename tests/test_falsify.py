@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from exjax import falsify as fz
+from exjax import search
 from exjax import montecarlo as mc
 from exjax import observer as obs_mod
 from exjax import simulate as sim
@@ -111,7 +112,7 @@ def test_every_searched_realisation_stays_in_its_ranges(short):
     ev.grad_cost = 3.0  # fixed here: the budget split is not what this test measures
     obj = fz.OBJECTIVES["bucket"]
     for method, budget in (("gradient", 26), ("cmaes", 12), ("random", 8)):
-        res = fz.RUNNERS[method](ev, obj, budget, seed=0, lr=0.5)
+        res = search.RUNNERS[method](ev, obj, budget, seed=0, lr=0.5)
         assert res.sims_used <= budget
         assert np.isfinite(res.best_value)
         assert fz.inside(ev.mid, ev.half, res.best)
@@ -144,8 +145,8 @@ def test_gradient_attains_the_observer_l1_bound_and_beats_random():
                               np.zeros(L), np.full(L, nb), batch=16, starts=4)
     ev.grad_cost = 2.0
     budget = 16 + 4 * 2.0 * 12
-    g = fz.run_gradient(ev, obj, budget, seed=0, lr=0.3)
-    r = fz.run_random(ev, obj, budget, seed=0)
+    g = search.run_gradient(ev, obj, budget, seed=0, lr=0.3)
+    r = search.run_random(ev, obj, budget, seed=0)
     assert g.best_value <= bound * (1 + 1e-12)
     assert g.best_value >= 0.99 * bound, (g.best_value, bound)
     assert r.best_value < 0.8 * bound and g.best_value > r.best_value

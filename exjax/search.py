@@ -1,0 +1,221 @@
+"""The search methods of the falsification (``exjax.falsify`` has the objectives, the box
+and the evaluator): random sampling, projected-gradient ascent (optax) from a random pool,
+CMA-ES (the ``cma`` package), and the worst-case study's adversarial extension
+(``adversarial_from``). Each run stays within its budget of simulation-equivalents and
+reports the exact objective of plain forward runs."""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from exjax import montecarlo as mc
+from exjax import simulate as sim
+from exjax.config import Config
+from exjax.falsify import OBJECTIVES, Evaluator, Objective, from_unit, to_unit
+
+
+@dataclasses.dataclass
+class RunResult:
+    best_value: float  # exact, in the objective's unit (nan if every evaluation failed)
+    best: sim.Sample | None
+    history: list  # (simulation-equivalents used, best exact value so far)
+    sims_used: float
+    sims_to_falsify: float | None
+    failed_evaluations: int
+    wall_s: float
+
+
+class _Tracker:
+    def __init__(self, objective: Objective, budget: float, stop_on_falsify: bool = False):
+        self.obj, self.budget, self.stop = objective, budget, stop_on_falsify
+        self.sims, self.best_score, self.best, self.history = 0.0, -np.inf, None, []
+        self.to_falsify, self.failed = None, 0
+
+    def add(self, red, samples, cost_each: float, sequential: bool = False):
+        """Account for a batch of evaluations (their reductions and realisations)."""
+        vals = np.asarray(self.obj.exact(red), float)
+        ok = np.asarray(red["finite"]) & np.isfinite(vals)
+        self.failed += int(np.sum(~ok))
+        score = np.where(ok, np.asarray(self.obj.score(vals)), -np.inf)
+        n = len(vals)
+        if self.obj.falsified is not None and self.to_falsify is None:
+            # a rollout that diverges inside the ranges breaks the guarantee as surely as a
+            # bound violation (the analyser counts failed samples against it)
+            bad = np.asarray(self.obj.falsified(red)) | ~np.asarray(red["finite"]).astype(bool)
+            if bad.any():  # random draws are sequential: the index counts; a batch counts whole
+                self.to_falsify = self.sims + (int(np.argmax(bad)) + 1 if sequential else n) * cost_each
+        self.sims += n * cost_each
+        i = int(np.argmax(score))
+        if score[i] > self.best_score:
+            self.best_score = float(score[i])
+            self.best = jax.tree_util.tree_map(lambda a: np.asarray(a[i]), samples)
+        self.history.append((self.sims, self.value()))
+
+    def value(self):
+        return float(self.obj.score(self.best_score)) if np.isfinite(self.best_score) else float("nan")
+
+    def left(self):
+        """Simulation-equivalents left (none once falsified, when the run stops there)."""
+        return 0.0 if (self.stop and self.to_falsify is not None) else self.budget - self.sims
+
+    def result(self, t0):
+        return RunResult(self.value(), self.best, self.history, self.sims, self.to_falsify, self.failed,
+                         time.perf_counter() - t0)
+
+
+def run_random(ev: Evaluator, objective: Objective, budget: float, seed: int, stop_on_falsify: bool = False,
+               **_) -> RunResult:
+    """The sampler's realisations seed, index 0, 1, ... up to the budget."""
+    t0, tr, i = time.perf_counter(), _Tracker(objective, budget, stop_on_falsify), 0
+    while tr.left() >= 1:
+        n = int(min(ev.batch, tr.left()))
+        s = ev.random_samples(seed, n, i)
+        tr.add(ev.forward(s), s, 1.0, sequential=True)
+        i += n
+    return tr.result(t0)
+
+
+def run_gradient(ev: Evaluator, objective: Objective, budget: float, seed: int, pool_fraction: float = 0.1,
+                 lr: float = 0.2, progress: Callable | None = None, stop_on_falsify: bool = False,
+                 **_) -> RunResult:
+    """Projected Adam ascent from the best of a random pool (pool_fraction of the budget),
+    ``ev.starts`` starts in one batch, until the budget is spent. With pool_fraction = 0
+    every start is the nominal realisation (mid-range soil, no noise, no initial error)
+    moved by a seeded 5 % of its box, the starts differing also in their step size
+    (lr x 2^-2 ... 2^1): the gradient's own power, with no random draw to lean on."""
+    t0, tr = time.perf_counter(), _Tracker(objective, budget, stop_on_falsify)
+    cost = ev.grad_cost if ev.grad_cost is not None else ev.measure_grad_cost(objective)
+    if pool_fraction <= 0:
+        leaves, tree = jax.tree_util.tree_flatten(ev.mid)
+        keys = jax.random.split(jax.random.key(seed), len(leaves))
+        u = jax.tree_util.tree_unflatten(tree, [0.05 * jax.random.uniform(k, (ev.starts,) + jnp.shape(m), minval=-1.0,
+                                                                           maxval=1.0) for k, m in zip(keys, leaves)])
+        ascend(ev, objective, u, tr, cost, lr * 2.0 ** np.linspace(-2.0, 1.0, ev.starts), progress)
+        return tr.result(t0)
+    n_pool = max(ev.starts, int(pool_fraction * budget))
+    n_pool = min(n_pool, max(ev.starts, int(budget - cost * ev.starts)))
+    pool, scores, i = [], [], 0
+    while i < n_pool and tr.left() > 0:
+        n = min(ev.batch, n_pool - i)
+        s = ev.random_samples(seed, n, i)
+        red = ev.forward(s)
+        tr.add(red, s, 1.0, sequential=True)
+        v = np.asarray(objective.exact(red), float)
+        scores.append(np.where(np.asarray(red["finite"]) & np.isfinite(v), objective.score(v), -np.inf))
+        pool.append(s)
+        i += n
+    if tr.left() <= 0:  # falsified in the pool
+        return tr.result(t0)
+    pool = jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *pool)
+    top = np.argsort(-np.concatenate(scores), kind="stable")[: ev.starts]
+    u = to_unit(ev.mid, ev.half, jax.tree_util.tree_map(lambda a: a[top], pool))
+    ascend(ev, objective, u, tr, cost, lr, progress)
+    return tr.result(t0)
+
+
+def ascend(ev: Evaluator, objective: Objective, u, tr: "_Tracker", cost: float, lr=0.2,
+           progress: Callable | None = None):
+    """Projected Adam ascent (optax) of ``ev.starts`` starts u (unit coordinates) on the
+    smooth score while the tracker's budget lasts; ``lr`` a step size or one per start.
+    Returns each start's best iterate (a realisation, by its exact score) and that
+    score, (S,)."""
+    import optax
+
+    lrs = jnp.broadcast_to(jnp.asarray(lr, float), (ev.starts,))
+    opt = optax.chain(optax.scale_by_adam(),
+                      optax.stateless(lambda g, _: jax.tree_util.tree_map(
+                          lambda x: -x * lrs.reshape((-1,) + (1,) * (x.ndim - 1)), g)))  # optax.adam's sign
+    state = opt.init(u)
+    lower = jax.tree_util.tree_map(lambda a: -1.0, u)
+    upper = jax.tree_util.tree_map(lambda a: 1.0, u)
+    best_u, best_sc = u, np.full(ev.starts, -np.inf)
+    while tr.left() >= cost * ev.starts:
+        _, red, g = ev.grad(objective, u)
+        tr.add(red, from_unit(ev.mid, ev.half, u), cost)
+        v = np.asarray(objective.exact(red), float)
+        sc = np.where(np.asarray(red["finite"]) & np.isfinite(v), objective.score(v), -np.inf)
+        better = sc > best_sc
+        best_sc = np.where(better, sc, best_sc)
+        best_u = jax.tree_util.tree_map(
+            lambda b, x: jnp.where(jnp.asarray(better).reshape((-1,) + (1,) * (x.ndim - 1)), x, b), best_u, u)
+        if progress:
+            progress(tr)
+        step, state = opt.update(jax.tree_util.tree_map(jnp.negative, g), state, u)  # ascent
+        u = optax.projections.projection_box(optax.apply_updates(u, step), lower, upper)
+    return from_unit(ev.mid, ev.half, best_u), best_sc
+
+
+def lowdim_to_unit(ev: Evaluator, z, n_segments: int):
+    """Unit-coordinate realisation from CMA-ES's vector z in [-1, 1]^d: the soil knots,
+    the initial error, the mass scale, and the noise piecewise constant over
+    ``n_segments`` equal parts of the dig per joint."""
+    k = ev.mid.kc.shape[0]
+    nz = ev.mid.noise.shape
+    z = np.asarray(z)
+    parts = np.split(z, np.cumsum([k, k, 6, 3]))
+    total = nz[0] * nz[1]
+    seg = (np.arange(total) * n_segments) // total
+    noise = parts[4].reshape(n_segments, 3)[seg].reshape(nz)
+    return sim.Sample(kc=parts[0], rho=parts[1], noise=noise, x0=parts[2].reshape(3, 2), mass_scale=parts[3])
+
+
+def run_cmaes(ev: Evaluator, objective: Objective, budget: float, seed: int, n_segments: int = 20,
+              sigma0: float = 0.5, stop_on_falsify: bool = False, **_) -> RunResult:
+    """CMA-ES (``cma``) on the low-dimensional parametrisation, population ``ev.batch``,
+    minimising minus the exact score; bounds by its BoundTransform (every candidate
+    evaluated lies in the box)."""
+    import cma
+
+    t0, tr = time.perf_counter(), _Tracker(objective, budget, stop_on_falsify)
+    k = ev.mid.kc.shape[0]
+    dim = 2 * k + 6 + 3 + 3 * n_segments
+    es = cma.CMAEvolutionStrategy(np.zeros(dim), sigma0, {"bounds": [-1.0, 1.0], "popsize": ev.batch,
+                                                          "seed": seed + 1, "verbose": -9})
+    while tr.left() >= ev.batch:
+        zs = es.ask()
+        units = [lowdim_to_unit(ev, z, n_segments) for z in zs]
+        s = from_unit(ev.mid, ev.half, jax.tree_util.tree_map(lambda *a: jnp.asarray(np.stack(a)), *units))
+        red = ev.forward(s)
+        tr.add(red, s, 1.0)
+        v = np.asarray(objective.exact(red), float)
+        sc = np.where(np.asarray(red["finite"]) & np.isfinite(v), objective.score(v), -1e30)
+        es.tell(zs, list(-sc))
+    return tr.result(t0)
+
+
+RUNNERS = {"random": run_random, "gradient": run_gradient, "cmaes": run_cmaes}
+
+
+def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, red_random, k: int,
+                     objective: str, budget: float, lr: float = 0.2):
+    """K searched realisations: gradient ascent on ``objective`` from the K worst random
+    samples of a run (seed_key, their reductions ``red_random``), within ``budget``
+    simulation-equivalents in all. Returns (reductions of the K, the K realisations,
+    facts about the search)."""
+    obj = OBJECTIVES[objective]
+    ev = Evaluator(model, cfg, spec, batch=k, starts=k)
+    v = np.asarray(obj.exact(red_random), float)
+    sc = np.where(np.asarray(red_random["finite"]).astype(bool) & np.isfinite(v), obj.score(v), -np.inf)
+    # the starts are rounded up to a multiple of the device count: the extra ones are the
+    # next-worst distinct samples (searched too, but only the K asked for are kept)
+    top = np.argsort(-sc, kind="stable")[: ev.starts]
+    top = np.concatenate([top, np.repeat(top[-1:], ev.starts - len(top))])
+    starts = jax.vmap(lambda i: mc.sample_one(model, cfg, seed_key, i, spec))(jnp.asarray(top))
+    cost = ev.measure_grad_cost(obj)
+    tr = _Tracker(obj, budget)
+    best, _ = ascend(ev, obj, to_unit(ev.mid, ev.half, starts), tr, cost, lr)
+    red = ev.forward(best)
+    n = min(k, len(top))
+    red = {key: val[:n] for key, val in red.items()}
+    best = jax.tree_util.tree_map(lambda a: np.asarray(a[:n]), best)
+    facts = dict(objective=objective, k=n, budget=budget, sims_used=tr.sims, grad_cost_sims=cost,
+                 start_indices=[int(i) for i in top[:n]], steps=len(tr.history), starts_searched=ev.starts)
+    if not tr.history:
+        facts["warning"] = (f"no gradient step fitted the budget ({budget} < {cost:.1f} x {ev.starts} starts): "
+                            f"these are the {n} worst random samples, not searched ones")
+    return red, best, facts
