@@ -15,7 +15,8 @@ import numpy as np
 
 from exjax.report import PAPER_DEG
 from studies._cli import CliError, Parser, run_cli
-from studies.report_parts import apriori_section, fig7_section, histogram, ingredients_section, objectives_table
+from studies.report_parts import (apriori_section, fig7_section, histogram, ingredients_section, objectives_table,
+                                  tail_section)
 from studies.summary import JOINTS, bound_cell, bound_states, premise_applies
 
 
@@ -215,6 +216,9 @@ def write_report(out_dir: pathlib.Path):
         scen = ("<p>Not applicable: the scenario reading needs N samples with no violation, no failed "
                       "sample and every premise held; this run has not.</p>")
     sec.append(Section("Scenario reading", scen))
+    if s.get("tail_statistics"):
+        sec.append(Section("Statistics that scale with N: violation probabilities and the error tail",
+                           tail_section(s, a, ok, fig_to_img, table)))
     tm = s["timing"]
     total = tm.get("analysis_s", tm.get("total_s")) or 0.0
     sec.append(Section("Timing", table([[tm["device"], f'{tm["compile_s"]:.1f}', f'{tm["run_s"]:.1f}',

@@ -181,3 +181,47 @@ def fig7_section(w, bnd, t, fig_to_img):
               "every measurement so far and the bounds on noise and disturbance (after the measurement at this "
               "control step), an R-function set drawn through its template vertices; the cross is the true "
               "state.</p>")
+
+
+def tail_section(s, a, ok, fig_to_img, table):
+    """Clopper-Pearson bounds beside the scenario epsilon, and the GEV tail with its QQ plot."""
+    import matplotlib.pyplot as plt
+
+    from exjax import stats as xs
+
+    t = s["tail_statistics"]
+    rows = [[kind, v["violating_samples"], t["samples"], f'{v["p_upper_beta_0.001"]:.3g}',
+             f'{v["p_upper_beta_1e-06"]:.3g}'] for kind, v in t["violation_bounds"].items()]
+    body = table(rows, ["violation kind (per sample)", "samples with it", "N", "P upper, beta = 1e-3",
+                        "P upper, beta = 1e-6"])
+    body += (f"<p>Clopper-Pearson one-sided upper bounds on the probability that a sample shows each kind, "
+             f"at confidence 1 - beta; with none found they equal the scenario epsilon "
+             f"({s['scenario']['epsilon']:.3g} at beta = 1e-3). They cover the random samples only.</p>")
+    gev = {j: g for j, g in t.get("gev_peak_error_deg", {}).items() if "level" in g}
+    if gev:
+        grows = [[j, f'{g["xi"]:+.3f}', f'{g["level"]:.3g}',
+                  f'{g["level_ci"][0]:.3g} - {g["level_ci"][1]:.3g}', f'{g["observed_max"]:.3g}', g["samples"]]
+                 for j, g in gev.items()]
+        body += table(grows, ["joint", "GEV shape xi (= -c of SciPy)", "estimated 1-in-10^6 peak |e| [deg]",
+                              f"{int(100 * next(iter(gev.values()))['ci_conf'])} % bootstrap interval [deg]",
+                              "largest observed [deg]", "finite samples"])
+        fig, axs = plt.subplots(1, len(gev), figsize=(11, 3.2))
+        axs = np.atleast_1d(axs)
+        for ax, (j, g) in zip(axs, gev.items()):
+            i = JOINTS.index(j)
+            th, em = xs.qq_points(np.rad2deg(a["peak_e_sub"][ok, i]), g)
+            ax.plot(th, em, ".", ms=2)
+            lim = [min(th.min(), em.min()), max(th.max(), em.max())]
+            ax.plot(lim, lim, "k--", lw=0.8, label="y = x")
+            ax.set_title(f"{j}: xi = {g['xi']:+.3f}"), ax.set_xlabel("fitted GEV quantile [deg]")
+            ax.set_ylabel("observed per-sample peak |e| [deg]")
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        body += fig_to_img(fig, "GEV QQ plots") + (
+            "<p>A GEV fit of the per-sample peak errors at 1 ms (finite samples) and the level a sample "
+            "exceeds with probability 1e-6 under that fit: <b>an estimate, not a guarantee</b>; the interval "
+            "resamples the maxima (bootstrap), not the model. xi &lt; 0: a bounded tail. Points off the line "
+            "in the QQ plot's top end mean the fit misjudges the tail; the boom's peak is mostly its sampled "
+            f"initial error, capped at {s['config']['init_e_deg']:g} deg, a hard limit no GEV fit "
+            "represents.</p>")
+    return body

@@ -237,6 +237,7 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
         peak_torque_kNm={j: float(a["peak_tau"][sel, i].max() / 1e3) for i, j in enumerate(JOINTS)},
         intersample=intersample_counts(a, sel) if sets_on else None,
         scenario=dict(beta=1e-3, epsilon=scenario_epsilon(n, 1e-3), beta_6=1e-6, epsilon_6=scenario_epsilon(n, 1e-6)),
+        tail_statistics=tail_statistics(a, sets_on, has_tube, assumptions),
         timing=timing,
         config=dataclasses.asdict(cfg),
     )
@@ -312,3 +313,25 @@ def bound_cell(value, state, fmt="{:.3f}"):
         return "-"
     v = fmt.format(value)
     return v if state == "held" else f"{state} ({v})"
+
+
+def tail_statistics(a, sets_on, has_tube, assumptions):
+    """Clopper-Pearson upper bounds on the probability of each violation kind per sample, and
+    a GEV estimate of each joint's 1-in-10^6 peak error at 1 ms (exjax.stats)."""
+    from exjax import stats as xs
+
+    n = int(a["finite"].shape[0])
+    ok = a["finite"].astype(bool)
+    counts = dict(failed=int((~ok).sum()))
+    if sets_on:
+        counts.update(containment=int((a["containment_violations"] > 0).sum()),
+                      cost=int((a["cost_violations"] > 0).sum()), eta=int((a["eta_violations"] > 0).sum()),
+                      premise_broken=int(assumptions["samples_any_broken"]))
+    if has_tube:
+        counts["tube"] = int((a["max_tube_ratio"].max(axis=(-2, -1)) > 1 + 1e-9).sum())
+    gev = ({j: xs.gev_tail(np.rad2deg(a["peak_e_sub"][ok, i])) for i, j in enumerate(JOINTS)}
+           if "peak_e_sub" in a else {})
+    return dict(samples=n, violation_bounds=xs.violation_bounds(counts, n), gev_peak_error_deg=gev,
+                meaning="p_upper: Clopper-Pearson one-sided upper bound on the per-sample probability at "
+                        "confidence 1 - beta (k = 0: the scenario epsilon); gev: an estimate from a fitted "
+                        "extreme-value model, never a guarantee")

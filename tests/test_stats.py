@@ -1,0 +1,45 @@
+"""Tail statistics against closed forms and a known distribution (exjax.stats)."""
+import numpy as np
+import pytest
+from scipy import stats as ss
+
+from exjax import stats as xs
+
+
+@pytest.mark.parametrize("n", [10, 1000, 100000])
+def test_clopper_pearson_with_no_violation_is_the_scenario_epsilon(n):
+    for beta in (1e-3, 1e-6):
+        assert xs.violation_bound(0, n, beta) == pytest.approx(1 - beta ** (1 / n), rel=1e-9)
+
+
+@pytest.mark.parametrize("k,n", [(1, 100), (7, 1000), (50, 50)])
+def test_clopper_pearson_with_violations_is_the_beta_quantile(k, n):
+    """Upper bound = the (1 - beta) quantile of Beta(k + 1, n - k) (1 where k = n)."""
+    beta = 1e-3
+    ref = 1.0 if k == n else ss.beta.ppf(1 - beta, k + 1, n - k)
+    assert xs.violation_bound(k, n, beta) == pytest.approx(ref, rel=1e-7)
+    assert xs.violation_bound(k, n, beta) >= k / n
+
+
+def test_bad_counts_are_refused():
+    for k, n in ((-1, 10), (11, 10), (0, 0)):
+        with pytest.raises(ValueError):
+            xs.violation_bound(k, n)
+
+
+def test_gev_fit_recovers_a_known_tail():
+    """Maxima drawn from a GEV with a bounded tail (SciPy c = 0.2, xi = -0.2): the fit finds
+    the shape, and its interval for the 1-in-10^4 level holds the true level."""
+    c, loc, scale = 0.2, 5.0, 1.0
+    x = ss.genextreme.rvs(c, loc=loc, scale=scale, size=5000, random_state=1)
+    fit = xs.gev_tail(x, period=1e4, n_boot=40, seed=2)
+    assert fit["xi"] == pytest.approx(-c, abs=0.05)
+    true_level = ss.genextreme.ppf(1 - 1e-4, c, loc, scale)
+    assert fit["level_ci"][0] <= true_level <= fit["level_ci"][1]
+    assert fit["level"] == pytest.approx(true_level, rel=0.05)
+    th, em = xs.qq_points(x, fit)
+    assert np.corrcoef(th, em)[0, 1] > 0.999
+
+
+def test_too_few_maxima_give_no_fit():
+    assert "level" not in xs.gev_tail(np.arange(10.0))
