@@ -69,7 +69,26 @@ def parse(argv):
                     help="what the adversarial search maximises (containment: minimises the margin)")
     ap.add_argument("--adversarial-budget", type=positive_int, default=2000,
                     help="simulation-equivalents for the whole adversarial search")
-    return ap.parse_args(argv)
+    ap.add_argument("--shard", type=shard_spec, default=None, metavar="I/P",
+                    help="run only shard I of P (the chunks ci with ci %% P == I) and stop; "
+                         "python -m studies.merge makes the summary and report of all P")
+    args = ap.parse_args(argv)
+    if args.shard and (args.resume or args.adversarial):
+        raise CliError("--shard runs chunks only: --resume and --adversarial belong to the merge")
+    return args
+
+
+def shard_spec(text):
+    """I/P with 0 <= I < P."""
+    import argparse
+
+    try:
+        i, p = (int(v) for v in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected I/P (shard I of P), got {text!r}") from None
+    if not 0 <= i < p:
+        raise argparse.ArgumentTypeError(f"expected 0 <= I < P, got {text!r}")
+    return i, p
 
 
 def fmt(v):
@@ -136,6 +155,22 @@ def config_hash(cfg, args):
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def strip_shard_args(argv):
+    """The command line without --shard, --out, --force, --resume (what a merge reruns)."""
+    out, skip = [], False
+    for a in map(str, argv):
+        if skip:
+            skip = False
+            continue
+        if a in ("--shard", "--out"):
+            skip = True
+            continue
+        if a.startswith(("--shard=", "--out=")) or a in ("--force", "--resume"):
+            continue
+        out.append(a)
+    return out
+
+
 def run_tag(args, cfg):
     """The default output folder's tag: config, controller, N, seed."""
     name = args.config.stem if args.config else "default"
@@ -188,17 +223,22 @@ def main(argv=None):
     # trace's 4 s in a cold start.
     from concurrent.futures import ThreadPoolExecutor
 
+    starts = list(range(0, n, chunk))
+    mine = [ci for ci in range(len(starts)) if args.shard is None or ci % args.shard[1] == args.shard[0]]
+    paths = {ci: chunk_dir / f"chunk_{starts[ci]:08d}_{min(starts[ci] + chunk, n):08d}.npz" for ci in mine}
+    need_batch = any(not p.exists() for p in paths.values())  # a merge (or a finished resume) runs none
     runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk, compile_now=False)
     with ThreadPoolExecutor(1) as pool:
-        batch_future = pool.submit(runner.compile)
+        batch_future = pool.submit(runner.compile) if need_batch else None
         proto = mc.sample_one(model, cfg, seed_key, 0)
-        trace_fn = jax.jit(sim.rollout, static_argnums=2).lower(model, proto, spec).compile()
-        batch_future.result()
+        trace_fn = (jax.jit(sim.rollout, static_argnums=2).lower(model, proto, spec).compile()
+                    if args.shard is None else None)
+        if batch_future is not None:
+            batch_future.result()
     compile_s = runner.compile_s
     print(f"[worst_case] batch of {runner.padded} compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
-    starts = list(range(0, n, chunk))
     done = ran = 0
-    progress = Progress(n, "worst_case")
+    progress = Progress(sum(min(starts[ci] + chunk, n) - starts[ci] for ci in mine), "worst_case")
     failed = [0]
     t_run = time.perf_counter()
     pending = None  # the chunk in flight: the next one is dispatched before it is saved
@@ -221,9 +261,8 @@ def main(argv=None):
         progress.update(s1 - s0, f"chunk {ci + 1}/{len(starts)}, {failed[0]} failed so far")
 
     try:
-        for ci, s0 in enumerate(starts):
-            s1 = min(s0 + chunk, n)
-            path = chunk_dir / f"chunk_{s0:08d}_{s1:08d}.npz"
+        for ci in mine:
+            s0, s1, path = starts[ci], min(starts[ci] + chunk, n), paths[ci]
             if path.exists():
                 done += s1 - s0
                 progress.update(s1 - s0, "kept from the interrupted run")
@@ -240,6 +279,14 @@ def main(argv=None):
         return 130
     progress.close()
     run_s = time.perf_counter() - t_run  # the chunk loop's wall time, saving included
+    if args.shard is not None:  # a shard stops at its chunks: studies.merge makes the summary
+        shard_argv = strip_shard_args(sys.argv[1:] if argv is None else list(argv))
+        (out_dir / "shard.json").write_text(json.dumps(dict(
+            hash=h, shard=list(args.shard), samples=n, chunk=chunk, chunks=[paths[ci].name for ci in mine],
+            argv=shard_argv, run_s=run_s, compile_s=compile_s, provenance=prov), indent=1))
+        print(f"[worst_case] shard {args.shard[0]}/{args.shard[1]}: {len(mine)} chunks in {out_dir}; "
+              f"python -m studies.merge DIR... --out DIR makes the summary", file=sys.stderr)
+        return 0
 
     parts = [dict(np.load(f)) for f in sorted(chunk_dir.glob("chunk_*.npz"))]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

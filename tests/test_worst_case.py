@@ -315,3 +315,26 @@ def test_every_study_has_help_with_defaults(study, capsys):
     assert text.count("(default:") >= len(opts) - sum("--force" in o or "--resume" in o for o in opts) - 1
     if study in ("worst_case", "falsify", "tune", "reproduce_paper", "ingredients"):
         assert "minute" in text
+
+
+def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
+    """Two shards run apart (--shard 0/2, 1/2) and merged (studies.merge) give the summary
+    and per-sample arrays of one run on the same seed and N; a shard missing is refused."""
+    from studies import merge
+
+    base = ["--samples", 4, "--chunk", 2, "--seed", 3, "--config", LITERAL]
+    assert run(base + ["--out", tmp_path / "single"]) == 0
+    for i in (0, 1):
+        assert run(base + ["--shard", f"{i}/2", "--out", tmp_path / f"s{i}"]) == 0
+        assert not (tmp_path / f"s{i}" / "summary.json").exists()
+    assert run_cli(merge.main, [str(tmp_path / "s0"), "--out", str(tmp_path / "m")]) == 2  # shard 1 missing
+    assert "exactly once" in capsys.readouterr().err
+    assert run_cli(merge.main, [str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(tmp_path / "m")]) == 0
+    one, merged = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("single", "m"))
+    for key in ("timing", "provenance"):
+        one.pop(key), merged.pop(key)
+    assert merged == one
+    a, b = np.load(tmp_path / "single" / "samples.npz"), np.load(tmp_path / "m" / "samples.npz")
+    assert set(a.files) == set(b.files)
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k])
