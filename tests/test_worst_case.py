@@ -299,7 +299,7 @@ def test_progress_is_plain_lines_off_a_terminal(capsys):
 
 
 @pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
-                                   "ingredients", "tightness", "report", "screenshots"])
+                                   "ingredients", "tightness", "report", "screenshots", "merge"])
 def test_every_study_has_help_with_defaults(study, capsys):
     """--help names the study as it is run, shows every option's default, and states the
     run time where the default run takes over a minute."""
