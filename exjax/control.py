@@ -12,7 +12,7 @@ import numpy as np
 import scipy.linalg
 
 from exjax import dynamics as dyn
-from exjax.config import CONTROLLERS, Controller  # noqa: F401  (CONTROLLERS: the names, re-exported)
+from exjax.config import CONTROLLERS  # noqa: F401  (the names, re-exported)
 from exjax import soil as soil_mod
 from exjax.params import Arm, Soil, pytree_dataclass
 
@@ -203,7 +203,4 @@ def correction_none(verts, gam, p, r, limit):
     """ctc: no correction; the cost bound is the worst x' P x over the predicted set."""
     return jnp.zeros(verts.shape[0], verts.dtype), jnp.max(jnp.einsum("jki,jil,jkl->jk", verts, p, verts), axis=-1)
 
-
-CORRECTIONS = {Controller.PAPER: correction_minmax, Controller.CTC: correction_none}
-"""The outer correction of each controller with sets, chosen once when the loop is traced."""
 

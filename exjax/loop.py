@@ -4,16 +4,18 @@ soundness flags computed beside them from the true state.
 
 Each control period k (``spec.ts``):
   measurement   ``measure``: the noisy angle, its strip |e - e_meas| <= N;
-  estimator     ``estimator.update``: Omega_r, the point estimate (``pd``: finite differences);
-  controller    ``command``: the outer feedback, delta_a on the predicted set
-                (``control.CORRECTIONS``), the estimator's prediction for k + 1;
+  estimator     ``estimator.update``: Omega_r and the point estimate;
+  controller    ``CONTROLLERS[spec.controller]``, chosen once: its ``estimate`` (the
+                posterior; pd: finite differences) and ``command`` (the outer feedback,
+                delta_a on the predicted set, the estimator's prediction for k + 1);
   inner loop    ``inner_period``: n_sub plant substeps; two-rate: the inner observer
                 (``observer.predict``/``correct``) and computed torque at every substep;
   monitor       ``record``: containment, eta and w in their bounds, every premise, the tube.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -85,48 +87,76 @@ def measure(model, spec, y, noise, k, i0, q_meas_prev):
     return Measurement(q_meas, e_meas, lo, hi, qd_fd, jnp.all(jnp.abs(noise) <= model.noise))
 
 
-def estimate(model, spec, tmpl, h_pred, meas: Measurement, x_true, i0):
-    """(posterior, contained, margin): the estimator's Omega_r and the monitor's flags on it."""
-    if spec.controller is Controller.PD:  # no sets: the measurement and a finite-difference rate
+def _feedback(model, spec, post: est.Posterior, k):
+    """(feedback Kp e_hat + Kv e_dot_hat, the design model's known input c0)."""
+    g = model.gains
+    feedback = g.kp * post.x_hat[:, 0] + g.kv * post.x_hat[:, 1]
+    c0 = jnp.zeros((3, 2)) if spec.two_rate else -model.gam * feedback[:, None] + model.d_shift[k]
+    return feedback, c0
+
+
+@dataclasses.dataclass(frozen=True)
+class SetController:
+    """paper and ctc: the information-set estimator, computed torque on its estimate, and
+    the outer correction ``correction`` (``control.correction_minmax`` or ``correction_none``)
+    on the predicted set."""
+    correction: Callable
+    inner_loop: bool = True  # two-rate: CTC on the inner observer at every substep
+
+    def estimate(self, model, spec, tmpl, h_pred, meas: Measurement, x_true, i0):
+        """(posterior, contained, margin): Omega_r, and the monitor's flags on it."""
+        post = est.update(tmpl, h_pred, meas.lo, meas.hi)
+        contained, margin = mon.containment(tmpl, h_pred, x_true, meas.lo, meas.hi, model.noise,
+                                            spec.containment_tol)
+        return post, contained, margin
+
+    def command(self, model, spec, tmpl, post: est.Posterior, meas: Measurement, k, i0, h_pred):
+        """delta_a on the predicted set, the prediction for k + 1, the held torque (single-rate)."""
+        g = model.gains
+        feedback, c0 = _feedback(model, spec, post, k)
+        h0 = est.predict(tmpl, post.h, model.phi, c0, model.w_support[k])
+        verts = jax.vmap(sets.vertices, (None, 0))(tmpl, h0)
+        da, bound_x = self.correction(verts, model.gam, ctl.p_blocks(g), g.r, model.da_limit)
+        acc = model.ref_qdd[i0] + feedback + da
+        tau0 = _ctc(model, model.ref_q[i0] - post.x_hat[:, 0], model.ref_qd[i0] - post.x_hat[:, 1], acc,
+                    model.payload_nom[i0])
+        return Command(da, bound_x, est.shift(tmpl, h0, model.gam, da), c0, acc,
+                       jnp.clip(tau0, -model.torque_limit, model.torque_limit))
+
+
+@dataclasses.dataclass(frozen=True)
+class PDController:
+    """The baseline: PD on the measurement and a finite-difference rate, no sets, no delta_a."""
+    inner_loop: bool = False
+
+    def estimate(self, model, spec, tmpl, h_pred, meas: Measurement, x_true, i0):
         nan = jnp.full(3, jnp.nan)
         x_hat = jnp.stack([meas.e_meas, model.ref_qd[i0] - meas.qd_fd], axis=-1)
         return est.Posterior(h_pred, jnp.zeros(3, bool), x_hat, nan, nan), jnp.ones(3, bool), nan
-    post = est.update(tmpl, h_pred, meas.lo, meas.hi)
-    contained, margin = mon.containment(tmpl, h_pred, x_true, meas.lo, meas.hi, model.noise, spec.containment_tol)
-    return post, contained, margin
 
-
-def command(model, spec, tmpl, post: est.Posterior, meas: Measurement, k, i0, h_pred):
-    """The outer controller: feedback on the estimate, delta_a on the predicted set, and the
-    torque a single-rate loop holds over the period."""
-    g = model.gains
-    e_hat, v_hat = post.x_hat[:, 0], post.x_hat[:, 1]
-    feedback = g.kp * e_hat + g.kv * v_hat
-    c0 = jnp.zeros((3, 2)) if spec.two_rate else -model.gam * feedback[:, None] + model.d_shift[k]
-    if spec.controller is Controller.PD:
-        da, bound_x, h_next = jnp.zeros(3), jnp.full(3, jnp.nan), h_pred
+    def command(self, model, spec, tmpl, post: est.Posterior, meas: Measurement, k, i0, h_pred):
+        feedback, c0 = _feedback(model, spec, post, k)
         tau0 = ctl.pd_torque(model.arm_nom, meas.q_meas, meas.e_meas, model.ref_qd[i0] - meas.qd_fd, model.pd_kp,
                              model.pd_kd, model.payload_nom[i0])
-    else:
-        h0 = est.predict(tmpl, post.h, model.phi, c0, model.w_support[k])
-        verts = jax.vmap(sets.vertices, (None, 0))(tmpl, h0)
-        da, bound_x = ctl.CORRECTIONS[spec.controller](verts, model.gam, ctl.p_blocks(g), g.r, model.da_limit)
-        h_next = est.shift(tmpl, h0, model.gam, da)
-        tau0 = _ctc(model, model.ref_q[i0] - e_hat, model.ref_qd[i0] - v_hat, model.ref_qdd[i0] + feedback + da,
-                    model.payload_nom[i0])
-    acc = model.ref_qdd[i0] + feedback + da
-    return Command(da, bound_x, h_next, c0, acc, jnp.clip(tau0, -model.torque_limit, model.torque_limit))
+        da = jnp.zeros(3)
+        return Command(da, jnp.full(3, jnp.nan), h_pred, c0, model.ref_qdd[i0] + feedback + da,
+                       jnp.clip(tau0, -model.torque_limit, model.torque_limit))
+
+
+CONTROLLERS = {Controller.PAPER: SetController(ctl.correction_minmax), Controller.CTC: SetController(ctl.correction_none),
+               Controller.PD: PDController()}
+"""Each controller's estimate and command stages, chosen once per rollout (at trace time)."""
 
 
 def _ctc(model, qh, qdh, a, payload_hat):
     return ctl.computed_torque(model.arm_nom, model.soil_ctl, model.kc_nom, qh, qdh, a, payload_hat)
 
 
-def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command):
+def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inner_loop: bool):
     """The period's n_sub plant substeps. Two-rate: the inner observer and computed torque
     at every substep on their own angle samples; single-rate and pd: the held torque."""
     g, soil, dt = model.gains, model.soil, spec.ts / spec.n_sub
-    inner = spec.two_rate and spec.controller is not Controller.PD
+    inner = spec.two_rate and inner_loop
 
     def sub(sc, j):
         y, obs = sc
@@ -266,6 +296,7 @@ def rollout(model, sample, spec):
                          f"({spec.n_steps}, {n_noise(spec)}, 3)")
     tmpl = sets.Template(model.normals, model.vertex_maps)
     arm = true_arm(model, sample)
+    ctrl = CONTROLLERS[spec.controller]
 
     def period(carry, xs):
         y, h_pred, q_meas_prev, obs = carry
@@ -273,9 +304,9 @@ def rollout(model, sample, spec):
         i0 = k * spec.n_sub
         x_true = jnp.stack([model.ref_q[i0] - y.q, model.ref_qd[i0] - y.qd], axis=-1)  # (3, 2), for the monitor
         meas = measure(model, spec, y, noise, k, i0, q_meas_prev)
-        post, contained, margin = estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
-        cmd = command(model, spec, tmpl, post, meas, k, i0, h_pred)
-        y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd)
+        post, contained, margin = ctrl.estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
+        cmd = ctrl.command(model, spec, tmpl, post, meas, k, i0, h_pred)
+        y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
         out = record(model, spec, tmpl, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs)
         return (y1, cmd.h_next, meas.q_meas, obs1), out
 
