@@ -110,13 +110,13 @@ class SetController:
                                             spec.containment_tol)
         return post, contained, margin
 
-    def command(self, model, spec, tmpl, post: est.Posterior, meas: Measurement, k, i0, h_pred):
+    def command(self, model, spec, tmpl, p, post: est.Posterior, meas: Measurement, k, i0, h_pred):
         """delta_a on the predicted set, the prediction for k + 1, the held torque (single-rate)."""
         g = model.gains
         feedback, c0 = _feedback(model, spec, post, k)
         h0 = est.predict(tmpl, post.h, model.phi, c0, model.w_support[k])
         verts = jax.vmap(sets.vertices, (None, 0))(tmpl, h0)
-        da, bound_x = self.correction(verts, model.gam, ctl.p_blocks(g), g.r, model.da_limit)
+        da, bound_x = self.correction(verts, model.gam, p, g.r, model.da_limit)
         acc = model.ref_qdd[i0] + feedback + da
         tau0 = _ctc(model, model.ref_q[i0] - post.x_hat[:, 0], model.ref_qd[i0] - post.x_hat[:, 1], acc,
                     model.payload_nom[i0])
@@ -134,7 +134,7 @@ class PDController:
         x_hat = jnp.stack([meas.e_meas, model.ref_qd[i0] - meas.qd_fd], axis=-1)
         return est.Posterior(h_pred, jnp.zeros(3, bool), x_hat, nan, nan), jnp.ones(3, bool), nan
 
-    def command(self, model, spec, tmpl, post: est.Posterior, meas: Measurement, k, i0, h_pred):
+    def command(self, model, spec, tmpl, p, post: est.Posterior, meas: Measurement, k, i0, h_pred):
         feedback, c0 = _feedback(model, spec, post, k)
         tau0 = ctl.pd_torque(model.arm_nom, meas.q_meas, meas.e_meas, model.ref_qd[i0] - meas.qd_fd, model.pd_kp,
                              model.pd_kd, model.payload_nom[i0])
@@ -221,11 +221,10 @@ def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i,
     return eta, mismatch, tau, tl, a, e_i, tip_err_i, tube_r, prem
 
 
-def record(model, spec, tmpl, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior, contained,
+def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior, contained,
            margin, cmd: Command, s: Substeps):
     """The monitor over the period, and every per-step output (``rollout``'s keys)."""
     g = model.gains
-    p = ctl.p_blocks(g)
     da = cmd.da
     prem_peak = jnp.max(s.premise[:, :7], axis=0)
     x_next = jnp.stack([model.ref_q[i0 + spec.n_sub] - y1.q, model.ref_qd[i0 + spec.n_sub] - y1.qd], axis=-1)
@@ -297,6 +296,7 @@ def rollout(model, sample, spec):
     tmpl = sets.Template(model.normals, model.vertex_maps)
     arm = true_arm(model, sample)
     ctrl = CONTROLLERS[spec.controller]
+    p = ctl.p_blocks(model.gains)  # the cost's P blocks: once per rollout, not per period
 
     def period(carry, xs):
         y, h_pred, q_meas_prev, obs = carry
@@ -305,9 +305,9 @@ def rollout(model, sample, spec):
         x_true = jnp.stack([model.ref_q[i0] - y.q, model.ref_qd[i0] - y.qd], axis=-1)  # (3, 2), for the monitor
         meas = measure(model, spec, y, noise, k, i0, q_meas_prev)
         post, contained, margin = ctrl.estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
-        cmd = ctrl.command(model, spec, tmpl, post, meas, k, i0, h_pred)
+        cmd = ctrl.command(model, spec, tmpl, p, post, meas, k, i0, h_pred)
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
-        out = record(model, spec, tmpl, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs)
+        out = record(model, spec, tmpl, p, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs)
         return (y1, cmd.h_next, meas.q_meas, obs1), out
 
     q0 = model.ref_q[0] - sample.x0[:, 0]

@@ -73,6 +73,15 @@ def inspect(drv, path) -> dict:
     return facts
 
 
+def problems(facts: dict) -> list:
+    """What a reader would trip over on an inspected page (empty: none)."""
+    broken = [i["alt"] for i in facts["images"] if not (i["complete"] and i["width"] > 0)]
+    return (([f"{len(broken)} images do not decode"] if broken else [])
+            + ([f"console errors: {facts['console_errors'][:2]}"] if facts["console_errors"] else [])
+            + ([] if facts["verdict_visible"] and 0 <= facts["verdict_top"] < facts["viewport_height"]
+               else ["no verdict on the first screen"]))
+
+
 def screenshot(drv, path, png, height=None):
     """A PNG of the page's top ``height`` CSS pixels (the whole page where None)."""
     drv.get(pathlib.Path(path).resolve().as_uri())

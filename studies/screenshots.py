@@ -43,11 +43,7 @@ def main(argv=None):
         with _browser.browser() as drv:
             for name, p in pages:
                 f = _browser.inspect(drv, p)
-                broken = [i["alt"] for i in f["images"] if not (i["complete"] and i["width"] > 0)]
-                problems = ([f"{len(broken)} images do not decode"] if broken else []) + (
-                    [f"console errors: {f['console_errors'][:2]}"] if f["console_errors"] else []) + (
-                    ["no verdict on the first screen"] if not (f["verdict_visible"]
-                                                               and f["verdict_top"] < f["viewport_height"]) else [])
+                problems = _browser.problems(f)
                 if problems:
                     bad.append(f"{name}: " + "; ".join(problems))
                     continue

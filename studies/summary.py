@@ -30,24 +30,23 @@ def assumption_masks(a, cfg):
     zero = np.zeros(a["finite"].shape, bool)
     kc_lo, kc_hi = cfg.kc_range
     r_lo, r_hi = cfg.rho_range
-    sets_on = cfg.controller != "pd"
-    derived = cfg.eta_method in ("derived", "structured") and sets_on
-    m = dict(samples_outside_soil_ranges=((a["kc_min"] < kc_lo) | (a["kc_max"] > kc_hi) | (a["rho_min"] < r_lo)
-                                          | (a["rho_max"] > r_hi)) if "kc_max" in a else zero,
-             samples_with_arm_mismatch=np.any(np.abs(a["mass_scale"] - 1.0) > 1e-12, axis=-1),
-             samples_noise_above_bound=a["noise_violations"] > 0 if "noise_violations" in a else zero,
-             samples_payload_error_above_stated=a["max_payload_err"] > cfg.payload_error if derived else zero,
-             samples_accel_above_stated=np.any(a["peak_accel"] > np.asarray(cfg.accel_bound), axis=-1)
-             if derived else zero,
-             samples_mismatch_premise_failed=a["mismatch_violations"] > 0 if derived else zero,
-             samples_deeper_than_envelope=a["depth_violations"] > 0
-             if cfg.eta_method in ("envelope", "derived", "structured") and sets_on else zero,
-             samples_payload_above_cap=a["payload_cap_violations"] > 0 if derived else zero,
-             samples_observer_error_above_stated=np.any(a["max_observer_err"] > np.deg2rad(np.stack(
-                 [cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg])), axis=(-2, -1))
-             if cfg.eta_method == "structured" and sets_on else zero)
-    m["samples_delta_a_above_bound"] = a["da_violations"] > 0 if sets_on and "da_violations" in a else zero
-    return m
+    masks = dict(
+        samples_outside_soil_ranges=lambda: ((a["kc_min"] < kc_lo) | (a["kc_max"] > kc_hi) | (a["rho_min"] < r_lo)
+                                             | (a["rho_max"] > r_hi)) if "kc_max" in a else zero,
+        samples_with_arm_mismatch=lambda: np.any(np.abs(a["mass_scale"] - 1.0) > 1e-12, axis=-1),
+        samples_noise_above_bound=lambda: a["noise_violations"] > 0 if "noise_violations" in a else zero,
+        samples_payload_error_above_stated=lambda: a["max_payload_err"] > cfg.payload_error,
+        samples_accel_above_stated=lambda: np.any(a["peak_accel"] > np.asarray(cfg.accel_bound), axis=-1),
+        samples_mismatch_premise_failed=lambda: a["mismatch_violations"] > 0,
+        samples_deeper_than_envelope=lambda: a["depth_violations"] > 0,
+        samples_payload_above_cap=lambda: a["payload_cap_violations"] > 0,
+        samples_observer_error_above_stated=lambda: np.any(a["max_observer_err"] > np.deg2rad(np.stack(
+            [cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg])), axis=(-2, -1)),
+        samples_delta_a_above_bound=lambda: a["da_violations"] > 0 if "da_violations" in a else zero)
+    # a premise that is not this configuration's (premise_applies, the one place that says
+    # which) is broken by no sample
+    c = dataclasses.asdict(cfg)
+    return {k: (f() if premise_applies(k, c) else zero) for k, f in masks.items()}
 
 
 def broken_assumptions(a, cfg):

@@ -236,6 +236,7 @@ def test_report_in_a_real_browser(four):
     assert all(i["complete"] and i["width"] > 0 for i in f["images"]), f["images"]
     assert f["console_errors"] == []
     assert f["verdict_visible"] and 0 <= f["verdict_top"] < f["viewport_height"]
+    assert _browser.problems(f) == []  # the screenshot study's check agrees
     s = json.loads((four / "summary.json").read_text())
     assert f["verdict_headline"].startswith("Guarantee held" if s["guarantee_held"] else "Guarantee NOT held")
 
