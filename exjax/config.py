@@ -25,7 +25,16 @@ class PayloadEstimate(enum.Enum):
     ESTIMATED = "estimated"  # swept along the inner observer's estimated path (two-rate)
 
 
+class Integrator(enum.Enum):
+    """The plant's integrator over one substep (``exjax.plant.INTEGRATORS``)."""
+    RK4 = "rk4"
+    HEUN = "heun"  # RK2, explicit trapezoid
+    MIDPOINT = "midpoint"  # RK2, explicit midpoint
+    SYMPLECTIC_EULER = "symplectic_euler"
+
+
 CONTROLLERS = tuple(c.value for c in Controller)
+INTEGRATORS = tuple(i.value for i in Integrator)
 MODES = ("bucket", "stick", "combined")  # digging modes of the dig path (exjax.trajectory)
 
 STRUCTURES = ("single", "two_rate")
@@ -38,7 +47,9 @@ class Config:
     controller: str = "paper"  # paper | ctc | pd
     structure: str = "single"  # single: everything at Ts; two_rate: CTC at the substep rate
     ts: float = 0.1  # control period [s], paper section 5
-    n_sub: int = 10  # plant RK4 substeps per period (10 ms)
+    n_sub: int = 10  # plant substeps per period (10 ms)
+    integrator: str = "rk4"  # the plant's integrator over a substep (Integrator)
+    plant_steps: int = 1  # integrator steps per substep, torque held (> 1: a fine-step reference)
     n_dirs: int = 32  # template directions of the information sets
     # kinematic control
     mode: str = "combined"
@@ -106,6 +117,10 @@ class Config:
             finite_pos(name, getattr(self, name))
         if not isinstance(self.n_sub, int) or self.n_sub < 1:
             raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
+        if not isinstance(self.plant_steps, int) or self.plant_steps < 1:
+            raise ValueError(f"plant_steps must be a positive integer, got {self.plant_steps!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"unknown integrator {self.integrator!r}; choose from {', '.join(INTEGRATORS)}")
         for name in ("kc_range", "rho_range"):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
@@ -175,7 +190,9 @@ FIELD_INFO = dict(
     controller=(LOOP, "", "paper: CTC + min-max delta_a; ctc: without delta_a; pd: no sets"),
     structure=(LOOP, "", "single: everything at Ts; two_rate: CTC at the substep rate"),
     ts=(LOOP, "s", "control (estimator, delta_a) period"),
-    n_sub=(LOOP, "", "plant RK4 substeps per control period"),
+    n_sub=(LOOP, "", "plant substeps per control period (two-rate: the inner controller's too)"),
+    integrator=(LOOP, "", "the plant's integrator over one substep: rk4, heun, midpoint, symplectic_euler"),
+    plant_steps=(LOOP, "", "integrator steps per substep under the held torque (> 1: a fine-step reference)"),
     n_dirs=(LOOP, "", "template directions of the information sets"),
     mode=(KIN, "", "digging mode of the dig path"),
     ik_lambda=(KIN, "", "Tikhonov regularisation of the inverse kinematics"),
@@ -226,14 +243,15 @@ FIELD_INFO = dict(
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
                 eta_margin=0.1, eta_depth_margin=0.2, payload_estimate="estimated", payload_error=5000.0,
                 payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
-                observer_rate_bound_deg=(60.0, 60.0, 300.0))
+                observer_rate_bound_deg=(60.0, 60.0, 300.0), integrator="midpoint", plant_steps=2)
 """The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
 on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
 along the observer's path, and the structured Omega_eta (docs/estimator.md): the soil torque's
 mismatch in any direction at the envelope's depth (plan + 20 cm), the payload error
 (5000 kg; |D^-1| over payloads up to 6x the plan's) under |a| <= accel_bound, the rigid-body and friction terms at the stated
 observer error, margin 0.1, plus the observer's part; every premise checked at every
-1 ms substep."""
+1 ms substep. The plant: two 0.5 ms midpoint steps per 1 ms substep (A47: the
+same four derivatives per ms as RK4 at 1 ms, and closer to a fine-step reference)."""
 
 TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_depth_margin=0.05, payload_error=2500.0,
                         payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0))

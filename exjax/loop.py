@@ -179,7 +179,8 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
         else:
             a, tau = cmd.acc, cmd.tau0
             m_use = model.payload_nom[i]
-        y_next, (qdd, tl, tip_i) = plant.step(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau, dt)
+        y_next, (qdd, tl, tip_i) = plant.step(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau, dt,
+                                                 spec.integrator, spec.plant_steps)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
         return (y_next, obs), _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i,
                                               cmd.da)

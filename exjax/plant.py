@@ -1,4 +1,5 @@
-"""The plant: the true arm cutting the true soil, integrated by RK4 at the substep rate.
+"""The plant: the true arm cutting the true soil, integrated at the substep rate (RK4 unless
+the spec names another integrator, ``INTEGRATORS``).
 
 The state is (q, qd, payload); torques are held over a substep; the soil's k_c and rho_s
 are read along the cut at the tip's x (``soil.soil_profile_value``).
@@ -13,6 +14,7 @@ import jax.numpy as jnp
 from exjax import dynamics as dyn
 from exjax import kinematics as kin
 from exjax import soil as soil_mod
+from exjax.config import Integrator
 from exjax.params import Arm, Soil
 
 
@@ -44,10 +46,46 @@ def rk4_step(fun, y, dt):
     return y_next, aux
 
 
-def step(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, tau, dt):
-    """One substep under the torque tau: (y_next, (qdd, tau_L, tip) at the substep's start)."""
+def _axpy(y, k, c):
+    return jax.tree_util.tree_map(lambda u, w: u + c * w, y, k)
+
+
+def heun_step(fun, y, dt):
+    """Heun's RK2 (explicit trapezoid); returns (y_next, aux of the first stage)."""
+    k1, aux = fun(y)
+    k2, _ = fun(_axpy(y, k1, dt))
+    return jax.tree_util.tree_map(lambda u, a, b: u + dt / 2 * (a + b), y, k1, k2), aux
+
+
+def midpoint_step(fun, y, dt):
+    """The explicit midpoint RK2; returns (y_next, aux of the first stage)."""
+    k1, aux = fun(y)
+    k2, _ = fun(_axpy(y, k1, dt / 2))
+    return _axpy(y, k2, dt), aux
+
+
+def symplectic_euler_step(fun, y: PlantState, dt):
+    """Semi-implicit Euler: qd from qdd at the start, q from the new qd (one derivative)."""
+    k1, aux = fun(y)
+    qd1 = y.qd + dt * k1.qd
+    return PlantState(y.q + dt * qd1, qd1, y.payload + dt * k1.payload), aux
+
+
+INTEGRATORS = {Integrator.RK4: rk4_step, Integrator.HEUN: heun_step, Integrator.MIDPOINT: midpoint_step,
+               Integrator.SYMPLECTIC_EULER: symplectic_euler_step}
+"""Each integrator's one-step map ``(fun, y, dt) -> (y_next, aux of the first stage)``."""
+
+
+def step(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, tau, dt,
+         integrator: Integrator = Integrator.RK4, n_inner: int = 1):
+    """One substep under the torque tau held over dt, as ``n_inner`` steps of ``integrator``:
+    (y_next, (qdd, tau_L, tip) at the substep's start)."""
     def deriv(yy):
         d, qdd, tl, tip = plant_derivative(arm, soil, knots_x, kc_k, rho_k, yy, tau)
         return d, (qdd, tl, tip)
 
-    return rk4_step(deriv, y, dt)
+    one = INTEGRATORS[integrator]
+    y1, aux = one(deriv, y, dt / n_inner)
+    if n_inner > 1:  # the finer steps of a reference run; their aux is not needed
+        y1 = jax.lax.fori_loop(1, n_inner, lambda _, yy: one(deriv, yy, dt / n_inner)[0], y1)
+    return y1, aux

@@ -24,7 +24,7 @@ from exjax import sets
 from exjax import soil as soil_mod
 from exjax import trajectory as traj
 from exjax import tube as tube_mod
-from exjax.config import Config, Controller, PayloadEstimate
+from exjax.config import Config, Controller, Integrator, PayloadEstimate
 from exjax.params import (DEFAULT_COULOMB, DEFAULT_VISCOUS, Arm, Soil, default_arm, default_soil, pytree_dataclass,
                           replace)
 
@@ -44,6 +44,8 @@ class LoopSpec:
     remat: bool = False  # recompute each period's substeps in the backward pass (tuning)
     payload_estimate: PayloadEstimate = PayloadEstimate.PLAN  # ESTIMATED: two-rate, along the observer's path
     diagnostics: bool = False  # also split the realised mismatch into its ingredients (slower)
+    integrator: Integrator = Integrator.RK4  # the plant's, over one substep
+    plant_steps: int = 1  # integrator steps per substep (> 1: a fine-step reference)
 
 
 @pytree_dataclass
@@ -118,7 +120,8 @@ class Sample:
 def spec_of(cfg: Config) -> LoopSpec:
     return LoopSpec(controller=Controller(cfg.controller), two_rate=cfg.structure == "two_rate",
                     n_steps=cfg.n_steps, n_sub=cfg.n_sub, ts=cfg.ts,
-                    payload_estimate=PayloadEstimate(cfg.payload_estimate))
+                    payload_estimate=PayloadEstimate(cfg.payload_estimate), integrator=Integrator(cfg.integrator),
+                    plant_steps=cfg.plant_steps)
 
 
 def arms_of(cfg: Config):

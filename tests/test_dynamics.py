@@ -126,6 +126,32 @@ def test_energy_conserved_free_motion(arm):
     assert drift < 1e-6, drift
 
 
+def test_integrators_reach_their_order(arm):
+    """Every plant integrator converges at its order on a smooth free swing (no soil):
+    halving the step divides the error at 0.2 s against RK4 at 0.125 ms by about 2^order
+    (RK4 16, Heun and midpoint 4, symplectic Euler 2), and plant_steps = 2 equals two
+    half steps. This is the smooth case; on the dig the soil force's fade near zero tip
+    speed limits every explicit method at 1 ms (A47, benchmarks/integrators.py)."""
+    from exjax.config import Integrator
+    soil = default_soil()
+    knots = jnp.array([3.5, 7.25])
+    kc, rho = jnp.full(2, 1.5e5), jnp.full(2, 1800.0)
+    y0 = plant.PlantState(jnp.array([0.6, -1.0, -1.0]), jnp.array([0.2, -0.4, 0.6]), jnp.zeros(()))
+    tau = jnp.array([2.0e5, 5.0e4, 1.0e4])
+    assert float(kin.tip_position(arm, y0.q)[1]) > float(soil.ground_z) + 0.5  # no soil contact
+
+    def run(integ, n, n_inner=1):
+        step = lambda y, _: (plant.step(arm, soil, knots, kc, rho, y, tau, 0.2 / n, integ, n_inner)[0], None)  # noqa: E731
+        return jax.jit(lambda y: jax.lax.scan(step, y, None, length=n)[0].q)(y0)
+
+    ref = run(Integrator.RK4, 1600)
+    for integ, order in ((Integrator.RK4, 4), (Integrator.HEUN, 2), (Integrator.MIDPOINT, 2),
+                         (Integrator.SYMPLECTIC_EULER, 1)):
+        coarse, fine = (float(jnp.max(jnp.abs(run(integ, n) - ref))) for n in (50, 100))
+        assert 0.7 * 2**order < coarse / fine < 1.4 * 2**order, (integ, coarse, fine)
+    np.testing.assert_allclose(run(Integrator.MIDPOINT, 50, 2), run(Integrator.MIDPOINT, 100), rtol=0, atol=1e-12)
+
+
 def test_load_torque_equals_paper_triangular_form(arm):
     soil = default_soil()
     q = jnp.array([0.28, -1.5, -1.3])

@@ -124,7 +124,8 @@ def test_bad_output_path_one_line_exit_2(where, capsys, tmp_path):
                                   "eta_method = 'guess'", "eta_method = 'derived'",  # derived needs two-rate
                                   "structure = 'two_rate'\npayload_estimate = 'weighed'",
                                   "structure = 'two_rate'\nobserver_beta = 5.0",
-                                  "structure = 'two_rate'\neta_method = 'derived'\npayload_error = 100.0"])
+                                  "structure = 'two_rate'\neta_method = 'derived'\npayload_error = 100.0",
+                                  "integrator = 'rk5'", "plant_steps = 0", "plant_steps = 1.5"])
 def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
     f = tmp_path / "c.toml"
     f.write_text(body)
