@@ -130,7 +130,7 @@ class BatchRunner:
 
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-        devices = jax.devices()
+        devices = jax.local_devices()  # a multi-process run: each process runs its own chunks
         self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
         self.model = model
         self.padded = -(-chunk // len(devices)) * len(devices)

@@ -46,5 +46,6 @@ def collect(study, argv=None, config_file=None, seed=None) -> dict:
                 git_commit=git_commit(),
                 jax_version=jax.__version__,
                 devices=f"{len(devs)} x {devs[0].device_kind} ({devs[0].platform})",
+                processes=jax.process_count(),
                 python=platform.python_version(),
                 host=platform.node())

@@ -72,10 +72,51 @@ def parse(argv):
     ap.add_argument("--shard", type=shard_spec, default=None, metavar="I/P",
                     help="run only shard I of P (the chunks ci with ci %% P == I) and stop; "
                          "python -m studies.merge makes the summary and report of all P")
+    g = ap.add_argument_group("multi-process runs on JAX's distributed runtime (README, Splitting a run)")
+    g.add_argument("--distributed", action="store_true",
+                   help="start jax.distributed: process I of P runs the chunks ci with ci %% P == I into --out (a "
+                        "folder every process sees), process 0 waits for all and writes the summary and report; "
+                        "without the three options below JAX takes them from the environment (Slurm, Open MPI)")
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordination service (implies --distributed)")
+    g.add_argument("--num-processes", type=positive_int, default=None, metavar="P", help="number of processes")
+    g.add_argument("--process-id", type=nonneg_int, default=None, metavar="I", help="this process's index, 0..P-1")
     args = ap.parse_args(argv)
     if args.shard and (args.resume or args.adversarial):
         raise CliError("--shard runs chunks only: --resume and --adversarial belong to the merge")
+    given = [v is not None for v in (args.coordinator, args.num_processes, args.process_id)]
+    if any(given) and not all(given):
+        raise CliError("--coordinator, --num-processes and --process-id go together (or --distributed alone: "
+                       "from the environment)")
+    args.distributed = args.distributed or all(given)
+    if all(given) and args.process_id >= args.num_processes:
+        raise CliError(f"--process-id {args.process_id} is not below --num-processes {args.num_processes}")
+    if args.distributed and (args.shard or args.resume):
+        raise CliError("--distributed shards the run itself: no --shard or --resume with it")
+    if args.distributed and args.out is None:
+        raise CliError("--distributed needs --out DIR, one folder that every process sees")
     return args
+
+
+def start_distributed(args):
+    """(process index, process count): 0, 1 unless --distributed, else JAX's distributed
+    runtime started (CPU collectives over gloo, for the barriers)."""
+    if not args.distributed:
+        return 0, 1
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    try:
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except (ValueError, RuntimeError) as e:
+        raise CliError(f"--distributed: JAX's distributed runtime did not start: {str(e).splitlines()[0]}") from None
+    return jax.process_index(), jax.process_count()
+
+
+def barrier(name, count):
+    """Every process waits here for all the others (nothing to wait for in one process)."""
+    if count > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
 
 
 def shard_spec(text):
@@ -191,6 +232,10 @@ def main(argv=None):
     if args.adversarial and cfg.controller == "pd" and args.adversarial_objective in ("containment", "cost"):
         raise CliError("the pd controller has no information sets: no containment or cost objective to search")
     out_dir = output_dir(args, "worst_case", run_tag(args, cfg))
+    proc, n_proc = start_distributed(args)
+    # every process has checked --out above; only then does process 0 clear it
+    barrier("exjax: --out checked", n_proc)
+    shard = args.shard if n_proc == 1 else (proc, n_proc)
     from exjax import provenance
 
     prov = provenance.collect("studies.worst_case", argv, args.config, args.seed)
@@ -203,11 +248,13 @@ def main(argv=None):
         meta = json.loads(meta_path.read_text())
         if meta.get("hash") != h:
             raise CliError("--resume: the finished chunks belong to another configuration, seed, dtype or chunk")
-    chunk_dir.mkdir(parents=True, exist_ok=True)
-    if not args.resume:
-        for f in [*chunk_dir.glob("chunk_*.npz"), *chunk_dir.glob("chunk_*.part")]:
-            f.unlink()
-    meta_path.write_text(json.dumps({"hash": h, "config": dataclasses.asdict(cfg)}, default=str))
+    if proc == 0:
+        chunk_dir.mkdir(parents=True, exist_ok=True)
+        if not args.resume:
+            for f in [*chunk_dir.glob("chunk_*.npz"), *chunk_dir.glob("chunk_*.part")]:
+                f.unlink()
+        meta_path.write_text(json.dumps({"hash": h, "config": dataclasses.asdict(cfg)}, default=str))
+    barrier("exjax: --out prepared", n_proc)
 
     t_build = time.perf_counter()
     model = sim.build_model(cfg)
@@ -224,7 +271,7 @@ def main(argv=None):
     from concurrent.futures import ThreadPoolExecutor
 
     starts = list(range(0, n, chunk))
-    mine = [ci for ci in range(len(starts)) if args.shard is None or ci % args.shard[1] == args.shard[0]]
+    mine = [ci for ci in range(len(starts)) if shard is None or ci % shard[1] == shard[0]]
     paths = {ci: chunk_dir / f"chunk_{starts[ci]:08d}_{min(starts[ci] + chunk, n):08d}.npz" for ci in mine}
     need_batch = any(not p.exists() for p in paths.values())  # a merge (or a finished resume) runs none
     runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk, compile_now=False)
@@ -232,7 +279,7 @@ def main(argv=None):
         batch_future = pool.submit(runner.compile) if need_batch else None
         proto = mc.sample_one(model, cfg, seed_key, 0)
         trace_fn = (jax.jit(sim.rollout, static_argnums=2).lower(model, proto, spec).compile()
-                    if args.shard is None else None)
+                    if shard is None or (n_proc > 1 and proc == 0) else None)
         if batch_future is not None:
             batch_future.result()
     compile_s = runner.compile_s
@@ -278,7 +325,14 @@ def main(argv=None):
         print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun with --resume --out {out_dir}", file=sys.stderr)
         return 130
     progress.close()
-    run_s = time.perf_counter() - t_run  # the chunk loop's wall time, saving included
+    if n_proc > 1:  # process 0 goes on when every process has saved its chunks
+        barrier("exjax: chunks saved", n_proc)
+        if proc != 0:
+            print(f"[worst_case] process {proc}/{n_proc}: {len(mine)} chunks saved in {chunk_dir}; process 0 "
+                  "writes the summary", file=sys.stderr)
+            return 0
+        ran = n
+    run_s = time.perf_counter() - t_run  # the chunk loop's wall time, saving included (all processes')
     if args.shard is not None:  # a shard stops at its chunks: studies.merge makes the summary
         shard_argv = strip_shard_args(sys.argv[1:] if argv is None else list(argv))
         (out_dir / "shard.json").write_text(json.dumps(dict(
@@ -310,7 +364,7 @@ def main(argv=None):
     trace_s = time.perf_counter() - t_trace
 
     timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=ran / run_s if ran > 0 else float("nan"),
-                  device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})",
+                  device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})", processes=n_proc,
                   total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
     from studies.report import write_report
     from studies.summary import intersample_counts, summarise

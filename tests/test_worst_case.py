@@ -98,6 +98,8 @@ def test_resume_recomputes_only_missing_chunks(tmp_path):
 @pytest.mark.parametrize("args", [
     ["--samples", "0"], ["--samples", "-5"], ["--samples", "abc"], ["--controller", "lqr"],
     ["--config", "/nonexistent.toml"], ["--dtype", "float16"], ["--chunk", "0"],
+    ["--coordinator", "127.0.0.1:1"], ["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
+    ["--distributed", "--shard", "0/2"], ["--num-processes", "0"],
 ])
 def test_bad_input_one_line_exit_2(args, capsys, tmp_path):
     assert run(args + ["--out", tmp_path]) == 2
@@ -321,7 +323,9 @@ def test_every_study_has_help_with_defaults(study, capsys):
 
 def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
     """Two shards run apart (--shard 0/2, 1/2) and merged (studies.merge) give the summary
-    and per-sample arrays of one run on the same seed and N; a shard missing is refused."""
+    and per-sample arrays of one run on the same seed and N; a shard missing is refused.
+    Two processes on JAX's distributed runtime (a coordinator on localhost, one CPU device
+    each) give those of one process on one device."""
     from studies import merge
 
     base = ["--samples", 4, "--chunk", 2, "--seed", 3, "--config", LITERAL]
@@ -340,3 +344,36 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
     assert set(a.files) == set(b.files)
     for k in a.files:
         np.testing.assert_array_equal(a[k], b[k])
+    # the same run as 2 processes on JAX's distributed runtime, one CPU device each
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    cmd = [sys.executable, "-m", "studies.worst_case", *map(str, base), "--out", str(tmp_path / "d"),
+           "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
+    # the one-process reference on one device too: a device's batch of 2 samples compiles to
+    # other vector code than a batch of 1, and the literal loop amplifies the round-off
+    single1 = [sys.executable, "-m", "studies.worst_case", *map(str, base), "--out", str(tmp_path / "one1")]
+    cmds = [cmd + ["--process-id", str(i)] for i in (0, 1)] + [single1]
+    outs = [open(tmp_path / f"p{i}.log", "w") for i in range(3)]  # files, not pipes: no process blocks on one
+    procs = [subprocess.Popen(c, env=env, stdout=outs[i], stderr=subprocess.STDOUT,
+                              cwd=pathlib.Path(__file__).parents[1]) for i, c in enumerate(cmds)]
+    for p, f in zip(procs, outs):
+        p.wait(timeout=300)
+        f.close()
+    logs = [(tmp_path / f"p{i}.log").read_text() for i in range(3)]
+    assert [p.returncode for p in procs] == [0, 0, 0], logs
+    assert "process 0 writes the summary" in logs[1]
+    dist, one1 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("d", "one1"))
+    assert dist["timing"]["processes"] == 2 and dist["provenance"]["processes"] == 2
+    for key in ("timing", "provenance"):
+        dist.pop(key), one1.pop(key)
+    assert dist == one1
+    c, d = np.load(tmp_path / "d" / "samples.npz"), np.load(tmp_path / "one1" / "samples.npz")
+    for k in a.files:
+        np.testing.assert_array_equal(d[k], c[k])
