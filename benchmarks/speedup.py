@@ -57,7 +57,7 @@ def main():
     for i in range(args.numpy_samples):
         s = mc.sample_one(model, cfg, key, i)
         out = single(model, s, spec)
-        noise = np.asarray(out["q_meas"] - out["q"])
+        noise = np.asarray(out.q_meas - out.q)
         t0 = time.perf_counter()
         numpy_rollout(model, np.asarray(s.kc), np.asarray(s.rho), noise, np.asarray(s.x0))
         per.append(time.perf_counter() - t0)

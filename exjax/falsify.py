@@ -64,7 +64,7 @@ class Objective:
 
 def _joint(j, name):
     return Objective(name, "deg", "max", lambda r: jnp.rad2deg(r["peak_e_sub"][..., j]),
-                     lambda o: smooth_max(jnp.rad2deg(o["e_peak"][:, j]), 0.02))
+                     lambda o: smooth_max(jnp.rad2deg(o.e_peak[:, j]), 0.02))
 
 
 OBJECTIVES = {
@@ -72,30 +72,30 @@ OBJECTIVES = {
     "stick": _joint(1, "stick"),
     "bucket": _joint(2, "bucket"),
     "digging": Objective("digging", "cm", "max", lambda r: 100 * r["peak_tip_sub"],
-                         lambda o: smooth_max(100 * o["tip_err_peak"], 0.05)),
+                         lambda o: smooth_max(100 * o.tip_err_peak, 0.05)),
     # the set lost the true state where the analyser's containment check fails
     "containment": Objective("containment", "margin", "min", lambda r: jnp.min(r["min_margin"], axis=-1),
-                             lambda o: smooth_max(-o["margin"], 0.01),
+                             lambda o: smooth_max(-o.margin, 0.01),
                              lambda r: r["containment_violations"] > 0),
     "eta": Objective("eta", "ratio", "max", lambda r: jnp.max(r["max_eta_ratio"], axis=-1),
-                     lambda o: smooth_max(o["eta_ratio"], 0.005),
+                     lambda o: smooth_max(o.eta_ratio, 0.005),
                      lambda r: jnp.max(r["max_eta_ratio"], axis=-1) > 1.0 + 1e-9),
     "cost": Objective("cost", "ratio", "max", lambda r: r["max_cost_ratio"],
-                      lambda o: smooth_max(o["cost"] / o["cost_bound"], 0.005),
+                      lambda o: smooth_max(o.cost / o.cost_bound, 0.005),
                       lambda r: r["cost_violations"] > 0),
     # the a-priori tube from the second period on (in the first it is the initial set)
     "tube": Objective("tube", "ratio", "max", lambda r: jnp.max(r["max_tube_ratio_after"], axis=(-2, -1)),
-                      lambda o: smooth_max(jnp.max(o["tube_ratio"][1:], axis=(-2, -1)), 0.005),
+                      lambda o: smooth_max(jnp.max(o.tube_ratio[1:], axis=(-2, -1)), 0.005),
                       lambda r: jnp.max(r["max_tube_ratio"], axis=(-2, -1)) > 1.0 + 1e-9),
     # the stated premises (observer error, payload error and cap, depth, |a|, |m| <= M):
     # the largest realised value over its bound; above 1 the guarantee's premise broke
     "premise": Objective("premise", "ratio", "max", lambda r: r["max_premise_ratio"],
-                         lambda o: smooth_max(o["premise_ratio"], 0.005),
+                         lambda o: smooth_max(o.premise_ratio, 0.005),
                          lambda r: r["max_premise_ratio"] > 1.0 + 1e-9),
     # the inner observer's |Kp eps0 + Kv eps1| over its noise-only l1 bound (diagnostic:
     # the mismatch- and initial-error-driven parts may add to it, so > 1 is no violation)
     "observer": Objective("observer", "ratio", "max", lambda r: jnp.max(r["max_observer_ratio"], axis=-1),
-                          lambda o: smooth_max(o["observer_ratio"], 0.005)),
+                          lambda o: smooth_max(o.observer_ratio, 0.005)),
 }
 TRACKING = ("boom", "stick", "bucket", "digging")
 METHODS = ("gradient", "cmaes", "random")
@@ -242,7 +242,7 @@ def replay(model: sim.Model, spec: sim.LoopSpec, s: sim.Sample, fn=None):
     fn = fn or jax.jit(sim.rollout, static_argnums=2)
     out = fn(model, s, spec)
     red = {k: np.asarray(v) for k, v in mc.reduce_rollout(out).items()}
-    return {k: np.asarray(v) for k, v in out.items()}, red
+    return sim.as_arrays(out), red
 
 
 def objective_worsts(red, controller: str = "paper"):

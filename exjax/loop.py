@@ -66,6 +66,76 @@ class Substeps(NamedTuple):
     premise: jnp.ndarray  # (n_sub, P, 3) the premises' realised values (and diagnostics)
 
 
+class Step(NamedTuple):
+    """The per-control-step outputs of ``rollout`` (under ``lax.scan`` every field gains a
+    leading axis n_steps; under vmap, the batch before it). The last five are None unless
+    ``spec.diagnostics``. ``as_arrays`` gives them as a dict of NumPy arrays."""
+    t: jnp.ndarray  # () time of the control step [s]
+    q: jnp.ndarray  # (3,) true joint angles at the step [rad]
+    qd: jnp.ndarray  # (3,) true joint rates [rad/s]
+    q_des: jnp.ndarray  # (3,) planned angles [rad]
+    q_meas: jnp.ndarray  # (3,) measured angles (the period's first noisy sample) [rad]
+    tau: jnp.ndarray  # (3,) torque at the period's first substep [N m]
+    tau_peak: jnp.ndarray  # (3,) largest |torque| over the period's substeps [N m]
+    tau_chatter: jnp.ndarray  # (3,) sum of squared substep-to-substep torque changes [N^2 m^2]
+    payload_hat: jnp.ndarray  # () the inner loop's payload estimate at the period's end [kg]
+    tau_load: jnp.ndarray  # (3,) soil load torque at the first substep [N m]
+    depth: jnp.ndarray  # () cut depth of the true tip [m]
+    payload: jnp.ndarray  # () true payload [kg]
+    tip: jnp.ndarray  # (2,) true tip position [m]
+    tip_des: jnp.ndarray  # (2,) planned tip position [m]
+    tip_err: jnp.ndarray  # () |tip - tip_des| at the step [m]
+    e: jnp.ndarray  # (3,) true tracking error q_des - q [rad]
+    e_dot: jnp.ndarray  # (3,) its rate [rad/s]
+    x_hat: jnp.ndarray  # (3, 2) the estimator's point estimate of (e, e_dot)
+    delta_a: jnp.ndarray  # (3,) the outer correction [rad/s^2]
+    cost_bound: jnp.ndarray  # (3,) the guaranteed cost bound (nan without sets)
+    cost: jnp.ndarray  # (3,) the realised cost of the step
+    contained: jnp.ndarray  # (3,) the true state inside Omega_r
+    eta_in: jnp.ndarray  # (3,) every substep's eta inside Omega_eta
+    w_in: jnp.ndarray  # (3,) the period's exact disturbance w_k inside B_d Omega_eta
+    eta_peak: jnp.ndarray  # (3,) largest |eta| over the substeps [rad/s^2]
+    mismatch_peak: jnp.ndarray  # (3,) largest |a - qdd| over the substeps [rad/s^2]
+    mismatch_in: jnp.ndarray  # (3,) mismatch_peak inside the stated bound M
+    accel_peak: jnp.ndarray  # (3,) largest |a| commanded [rad/s^2]
+    payload_err: jnp.ndarray  # () true payload minus the controller's [kg]
+    observer_peak: jnp.ndarray  # (3,) largest |Kp eps0 + Kv eps1| (the inner observer's part of eta) [rad/s^2]
+    set_support: jnp.ndarray  # (3, M) support values of Omega_r
+    track_bound: jnp.ndarray  # (3,) the posterior set's bound on |e| [rad]
+    edot_halfwidth: jnp.ndarray  # (3,) Omega_r's e_dot half-width [rad/s]
+    empty: jnp.ndarray  # (3,) Omega_r empty
+    finite: jnp.ndarray  # () the state finite and |q| < 1e3
+    noise_in: jnp.ndarray  # () every noise value of the period inside its bound
+    e_sub: jnp.ndarray  # (n_sub, 3) e at every substep [rad]
+    tip_err_sub: jnp.ndarray  # (n_sub,) tip error at every substep [m]
+    tip_err_peak: jnp.ndarray  # () its period peak [m]
+    e_peak: jnp.ndarray  # (3,) period peak of |e| over the substeps and the period's end [rad]
+    margin: jnp.ndarray  # (3,) signed containment margin over the strip's half-width (below 0: lost)
+    eta_ratio: jnp.ndarray  # (3,) largest eta over its bound's edge on its side (above 1: outside)
+    tube_ratio: jnp.ndarray  # (2, 3) largest |e|, |e_dot| over the a-priori tube (above 1: outside; 0 where none)
+    eps_peak: jnp.ndarray  # (2, 3) largest inner-observer error |th - q|, |thd - qd| over the substeps
+    payload_err_peak: jnp.ndarray  # () largest payload error over the substeps [kg]
+    depth_peak: jnp.ndarray  # () deepest cut of the true and the estimated tip over the substeps [m]
+    depth_in: jnp.ndarray  # () depth_peak within the envelope's depth
+    payload_in: jnp.ndarray  # () the payload inside the |D^-1| grid's cap
+    premise_ratio: jnp.ndarray  # () the largest realised value over its stated premise (above 1: broke)
+    da_in: jnp.ndarray  # (3,) |delta_a| inside the bound the tube rests on
+    observer_ratio: jnp.ndarray  # (3,) the observer's part over its noise-only l1 bound
+    m_soil_peak: jnp.ndarray | None = None  # (3,) diagnostics: the soil torque's part of a - qdd (true D^-1) [rad/s^2]
+    m_fric_peak: jnp.ndarray | None = None  # (3,) diagnostics: the friction's part [rad/s^2]
+    m_rest_peak: jnp.ndarray | None = None  # (3,) diagnostics: the rest (payload, rigid body) [rad/s^2]
+    edot_sub: jnp.ndarray | None = None  # (n_sub, 3) diagnostics: e_dot at every substep [rad/s]
+    eps_sub: jnp.ndarray | None = None  # (n_sub, 2, 3) diagnostics: the observer's corrected error
+
+
+
+def as_arrays(out: Step) -> dict:
+    """{field: NumPy array} of a rollout's outputs, the fields that are None left out."""
+    import numpy as np
+
+    return {k: np.asarray(v) for k, v in out._asdict().items() if v is not None}
+
+
 def n_noise(spec) -> int:
     """Angle-noise values per control period that the loop consumes."""
     return spec.n_sub if spec.two_rate else 1
@@ -224,7 +294,7 @@ def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i,
 
 def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior, contained,
            margin, cmd: Command, s: Substeps):
-    """The monitor over the period, and every per-step output (``rollout``'s keys)."""
+    """The monitor over the period, and every per-step output (``Step``)."""
     g = model.gains
     da = cmd.da
     prem_peak = jnp.max(s.premise[:, :7], axis=0)
@@ -268,29 +338,13 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
     if spec.diagnostics:
         out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6],
                    edot_sub=s.premise[:, 7], eps_sub=s.premise[:, 8:10])
-    return out
+    return Step(**out)
 
 
 def rollout(model, sample, spec):
-    """One dig: a ``lax.scan`` over control periods that wires the stages. Returns a dict of per-control-step arrays (leading axis n_steps).
-
-    Keys: t, q, qd, q_des, q_meas, tau, tau_load, depth, payload, tip, tip_des,
-    tip_err, e, e_dot, delta_a, cost_bound, cost, contained, eta_in, w_in, eta_peak,
-    set_support (n, 3, M), track_bound, empty, finite; at the plant's rate (every
-    substep): e_sub (n, n_sub, 3) and tip_err_sub (n, n_sub), their per-period peaks
-    e_peak (n, 3) (the period's end state included) and tip_err_peak (n,); the signed
-    containment margin (n, 3) (the R-function of the true state in Omega_r over the
-    measurement strip's half-width: below 0 the set lost it) and eta_ratio (n, 3) (the largest eta over its
-    bound's edge on its side, per period: above 1 eta left Omega_eta); tube_ratio (n, 2, 3): the largest
-    |e| and |e_dot| over the a-priori tube at the substeps of the period (above 1 the tube failed; 0
-    where there is none) and da_in (n, 3): |delta_a| inside the bound the tube rests on; the
-    per-period peaks over every substep of the inner observer's error eps_peak (n, 2, 3) (angle,
-    rate; zero without it), the payload error payload_err_peak (n,) [kg], the cut depth of the
-    true and of the estimated state depth_peak (n,) [m] and depth_in (n,): inside the depth the envelope assumed, payload_in (n,): the payload inside the |D^-1| grid's cap; with ``spec.diagnostics`` the realised mismatch's parts m_soil_peak,
-    m_fric_peak, m_rest_peak (n, 3) [rad/s^2] (the soil torque's and the friction's through the
-    true D^-1, and the rest) and, at every substep, edot_sub (n, n_sub, 3) and the observer's error
-    after its correction eps_sub (n, n_sub, 2, 3).
-    """
+    """One dig: a ``lax.scan`` over control periods that wires the stages. Returns a ``Step``
+    of per-control-step arrays (leading axis n_steps); the fields at the plant's rate are
+    per-period peaks over every 1 ms substep, or (e_sub, tip_err_sub) every substep."""
     if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
         raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "
                          f"({spec.n_steps}, {n_noise(spec)}, 3)")

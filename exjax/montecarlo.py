@@ -59,61 +59,73 @@ def step_maxima(red):
 
 def reduce_rollout(out):
     """Per-sample worst figures (all (...,) or (..., 3)) from a rollout's per-step arrays."""
-    finite = jnp.all(out["finite"], axis=-1)
+    finite = jnp.all(out.finite, axis=-1)
     # premise of the guarantee at step k: every earlier disturbance inside its bound
     # and every angle noise sample up to this step inside its bound
-    w_all = jnp.all(out["w_in"], axis=-1)
+    w_all = jnp.all(out.w_in, axis=-1)
     premise = jnp.cumprod(jnp.concatenate([jnp.ones_like(w_all[..., :1]), w_all[..., :-1]], axis=-1), axis=-1) > 0
-    premise = premise & (jnp.cumprod(out["noise_in"], axis=-1) > 0)
-    cost_bad = out["cost"] > out["cost_bound"] * (1 + 1e-9) + 1e-15
-    e = jnp.abs(out["e"])
-    ratio = out["cost"] / out["cost_bound"]
+    premise = premise & (jnp.cumprod(out.noise_in, axis=-1) > 0)
+    cost_bad = out.cost > out.cost_bound * (1 + 1e-9) + 1e-15
+    e = jnp.abs(out.e)
+    ratio = out.cost / out.cost_bound
     return dict(
         finite=finite,
         max_e=jnp.max(e, axis=-2),  # (3,)
-        track_bound=jnp.max(out["track_bound"], axis=-2),
-        max_tip_err=jnp.max(out["tip_err"], axis=-1),
+        track_bound=jnp.max(out.track_bound, axis=-2),
+        max_tip_err=jnp.max(out.tip_err, axis=-1),
         max_cost_ratio=jnp.max(ratio, axis=(-2, -1)),
         cost_violations=jnp.sum(cost_bad, axis=(-2, -1)),
-        containment_violations=jnp.sum(~out["contained"], axis=(-2, -1)),
+        containment_violations=jnp.sum(~out.contained, axis=(-2, -1)),
         # soundness proper: violations while the assumptions had held (must be zero)
-        containment_violations_premise=jnp.sum(~out["contained"] & premise[..., None], axis=(-2, -1)),
+        containment_violations_premise=jnp.sum(~out.contained & premise[..., None], axis=(-2, -1)),
         cost_violations_premise=jnp.sum(cost_bad & (premise & w_all)[..., None], axis=(-2, -1)),
         premise_steps=jnp.sum(premise, axis=-1),
-        eta_violations=jnp.sum(~out["w_in"], axis=(-2, -1)),
+        eta_violations=jnp.sum(~out.w_in, axis=(-2, -1)),
         # the premise of the derived Omega_eta: |a - qdd| inside the stated mismatch bound
-        mismatch_violations=jnp.sum(~out["mismatch_in"], axis=(-2, -1)),
-        max_payload_err=jnp.max(out["payload_err_peak"], axis=-1),  # at every substep [kg]
-        depth_violations=jnp.sum(~out["depth_in"], axis=-1),  # periods deeper than the envelope assumed
-        max_depth=jnp.max(out["depth_peak"], axis=-1),  # [m]
-        max_premise_ratio=jnp.max(out["premise_ratio"], axis=-1),  # above 1: a stated premise broke
-        payload_cap_violations=jnp.sum(~out["payload_in"], axis=-1),
-        max_observer_err=jnp.max(out["eps_peak"], axis=-3),  # (2, 3) inner observer's |th - q|, |thd - qd|
-        peak_accel=jnp.max(out["accel_peak"], axis=-2),
-        noise_violations=jnp.sum(~out["noise_in"], axis=-1),  # periods with a noise sample beyond its bound
-        empty_sets=jnp.sum(out["empty"], axis=(-2, -1)),
-        peak_tau=jnp.max(out["tau_peak"], axis=-2),
-        final_payload=out["payload"][..., -1],
+        mismatch_violations=jnp.sum(~out.mismatch_in, axis=(-2, -1)),
+        max_payload_err=jnp.max(out.payload_err_peak, axis=-1),  # at every substep [kg]
+        depth_violations=jnp.sum(~out.depth_in, axis=-1),  # periods deeper than the envelope assumed
+        max_depth=jnp.max(out.depth_peak, axis=-1),  # [m]
+        max_premise_ratio=jnp.max(out.premise_ratio, axis=-1),  # above 1: a stated premise broke
+        payload_cap_violations=jnp.sum(~out.payload_in, axis=-1),
+        max_observer_err=jnp.max(out.eps_peak, axis=-3),  # (2, 3) inner observer's |th - q|, |thd - qd|
+        peak_accel=jnp.max(out.accel_peak, axis=-2),
+        noise_violations=jnp.sum(~out.noise_in, axis=-1),  # periods with a noise sample beyond its bound
+        empty_sets=jnp.sum(out.empty, axis=(-2, -1)),
+        peak_tau=jnp.max(out.tau_peak, axis=-2),
+        final_payload=out.payload[..., -1],
         # the falsification objectives (exjax.falsify), exact, at the plant's rate
-        peak_e_sub=jnp.max(out["e_peak"], axis=-2),  # (3,) [rad], every 1 ms state
-        peak_tip_sub=jnp.max(out["tip_err_peak"], axis=-1),  # [m]
-        min_margin=jnp.min(out["margin"], axis=-2),  # (3,) normalised containment margin
-        max_eta_ratio=jnp.max(out["eta_ratio"], axis=-2),  # (3,) eta over its bound's edge
+        peak_e_sub=jnp.max(out.e_peak, axis=-2),  # (3,) [rad], every 1 ms state
+        peak_tip_sub=jnp.max(out.tip_err_peak, axis=-1),  # [m]
+        min_margin=jnp.min(out.margin, axis=-2),  # (3,) normalised containment margin
+        max_eta_ratio=jnp.max(out.eta_ratio, axis=-2),  # (3,) eta over its bound's edge
         max_cost_ratio_joint=jnp.max(ratio, axis=-2),  # (3,)
-        max_observer_ratio=jnp.max(out["observer_ratio"], axis=-2),  # (3,) over its noise-only l1 bound
-        max_mismatch=jnp.max(out["mismatch_peak"], axis=-2),  # (3,) |a - qdd| at any substep
-        max_observer_part=jnp.max(out["observer_peak"], axis=-2),  # (3,) |Kp eps0 + Kv eps1|
-        max_eta_peak=jnp.max(out["eta_peak"], axis=-2),  # (3,) |eta| at any substep
+        max_observer_ratio=jnp.max(out.observer_ratio, axis=-2),  # (3,) over its noise-only l1 bound
+        max_mismatch=jnp.max(out.mismatch_peak, axis=-2),  # (3,) |a - qdd| at any substep
+        max_observer_part=jnp.max(out.observer_peak, axis=-2),  # (3,) |Kp eps0 + Kv eps1|
+        max_eta_peak=jnp.max(out.eta_peak, axis=-2),  # (3,) |eta| at any substep
         # the a-priori tube (exjax.tube): largest |e|, |e_dot| over it at any substep, (2, 3)
-        max_tube_ratio=jnp.max(out["tube_ratio"], axis=-3),
-        max_tube_ratio_after=jnp.max(out["tube_ratio"][..., 1:, :, :], axis=-3),  # from t = Ts on
-        da_violations=jnp.sum(~out["da_in"], axis=(-2, -1)),
+        max_tube_ratio=jnp.max(out.tube_ratio, axis=-3),
+        max_tube_ratio_after=jnp.max(out.tube_ratio[..., 1:, :, :], axis=-3),  # from t = Ts on
+        da_violations=jnp.sum(~out.da_in, axis=(-2, -1)),
         median_cost_ratio=jnp.nanmedian(ratio, axis=(-2, -1)),
         # per control step (n, 3), float32: what the tightness ratios compare across samples
-        step_eta=out["eta_peak"].astype(jnp.float32),  # the period's largest |eta|
-        step_edot=jnp.abs(out["e_dot"]).astype(jnp.float32),  # true |e_dot| at the step
-        step_edot_halfwidth=out["edot_halfwidth"].astype(jnp.float32),  # Omega_r's e_dot half-width
+        step_eta=out.eta_peak.astype(jnp.float32),  # the period's largest |eta|
+        step_edot=jnp.abs(out.e_dot).astype(jnp.float32),  # true |e_dot| at the step
+        step_edot_halfwidth=out.edot_halfwidth.astype(jnp.float32),  # Omega_r's e_dot half-width
     )
+
+
+def fine_step_program(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, n: int, plant_steps: int = 10):
+    """A compiled program: n sample indices -> their reductions with the plant integrated by
+    RK4 at substep / plant_steps (the integration check of the worst samples, A47)."""
+    import dataclasses
+
+    from exjax.config import Integrator
+
+    fine = dataclasses.replace(spec, integrator=Integrator.RK4, plant_steps=plant_steps)
+    f = jax.jit(jax.vmap(lambda i: reduce_rollout(sim.rollout(model, sample_one(model, cfg, seed_key, i), fine))))
+    return f.lower(jnp.zeros(n, int)).compile()
 
 
 class BatchRunner:

@@ -19,7 +19,7 @@ from exjax import disturbance as dist
 from exjax import dynamics as dyn
 from exjax import kinematics as kin
 from exjax import observer as obs_mod
-from exjax.loop import ROUND_OUT, n_noise, rollout, true_arm  # noqa: F401  (the loop, wired from its stages)
+from exjax.loop import ROUND_OUT, Step, as_arrays, n_noise, rollout, true_arm  # noqa: F401  (the loop, wired from its stages)
 from exjax import sets
 from exjax import soil as soil_mod
 from exjax import trajectory as traj

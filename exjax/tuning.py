@@ -83,13 +83,13 @@ def loss_terms(model: sim.Model, cfg: Config, spec: sim.LoopSpec, params: TunePa
     out = jax.vmap(sim.rollout, (None, 0, None))(m, batch, spec)
     tgt = jnp.deg2rad(jnp.asarray(TARGET_DEG))
     t = obj.temperature
-    track = smooth_max(jnp.abs(out["e"]) / tgt, t, axis=(1, 2))
-    bound = smooth_max(out["track_bound"] / tgt, t, axis=(1, 2))
-    dig = smooth_max(out["tip_err"] / TARGET_DIG_M, t, axis=1)
+    track = smooth_max(jnp.abs(out.e) / tgt, t, axis=(1, 2))
+    bound = smooth_max(out.track_bound / tgt, t, axis=(1, 2))
+    dig = smooth_max(out.tip_err / TARGET_DIG_M, t, axis=1)
     lim = jnp.asarray(TORQUE_LIMITS)
-    over = jax.nn.relu(jnp.max(out["tau_peak"], axis=1) / lim - 1.0)
+    over = jax.nn.relu(jnp.max(out.tau_peak, axis=1) / lim - 1.0)
     torque = jnp.mean(jnp.sum(over**2, axis=-1))
-    chatter = jnp.mean(jnp.sum(out["tau_chatter"] / lim**2, axis=-1))
+    chatter = jnp.mean(jnp.sum(out.tau_chatter / lim**2, axis=-1))
     terms = dict(track=cvar(track, obj.cvar_fraction), bound=cvar(bound, obj.cvar_fraction),
                  dig=cvar(dig, obj.cvar_fraction), torque=torque, chatter=chatter)
     terms["loss"] = (obj.w_track * terms["track"] + obj.w_bound * terms["bound"] + obj.w_dig * terms["dig"]

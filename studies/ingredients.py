@@ -61,9 +61,9 @@ def per_step_max(model, cfg, spec, samples, chunk=64):
     for s0 in range(0, n, chunk):
         part = jax.tree_util.tree_map(lambda a: a[s0: s0 + chunk], samples)
         out = f(part)
-        ok = np.asarray(jnp.all(out["finite"], axis=-1))
+        ok = np.asarray(jnp.all(out.finite, axis=-1))
         for v in (*MATCH.values(), "eps_peak"):
-            m = np.asarray(out[v])[ok].max(axis=0) if ok.any() else np.zeros_like(np.asarray(out[v])[0])
+            m = np.asarray(getattr(out, v))[ok].max(axis=0) if ok.any() else np.zeros_like(np.asarray(getattr(out, v))[0])
             best[v] = m if v not in best else np.maximum(best[v], m)
         reds.append({k: np.asarray(v) for k, v in mc.reduce_rollout(out).items()})
         print(f"[ingredients] {min(s0 + chunk, n)}/{n} realisations", file=sys.stderr, flush=True)

@@ -123,7 +123,7 @@ def main(argv=None):
     model = sim.build_model(cfg)
     out = jax.jit(sim.rollout, static_argnums=2)(model, sim.nominal_sample(model, sim.spec_of(cfg), jax.random.key(0)),
                                                     sim.spec_of(cfg))
-    out = {k: np.asarray(v) for k, v in out.items()}
+    out = sim.as_arrays(out)
     np.savez(dest / "rollout.npz", **out)
     figs = figures(model, out, f" ({args.structure})")
     ok = bool(np.all(out["finite"]))

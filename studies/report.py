@@ -47,10 +47,28 @@ def page_verdict(s):
                paper_accuracy(worst, s["digging_error"]["max_cm"], "worst of the random samples at the control steps")]
     if str(s.get("apriori_tube", "")).startswith("did not settle"):
         details.append(f"A-priori tube: it {s['apriori_tube']}.")
+    if s.get("integration_check"):
+        details.append(s["integration_check"]["remark"][0].upper() + s["integration_check"]["remark"][1:] + ".")
     if max(worst.values()) > 180:
         details.append(f"Errors up to {max(worst.values()):.0f} deg: the arm was lost (the joints wound past half a "
                        "turn); these are not tracking errors of a working loop.")
     return Verdict(head, status, details, s.get("checked", []), GUARANTEE_MEANING)
+
+
+def integration_section(ic, table):
+    """The worst samples re-run with the plant at a tenth of its step (A47)."""
+    rows = []
+    for name, f in ic["figures"].items():
+        unit = "cm" if name == "digging_cm" else "deg"
+        rows.append([name.replace("_cm", ""), ", ".join(map(str, f["samples"])), f'{f["run_max"]:.3f} {unit}',
+                     f'{f["fine_max"]:.3f} {unit}', f'{f["max_abs_dev"]:.3f} {unit}', f'{f["tol"]:.3g} {unit}',
+                     "yes" if f["agree"] else "<b>NO</b>"])
+    return table(rows, ["figure", "samples re-run (index)", f"their max, {ic['plant']}",
+                        f"their max, {ic['reference']}", "largest per-sample change", "tolerance",
+                        "maxima agree"]) + (
+        "<p>The headline figures are maxima over samples, and a maximum picks out the samples where the "
+        "integrator errs upward (A47). The run's worst samples are therefore re-run here with the plant at a tenth "
+        "of its step. The check can fail. It cannot find a sample that only the finer step would put on top.</p>")
 
 
 def by_construction(name, cfg):
@@ -219,6 +237,9 @@ def write_report(out_dir: pathlib.Path):
     if s.get("tail_statistics"):
         sec.append(Section("Statistics that scale with N: violation probabilities and the error tail",
                            tail_section(s, a, ok, fig_to_img, table)))
+    if s.get("integration_check", {}).get("figures"):
+        sec.append(Section("Integration check: the worst samples at a tenth of the plant's step",
+                           integration_section(s["integration_check"], table)))
     tm = s["timing"]
     total = tm.get("analysis_s", tm.get("total_s")) or 0.0
     sec.append(Section("Timing", table([[tm["device"], f'{tm["compile_s"]:.1f}', f'{tm["run_s"]:.1f}',

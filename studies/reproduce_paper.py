@@ -72,7 +72,7 @@ def run_batch(cfg, n, seed):
     key = jax.random.key(seed)
     batch = jax.vmap(lambda i: mc.sample_one(model, cfg, key, i))(jnp.arange(n))
     out = jax.jit(jax.vmap(sim.rollout, (None, 0, None)), static_argnums=2)(model, batch, spec)
-    return model, {k: np.asarray(v) for k, v in out.items()}
+    return model, sim.as_arrays(out)
 
 
 def headline(cfg, out):

@@ -65,7 +65,7 @@ def main(argv=None):
     model = sim.build_model(cfg)
     spec = sim.spec_of(cfg)
     s = mc.sample_one(model, cfg, jax.random.key(1), 0)
-    out = {k: np.asarray(v) for k, v in jax.jit(sim.rollout, static_argnums=2)(model, s, spec).items()}
+    out = sim.as_arrays(jax.jit(sim.rollout, static_argnums=2)(model, s, spec))
     j, ts = args.joint, cfg.ts
     phi, gam = np.asarray(model.phi[j]), np.asarray(model.gam[j])
     normals = np.asarray(model.normals)

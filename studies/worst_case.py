@@ -72,6 +72,9 @@ def parse(argv):
     ap.add_argument("--shard", type=shard_spec, default=None, metavar="I/P",
                     help="run only shard I of P (the chunks ci with ci %% P == I) and stop; "
                          "python -m studies.merge makes the summary and report of all P")
+    ap.add_argument("--integration-check", type=nonneg_int, default=4, metavar="K",
+                    help="re-integrate the K worst samples of each joint and of the digging error with the plant "
+                         "at a tenth of its step (RK4) and report both (A47); 0: skip")
     g = ap.add_argument_group("multi-process runs on JAX's distributed runtime (README, Splitting a run)")
     g.add_argument("--distributed", action="store_true",
                    help="start jax.distributed: process I of P runs the chunks ci with ci %% P == I into --out (a "
@@ -96,6 +99,46 @@ def parse(argv):
     if args.distributed and args.out is None:
         raise CliError("--distributed needs --out DIR, one folder that every process sees")
     return args
+
+
+def integration_check(arrays, fine_fn, k, spec, rel_tol=0.01, abs_tol_deg=0.01):
+    """The K worst finite samples of each joint's peak |e| at the plant's rate and of the
+    digging error, re-run by ``fine_fn`` (RK4 at a tenth of the step): per figure, the run's
+    maximum against the maximum of the same samples at the fine step. ``converged`` when
+    every one agrees within max(rel_tol x value, abs_tol) (1 cm for the digging error).
+    It can miss a sample that only the fine step puts on top (it re-runs the run's top K)."""
+    import numpy as np
+
+    ok = arrays["finite"].astype(bool)
+    figs = {j: np.rad2deg(arrays["peak_e_sub"][:, i]) for i, j in enumerate(("boom", "stick", "bucket"))}
+    figs["digging_cm"] = 100 * arrays["peak_tip_sub"]
+    picks = {name: [int(i) for i in np.argsort(-np.where(ok, v, -np.inf))[:k] if ok[i]] for name, v in figs.items()}
+    idx = sorted({i for p in picks.values() for i in p})
+    out = dict(reference=f"RK4 at {1e3 * spec.ts / spec.n_sub / 10:g} ms", plant=f"{spec.integrator.value} x "
+               f"{spec.plant_steps} per {1e3 * spec.ts / spec.n_sub:g} ms substep", samples_per_figure=k, figures={})
+    if not idx:
+        return dict(out, converged=False, remark="integration check: no finite sample to re-run")
+    pad = np.array(idx + [idx[-1]] * (4 * k - len(idx)))
+    red = {key: np.asarray(v)[: len(idx)] for key, v in fine_fn(pad).items()}
+    pos = {i: n for n, i in enumerate(idx)}
+    fine = {j: np.rad2deg(red["peak_e_sub"][:, i]) for i, j in enumerate(("boom", "stick", "bucket"))}
+    fine["digging_cm"] = 100 * red["peak_tip_sub"]
+    bad = []
+    for name, p in picks.items():
+        if not p:
+            continue
+        run_v = [float(figs[name][i]) for i in p]
+        fine_v = [float(fine[name][pos[i]]) for i in p]
+        tol = max(rel_tol * max(run_v), 1.0 if name == "digging_cm" else abs_tol_deg)
+        agree = abs(max(run_v) - max(fine_v)) <= tol
+        out["figures"][name] = dict(samples=p, run=run_v, fine=fine_v, run_max=max(run_v), fine_max=max(fine_v),
+                                    max_abs_dev=max(abs(a - b) for a, b in zip(run_v, fine_v)), tol=tol, agree=agree)
+        if not agree:
+            bad.append(f"{name} {max(run_v):.3g} here, {max(fine_v):.3g} at the fine step")
+    out["converged"] = not bad
+    out["remark"] = ("integration check: the worst samples' maxima agree at a tenth of the step" if not bad else
+                     "integration check FAILED, the plant's step changes the headline: " + ", ".join(bad))
+    return out
 
 
 def start_distributed(args):
@@ -280,6 +323,9 @@ def main(argv=None):
         proto = mc.sample_one(model, cfg, seed_key, 0)
         trace_fn = (jax.jit(sim.rollout, static_argnums=2).lower(model, proto, spec).compile()
                     if shard is None or (n_proc > 1 and proc == 0) else None)
+        k_check = 4 * args.integration_check  # up to K per joint and K for the digging error
+        fine_fn = (mc.fine_step_program(model, cfg, spec, seed_key, k_check)
+                   if trace_fn is not None and k_check else None)
         if batch_future is not None:
             batch_future.result()
     compile_s = runner.compile_s
@@ -360,7 +406,7 @@ def main(argv=None):
     worst = int(np.argmax(score)) if ok.any() else 0
     t_trace = time.perf_counter()
     trace = trace_fn(model, mc.sample_one(model, cfg, seed_key, worst))
-    trace = {k: np.asarray(v) for k, v in trace.items()}
+    trace = sim.as_arrays(trace)
     trace_s = time.perf_counter() - t_trace
 
     timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=ran / run_s if ran > 0 else float("nan"),
@@ -376,6 +422,12 @@ def main(argv=None):
     from exjax import search
 
     summary["objectives_random"] = fz.objective_worsts(arrays, cfg.controller)
+    if fine_fn is not None:
+        t_check = time.perf_counter()
+        summary["integration_check"] = integration_check(arrays, fine_fn, args.integration_check, spec)
+        timing["integration_check_s"] = time.perf_counter() - t_check
+        if not summary["integration_check"]["converged"]:
+            summary["verdict"] += "; " + summary["integration_check"]["remark"]
     if args.adversarial:
         t_adv = time.perf_counter()
         print(f"[worst_case] adversarial search: {args.adversarial} starts on {args.adversarial_objective}, "

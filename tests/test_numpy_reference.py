@@ -13,7 +13,7 @@ from exjax import simulate as sim
 @pytest.mark.slow
 def test_numpy_loop_agrees_with_jax_rollout(model, spec):
     s = jax.tree_util.tree_map(lambda a: a[0], make_batch(model, 1, seed=7))
-    out = {k: np.asarray(v) for k, v in jax.jit(sim.rollout, static_argnums=2)(model, s, spec).items()}
+    out = sim.as_arrays(jax.jit(sim.rollout, static_argnums=2)(model, s, spec))
     noise = out["q_meas"] - out["q"]
     n = 20
     ref = numpy_rollout(model, np.asarray(s.kc), np.asarray(s.rho), noise, np.asarray(s.x0), n_steps=n)

@@ -10,7 +10,7 @@ from exjax.params import replace
 
 
 def as_np(out):
-    return {k: np.asarray(v) for k, v in out.items()}
+    return sim.as_arrays(out)
 
 
 @pytest.fixture(scope="module")

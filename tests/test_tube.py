@@ -26,7 +26,7 @@ def test_recursion_is_the_loops_and_tube_holds(two_rate_diag, batched_rollout):
     recorded error at the next substep. This fails for a wrong sign, matrix or index."""
     cfg, model, spec = two_rate_diag
     batch = make_batch(model, 2, seed=7, spec=spec)
-    out = {k: np.asarray(v) for k, v in batched_rollout(model, batch, spec).items()}
+    out = sim.as_arrays(batched_rollout(model, batch, spec))
     dt = cfg.ts / cfg.n_sub
     f, g = np.array([[1.0, dt], [0.0, 1.0]]), np.array([dt**2 / 2, dt])
     a_o, k_o, b_n = obs_mod.matrices(cfg.observer_alpha, cfg.observer_beta, dt)

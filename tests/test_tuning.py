@@ -69,7 +69,8 @@ def test_gains_file_round_trips_into_worst_case(tmp_path, model):
     g = tu.gains_to_json(dataclasses.replace(model.gains, kp=model.gains.kp * 2.0))
     f = tmp_path / "gains.json"
     f.write_text(json.dumps(dict(gains=g)))
-    assert run_cli(worst_case.main, ["--samples", "2", "--gains", str(f), "--out", str(tmp_path / "o")]) == 0
+    assert run_cli(worst_case.main, ["--samples", "2", "--gains", str(f), "--out", str(tmp_path / "o"),
+                                            "--integration-check", "0"]) == 0
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     np.testing.assert_allclose(s["config"]["kp"], g["kp"])
     # the two-rate default with doubled Kp: its tube may not settle; that is said, not a traceback

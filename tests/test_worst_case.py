@@ -17,7 +17,10 @@ LITERAL = pathlib.Path(__file__).parents[1] / "configs" / "literal.toml"
 
 
 def run(args):
-    return run_cli(worst_case.main, [str(a) for a in args])
+    """worst_case.main on args; without the integration check (a compile of its own) unless
+    args ask for it (the ``four`` fixture does)."""
+    args = [str(a) for a in args]
+    return run_cli(worst_case.main, args if "--integration-check" in args else args + ["--integration-check", "0"])
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +33,7 @@ def four(tmp_path_factory):
     cwd = os.getcwd()
     os.chdir(home)
     try:
-        assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--config", LITERAL]) == 0
+        assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--config", LITERAL, "--integration-check", 1]) == 0
     finally:
         os.chdir(cwd)
     return (home / "reports" / "worst_case" / "latest").resolve()
@@ -354,6 +357,7 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    base = base + ["--integration-check", 0]  # as run() adds
     cmd = [sys.executable, "-m", "studies.worst_case", *map(str, base), "--out", str(tmp_path / "d"),
            "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
     # the one-process reference on one device too: a device's batch of 2 samples compiles to
@@ -377,3 +381,24 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
     c, d = np.load(tmp_path / "d" / "samples.npz"), np.load(tmp_path / "one1" / "samples.npz")
     for k in a.files:
         np.testing.assert_array_equal(d[k], c[k])
+
+
+def test_integration_check_agrees_or_says_not(four):
+    """The integration check re-runs the run's worst samples by its fine-step program: a
+    fine step that changes nothing agrees; one that moves a maximum past the tolerance is a
+    failed check with the figure named. (``four`` ran it for real on the literal loop.)"""
+    import types
+
+    s = json.loads((four / "summary.json").read_text())
+    ic = s["integration_check"]
+    assert ic["reference"] == "RK4 at 1 ms" and set(ic["figures"]) == {"boom", "stick", "bucket", "digging_cm"}
+    assert ic["converged"] == all(f["agree"] for f in ic["figures"].values())
+    a = dict(np.load(four / "samples.npz"))
+    spec = types.SimpleNamespace(ts=0.1, n_sub=100, plant_steps=1, integrator=types.SimpleNamespace(value="rk4"))
+    same = lambda idx: {"peak_e_sub": a["peak_e_sub"][idx], "peak_tip_sub": a["peak_tip_sub"][idx]}  # noqa: E731
+    assert worst_case.integration_check(a, same, 2, spec)["converged"]
+    moved = lambda idx: {"peak_e_sub": a["peak_e_sub"][idx] * [1.0, 1.0, 1.05],  # noqa: E731
+                         "peak_tip_sub": a["peak_tip_sub"][idx]}
+    bad = worst_case.integration_check(a, moved, 2, spec)
+    assert not bad["converged"] and "bucket" in bad["remark"] and bad["figures"]["bucket"]["agree"] is False
+    assert bad["figures"]["stick"]["agree"]
