@@ -1,6 +1,6 @@
 """The straightforward per-sample NumPy loop a user would otherwise write: the same
 plant (RK4 substeps), measurement, information sets, min-max and computed torque as
-``exjax.simulate.rollout`` (single-rate), one sample at a time, written independently.
+``exjax.simulate.rollout`` (single-rate or two-rate), one sample at a time, written independently.
 
 It reads only data from the exjax model (desired path, Omega_eta supports, template
 directions); every formula is re-derived here. ``tests/test_numpy_reference.py`` checks
@@ -123,30 +123,39 @@ def min_max(verts, g, p, r):
     return da, a * da**2 + np.max(c - 2 * s * da)
 
 
-def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1):
-    """Single-rate 'paper' controller, one sample. noise: (n_steps, 3) [rad].
+def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1, two_rate=False):
+    """The 'paper' controller, one sample, single-rate or two-rate.
+
+    Single-rate: noise (n_steps, 3) [rad], the torque held over the period. Two-rate
+    (``two_rate``): noise (n_steps, n_sub, 3), one angle sample per substep; an alpha-beta
+    observer and computed torque at every substep, the payload estimated along the
+    observer's path with the nominal density (explicit Euler), the estimator on the
+    period's first sample and the design model (A_d, B_d) of the model.
 
     Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
     """
     g = lambda a: np.asarray(a, float)  # noqa: E731
     true = Plant(model.arm_nom, model.soil, model.knots_x)
-    nom = true
+    nom = Plant(model.arm_nom, model.soil_ctl, model.knots_x)
     ref_q, ref_qd, ref_qdd = g(model.ref_q), g(model.ref_qd), g(model.ref_qdd)
     m_nom, d_shift, w_sup = g(model.payload_nom), g(model.d_shift), g(model.w_support)
-    normals, gam = g(model.normals), g(model.gam)
+    normals, gam, phi = g(model.normals), g(model.gam), g(model.phi)
     kp, kv, r = g(model.gains.kp), g(model.gains.kv), g(model.gains.r)
     pb = [np.array([[a, b], [b, c]]) for a, b, c in zip(g(model.gains.p11), g(model.gains.p12), g(model.gains.p22))]
-    nz = g(model.noise)
+    nz, lim = g(model.noise), g(model.torque_limit)
+    alpha, beta, rho_nom = g(model.obs_alpha), g(model.obs_beta), float(model.rho_nom)
     kc_nom = float(model.kc_nom)
-    f_mat = np.array([[1.0, ts], [0.0, 1.0]])
     n_steps = n_steps or d_shift.shape[0]
+    noise = noise if two_rate else noise[:, None, :]
     q, qd, ms = ref_q[0] - x0[:, 0], ref_qd[0] - x0[:, 1], 0.0
     h_pred = [g(model.init_support[j]) for j in range(3)]
     dt = ts / n_sub
+    # the inner observer starts on the plan, one substep before t = 0
+    th, thd, a_prev, m_hat = ref_q[0] - dt * ref_qd[0], ref_qd[0] - dt * ref_qdd[0], ref_qdd[0], 0.0
     qs, das, bounds, sups = [], [], [], []
     for k in range(n_steps):
         i0 = k * n_sub
-        q_meas = q + noise[k]
+        q_meas = q + noise[k, 0]
         e_meas = ref_q[i0] - q_meas
         x_hat, h_r = np.zeros((3, 2)), []
         for j in range(3):
@@ -163,20 +172,31 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1)
         fb = kp * x_hat[:, 0] + kv * x_hat[:, 1]
         da, bnd = np.zeros(3), np.zeros(3)
         for j in range(3):
-            c0 = -gam[j] * fb[j] + d_shift[k, j]
-            h0 = (template_vertices(normals, h_r[j]) @ f_mat.T + c0) @ normals.T
+            c0 = 0.0 if two_rate else -gam[j] * fb[j] + d_shift[k, j]
+            h0 = (template_vertices(normals, h_r[j]) @ phi[j].T + c0) @ normals.T
             h0 = h0.max(axis=0) + w_sup[k, j]
             da[j], bnd[j] = min_max(template_vertices(normals, h0), gam[j], pb[j], r[j])
             h_pred[j] = h0 - (normals @ gam[j]) * da[j]
-        q_hat, qd_hat = ref_q[i0] - x_hat[:, 0], ref_qd[i0] - x_hat[:, 1]
-        acc = ref_qdd[i0] + fb + da
-        _, _, _, dmat, bias, _ = nom.derivative(q_hat, qd_hat, m_nom[i0], np.zeros(3), kc_k, rho_k)
-        tau = dmat @ acc + bias + nom.soil_torque(q_hat, qd_hat, kc_nom)
+        if not two_rate:
+            q_hat, qd_hat = ref_q[i0] - x_hat[:, 0], ref_qd[i0] - x_hat[:, 1]
+            tau = ctc(nom, q_hat, qd_hat, ref_qdd[i0] + fb + da, m_nom[i0], kc_nom, kc_k, rho_k)
         qs.append(q.copy())
         das.append(da)
         bounds.append(bnd)
         sups.append(np.stack(h_r))
-        for _ in range(n_sub):
+        for j in range(n_sub):
+            i = i0 + j
+            if two_rate:
+                th_p, thd_p = th + dt * thd + 0.5 * dt**2 * a_prev, thd + dt * a_prev  # alpha-beta predict
+                res = q + noise[k, j] - th_p
+                th, thd = th_p + alpha * res, thd_p + beta / dt * res
+                a_prev = ref_qdd[i] + kp * (ref_q[i] - th) + kv * (ref_qd[i] - thd) + da
+                _, joints, _, _, jtip = nom.geometry(th)
+                v_h = jtip @ thd
+                h_h = nom.hw * np.logaddexp(0.0, (nom.zg - joints[3][1]) / nom.hw)
+                tau = np.clip(ctc(nom, th, thd, a_prev, m_hat, kc_nom, kc_k, rho_k), -lim, lim)
+                m_hat += dt * rho_nom * nom.b * h_h * (np.sqrt(v_h @ v_h + nom.veps**2) - nom.veps)
+
             def f(qq, vv, mm):
                 qdd, mdot, *_ = true.derivative(qq, vv, mm, tau, kc_k, rho_k)
                 return vv, qdd, mdot
@@ -188,3 +208,9 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1)
             qd = qd + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
             ms = ms + dt / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
     return dict(q=np.array(qs), delta_a=np.array(das), cost_bound=np.array(bounds), set_support=np.array(sups))
+
+
+def ctc(nom, q_hat, qd_hat, acc, payload, kc_nom, kc_k, rho_k):
+    """Computed torque (7) on the nominal model: D(q^) a + N(q^, qd^) + tau_L^(q^, qd^)."""
+    _, _, _, dmat, bias, _ = nom.derivative(q_hat, qd_hat, payload, np.zeros(3), kc_k, rho_k)
+    return dmat @ acc + bias + nom.soil_torque(q_hat, qd_hat, kc_nom)
