@@ -175,8 +175,8 @@ def derived_eta_parts(model, cfg: Config, kp, kv):
     and its remainder bounded by rho^k / (1 - rho). The observer part is the l1 bound
     of its error dynamics driven by M and the angle noise, from the first substep on.
     """
-    resp, ns, dt = model.obs_resp, cfg.n_sub, cfg.ts / cfg.n_sub
-    base = jnp.maximum(-model.eta_lo_base, model.eta_hi_base)  # (n, 3)
+    resp, ns, dt = model.bounds.obs_resp, cfg.n_sub, cfg.ts / cfg.n_sub
+    base = jnp.maximum(-model.bounds.eta_lo_base, model.bounds.eta_hi_base)  # (n, 3)
     arm = model.arm_nom
     zero, one = jnp.zeros(3), jnp.ones(3)
 
@@ -185,10 +185,10 @@ def derived_eta_parts(model, cfg: Config, kp, kv):
 
     def e1_bound(m_per):
         m_sub = jnp.repeat(m_per, ns, axis=0)
-        return per_period(obs_mod.observer_pad(resp, zero, one, m_sub, model.noise, model.eps0, dt))
+        return per_period(obs_mod.observer_pad(resp, zero, one, m_sub, model.ctrl.noise, model.bounds.eps0, dt))
 
     def friction_term(e1):  # |tanh(a) - tanh(b)| <= 2: the Coulomb part, affine in E1
-        return jnp.einsum("kjl,kl->kj", model.dinv_abs, 2 * arm.coulomb + arm.viscous * e1)
+        return jnp.einsum("kjl,kl->kj", model.bounds.dinv_abs, 2 * arm.coulomb + arm.viscous * e1)
 
     rho = contraction_factor(model, cfg)
     m0 = base + friction_term(e1_bound(base))
@@ -198,7 +198,7 @@ def derived_eta_parts(model, cfg: Config, kp, kv):
     # remainder of the fixed-point iteration; no bound at all unless it contracts (then inf:
     # every check of eta fails and the verdict says so)
     m = jnp.where(rho < 1, m + rho**3 / (1 - rho) * jnp.max(m0 - base), jnp.inf)
-    pad_sub = obs_mod.observer_pad(resp, kp, kv, jnp.repeat(m, ns, axis=0), model.noise, model.eps0, dt)
+    pad_sub = obs_mod.observer_pad(resp, kp, kv, jnp.repeat(m, ns, axis=0), model.ctrl.noise, model.bounds.eps0, dt)
     return m, per_period(pad_sub)
 
 
@@ -224,8 +224,8 @@ def premise_limits(arm: Arm, soil: Soil, q, m_nom, cfg: Config):
 
 def contraction_factor(model, cfg: Config):
     """rho of the derived method's friction fixed point (must be < 1 for the bound to exist)."""
-    _, g_m1 = obs_mod.l1_gains(model.obs_resp, jnp.zeros(3), jnp.ones(3), cfg.ts / cfg.n_sub)
-    return jnp.max(jnp.einsum("kjl,l->kj", model.dinv_abs, model.arm_nom.viscous * g_m1))
+    _, g_m1 = obs_mod.l1_gains(model.bounds.obs_resp, jnp.zeros(3), jnp.ones(3), cfg.ts / cfg.n_sub)
+    return jnp.max(jnp.einsum("kjl,l->kj", model.bounds.dinv_abs, model.arm_nom.viscous * g_m1))
 
 
 def soil_row_bound(arm: Arm, soil: Soil, q, payloads, kc_hi, kc_nom, depth):
@@ -316,9 +316,9 @@ def _pad_structured(model, cfg, kp, kv):
     """The observer part of eta: the smaller of its derived l1 bound (driven by M and the
     noise) and Kp E0 + Kv E1 with the stated observer-error bounds (checked at every
     substep); both hold under their premises."""
-    m = model.eta_hi_base
-    resp, ns, dt = model.obs_resp, cfg.n_sub, cfg.ts / cfg.n_sub
-    derived = obs_mod.observer_pad(resp, kp, kv, jnp.repeat(m, ns, axis=0), model.noise, model.eps0, dt)
+    m = model.bounds.eta_hi_base
+    resp, ns, dt = model.bounds.obs_resp, cfg.n_sub, cfg.ts / cfg.n_sub
+    derived = obs_mod.observer_pad(resp, kp, kv, jnp.repeat(m, ns, axis=0), model.ctrl.noise, model.bounds.eps0, dt)
     derived = derived.reshape(-1, ns, 3).max(axis=1)
     stated = kp * jnp.deg2rad(jnp.asarray(cfg.observer_angle_bound_deg)) \
         + kv * jnp.deg2rad(jnp.asarray(cfg.observer_rate_bound_deg))
@@ -349,15 +349,15 @@ def _base_derived(arm, soil, parts, cfg):
 def _pad_stated(model, cfg, kp, kv):
     """Single-rate: none; two-rate: what the inner observer's error can command, stated as
     Kp * noise + Kv * observer_vel_bound."""
-    base = jnp.maximum(-model.eta_lo_base, model.eta_hi_base)
+    base = jnp.maximum(-model.bounds.eta_lo_base, model.bounds.eta_hi_base)
     if cfg.structure != "two_rate":
         return base, jnp.zeros(3)
-    return base, kp * model.noise + kv * cfg.observer_vel_bound
+    return base, kp * model.ctrl.noise + kv * cfg.observer_vel_bound
 
 
 def _pad_derived(model, cfg, kp, kv):
     mis, obs_pad = derived_eta_parts(model, cfg, kp, kv)
-    return mis, obs_pad + mis - jnp.maximum(-model.eta_lo_base, model.eta_hi_base)
+    return mis, obs_pad + mis - jnp.maximum(-model.bounds.eta_lo_base, model.bounds.eta_hi_base)
 
 
 class Method(NamedTuple):
@@ -383,15 +383,15 @@ def ingredients(model, cfg: Config):
     with diagnostics): soil <-> m_soil_peak, friction <-> m_fric_peak, payload + state <->
     m_rest_peak, mismatch (the sum M) <-> mismatch_peak, observer <-> observer_peak."""
     arm, soil = model.arm_nom, model.soil
-    q, qd, m_nom = (np.asarray(a) for a in (model.ref_q, model.ref_qd, model.payload_nom))
-    hw = np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi))
-    mis = np.asarray(model.mismatch_bound)
+    q, qd, m_nom = (np.asarray(a) for a in (model.ref.q, model.ref.qd, model.ref.payload))
+    hw = np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi))
+    mis = np.asarray(model.bounds.mismatch_bound)
     if cfg.eta_method == "structured":
         parts, _ = structured_parts(arm, soil, (q, qd, None, m_nom), cfg)
         parts["margin"] = mis - sum(parts.values())
     elif cfg.eta_method == "derived":
         pay = np.asarray(jax.jit(payload_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
-        base = np.maximum(-np.asarray(model.eta_lo_base), np.asarray(model.eta_hi_base))
+        base = np.maximum(-np.asarray(model.bounds.eta_lo_base), np.asarray(model.bounds.eta_hi_base))
         parts = dict(corner_envelope_margin=base - pay, payload=pay, friction=mis - base)
     else:
         raise ValueError(f"ingredients are split for the structured and derived methods, not {cfg.eta_method!r}")

@@ -149,19 +149,19 @@ def true_arm(model, sample):
 
 def measure(model, spec, y, noise, k, i0, q_meas_prev):
     q_meas = y.q + noise[0]
-    e_meas = model.ref_q[i0] - q_meas
+    e_meas = model.ref.q[i0] - q_meas
     # outward-rounded by ROUND_OUT: a true state exactly on the strip's edge (noise at its
     # bound) stays inside after round-off (the search finds that edge)
-    lo, hi = e_meas - model.noise - ROUND_OUT, e_meas + model.noise + ROUND_OUT
-    qd_fd = jnp.where(k > 0, (q_meas - q_meas_prev) / spec.ts, model.ref_qd[0])
-    return Measurement(q_meas, e_meas, lo, hi, qd_fd, jnp.all(jnp.abs(noise) <= model.noise))
+    lo, hi = e_meas - model.ctrl.noise - ROUND_OUT, e_meas + model.ctrl.noise + ROUND_OUT
+    qd_fd = jnp.where(k > 0, (q_meas - q_meas_prev) / spec.ts, model.ref.qd[0])
+    return Measurement(q_meas, e_meas, lo, hi, qd_fd, jnp.all(jnp.abs(noise) <= model.ctrl.noise))
 
 
 def _feedback(model, spec, post: est.Posterior, k):
     """(feedback Kp e_hat + Kv e_dot_hat, the design model's known input c0)."""
-    g = model.gains
+    g = model.ctrl.gains
     feedback = g.kp * post.x_hat[:, 0] + g.kv * post.x_hat[:, 1]
-    c0 = jnp.zeros((3, 2)) if spec.two_rate else -model.gam * feedback[:, None] + model.d_shift[k]
+    c0 = jnp.zeros((3, 2)) if spec.two_rate else -model.est.gam * feedback[:, None] + model.ref.d_shift[k]
     return feedback, c0
 
 
@@ -176,22 +176,22 @@ class SetController:
     def estimate(self, model, spec, tmpl, h_pred, meas: Measurement, x_true, i0):
         """(posterior, contained, margin): Omega_r, and the monitor's flags on it."""
         post = est.update(tmpl, h_pred, meas.lo, meas.hi)
-        contained, margin = mon.containment(tmpl, h_pred, x_true, meas.lo, meas.hi, model.noise,
+        contained, margin = mon.containment(tmpl, h_pred, x_true, meas.lo, meas.hi, model.ctrl.noise,
                                             spec.containment_tol)
         return post, contained, margin
 
     def command(self, model, spec, tmpl, p, post: est.Posterior, meas: Measurement, k, i0, h_pred):
         """delta_a on the predicted set, the prediction for k + 1, the held torque (single-rate)."""
-        g = model.gains
+        g = model.ctrl.gains
         feedback, c0 = _feedback(model, spec, post, k)
-        h0 = est.predict(tmpl, post.h, model.phi, c0, model.w_support[k])
+        h0 = est.predict(tmpl, post.h, model.est.phi, c0, model.est.w_support[k])
         verts = jax.vmap(sets.vertices, (None, 0))(tmpl, h0)
-        da, bound_x = self.correction(verts, model.gam, p, g.r, model.da_limit)
-        acc = model.ref_qdd[i0] + feedback + da
-        tau0 = _ctc(model, model.ref_q[i0] - post.x_hat[:, 0], model.ref_qd[i0] - post.x_hat[:, 1], acc,
-                    model.payload_nom[i0])
-        return Command(da, bound_x, est.shift(tmpl, h0, model.gam, da), c0, acc,
-                       jnp.clip(tau0, -model.torque_limit, model.torque_limit))
+        da, bound_x = self.correction(verts, model.est.gam, p, g.r, model.ctrl.da_limit)
+        acc = model.ref.qdd[i0] + feedback + da
+        tau0 = _ctc(model, model.ref.q[i0] - post.x_hat[:, 0], model.ref.qd[i0] - post.x_hat[:, 1], acc,
+                    model.ref.payload[i0])
+        return Command(da, bound_x, est.shift(tmpl, h0, model.est.gam, da), c0, acc,
+                       jnp.clip(tau0, -model.ctrl.torque_limit, model.ctrl.torque_limit))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,16 +201,16 @@ class PDController:
 
     def estimate(self, model, spec, tmpl, h_pred, meas: Measurement, x_true, i0):
         nan = jnp.full(3, jnp.nan)
-        x_hat = jnp.stack([meas.e_meas, model.ref_qd[i0] - meas.qd_fd], axis=-1)
+        x_hat = jnp.stack([meas.e_meas, model.ref.qd[i0] - meas.qd_fd], axis=-1)
         return est.Posterior(h_pred, jnp.zeros(3, bool), x_hat, nan, nan), jnp.ones(3, bool), nan
 
     def command(self, model, spec, tmpl, p, post: est.Posterior, meas: Measurement, k, i0, h_pred):
         feedback, c0 = _feedback(model, spec, post, k)
-        tau0 = ctl.pd_torque(model.arm_nom, meas.q_meas, meas.e_meas, model.ref_qd[i0] - meas.qd_fd, model.pd_kp,
-                             model.pd_kd, model.payload_nom[i0])
+        tau0 = ctl.pd_torque(model.arm_nom, meas.q_meas, meas.e_meas, model.ref.qd[i0] - meas.qd_fd, model.ctrl.pd_kp,
+                             model.ctrl.pd_kd, model.ref.payload[i0])
         da = jnp.zeros(3)
-        return Command(da, jnp.full(3, jnp.nan), h_pred, c0, model.ref_qdd[i0] + feedback + da,
-                       jnp.clip(tau0, -model.torque_limit, model.torque_limit))
+        return Command(da, jnp.full(3, jnp.nan), h_pred, c0, model.ref.qdd[i0] + feedback + da,
+                       jnp.clip(tau0, -model.ctrl.torque_limit, model.ctrl.torque_limit))
 
 
 CONTROLLERS = {Controller.PAPER: SetController(ctl.correction_minmax), Controller.CTC: SetController(ctl.correction_none),
@@ -219,13 +219,13 @@ CONTROLLERS = {Controller.PAPER: SetController(ctl.correction_minmax), Controlle
 
 
 def _ctc(model, qh, qdh, a, payload_hat):
-    return ctl.computed_torque(model.arm_nom, model.soil_ctl, model.kc_nom, qh, qdh, a, payload_hat)
+    return ctl.computed_torque(model.arm_nom, model.ctrl.soil, model.ctrl.kc_nom, qh, qdh, a, payload_hat)
 
 
 def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inner_loop: bool):
     """The period's n_sub plant substeps. Two-rate: the inner observer and computed torque
     at every substep on their own angle samples; single-rate and pd: the held torque."""
-    g, soil, dt = model.gains, model.soil, spec.ts / spec.n_sub
+    g, soil, dt = model.ctrl.gains, model.soil, spec.ts / spec.n_sub
     inner = spec.two_rate and inner_loop
 
     def sub(sc, j):
@@ -234,21 +234,21 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
         if inner:
             th, thd, a_prev, m_hat = obs
             th, thd = obs_mod.correct(*obs_mod.predict(th, thd, a_prev, dt), y.q + noise[j],
-                                      model.obs_alpha, model.obs_beta, dt)
-            a = model.ref_qdd[i] + g.kp * (model.ref_q[i] - th) + g.kv * (model.ref_qd[i] - thd) + cmd.da
+                                      model.ctrl.obs_alpha, model.ctrl.obs_beta, dt)
+            a = model.ref.qdd[i] + g.kp * (model.ref.q[i] - th) + g.kv * (model.ref.qd[i] - thd) + cmd.da
             if spec.payload_estimate is PayloadEstimate.ESTIMATED:
                 # payload swept along the estimated tip path, nominal rho (explicit Euler)
                 tip_h = kin.tip_position(model.arm_nom, th)
                 v_h = kin.tip_jacobian(model.arm_nom, th) @ thd
                 m_use = m_hat
-                m_hat = m_hat + dt * soil_mod.payload_rate(soil, tip_h, v_h, model.rho_nom)
+                m_hat = m_hat + dt * soil_mod.payload_rate(soil, tip_h, v_h, model.ctrl.rho_nom)
             else:
-                m_use = model.payload_nom[i]
-            tau = jnp.clip(_ctc(model, th, thd, a, m_use), -model.torque_limit, model.torque_limit)
+                m_use = model.ref.payload[i]
+            tau = jnp.clip(_ctc(model, th, thd, a, m_use), -model.ctrl.torque_limit, model.ctrl.torque_limit)
             obs = (th, thd, a, m_hat)
         else:
             a, tau = cmd.acc, cmd.tau0
-            m_use = model.payload_nom[i]
+            m_use = model.ref.payload[i]
         y_next, (qdd, tl, tip_i) = plant.step(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau, dt,
                                                  spec.integrator, spec.plant_steps)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
@@ -261,19 +261,19 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
 
 def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, da):
     """The monitor at one substep: eta, the mismatch, the tube and the premises."""
-    g, soil = model.gains, model.soil
+    g, soil = model.ctrl.gains, model.soil
     mismatch = a - qdd  # commanded minus realised acceleration
-    e_i = model.ref_q[i] - y.q
-    v_i = model.ref_qd[i] - y.qd
+    e_i = model.ref.q[i] - y.q
+    v_i = model.ref.qd[i] - y.qd
     # the a-priori tube at this instant (inf where none: ratio 0)
-    tube_r = jnp.stack([jnp.abs(e_i) / model.tube_e[i], jnp.abs(v_i) / model.tube_edot[i]])
+    tube_r = jnp.stack([jnp.abs(e_i) / model.bounds.tube_e[i], jnp.abs(v_i) / model.bounds.tube_edot[i]])
     if spec.two_rate:
         # eta of the continuous design model (8): e_dd = -Kp e - Kv e_dot - da + eta,
         # = mismatch + the inner observer's error seen through (Kp, Kv)
-        eta = model.ref_qdd[i] - qdd + g.kp * e_i + g.kv * v_i + da
+        eta = model.ref.qdd[i] - qdd + g.kp * e_i + g.kv * v_i + da
     else:
         eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
-    tip_err_i = jnp.linalg.norm(tip_i - model.ref_tip[i])
+    tip_err_i = jnp.linalg.norm(tip_i - model.ref.tip[i])
     # premises checked at every substep: the observer's error (two-rate), the payload
     # error, the true cut depth; with diagnostics, the mismatch split into the soil
     # torque's and the friction's part (through the true D^-1) and the rest
@@ -284,7 +284,7 @@ def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i,
                           soil, kin.tip_position(model.arm_nom, th_i))), (3,))])
     if spec.diagnostics:
         d_true = dyn.mass_matrix(arm, y.q, y.payload)
-        tl_hat = soil_mod.load_torque(model.arm_nom, model.soil_ctl, th_i, thd_i, model.kc_nom)
+        tl_hat = soil_mod.load_torque(model.arm_nom, model.ctrl.soil, th_i, thd_i, model.ctrl.kc_nom)
         m_soil = dyn.solve3(d_true, tl - tl_hat)
         m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
         prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric), jnp.abs(mismatch - m_soil - m_fric),
@@ -295,45 +295,46 @@ def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i,
 def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior, contained,
            margin, cmd: Command, s: Substeps):
     """The monitor over the period, and every per-step output (``Step``)."""
-    g = model.gains
+    g, b = model.ctrl.gains, model.bounds
     da = cmd.da
     prem_peak = jnp.max(s.premise[:, :7], axis=0)
-    x_next = jnp.stack([model.ref_q[i0 + spec.n_sub] - y1.q, model.ref_qd[i0 + spec.n_sub] - y1.qd], axis=-1)
+    x_next = jnp.stack([model.ref.q[i0 + spec.n_sub] - y1.q, model.ref.qd[i0 + spec.n_sub] - y1.qd], axis=-1)
     # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
     # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
-    eta_ratio = jnp.max(jnp.maximum(s.eta / model.eta_hi[k], s.eta / model.eta_lo[k]), axis=0)
+    eta_ratio = jnp.max(jnp.maximum(s.eta / b.eta_hi[k], s.eta / b.eta_lo[k]), axis=0)
     cost = jnp.einsum("ji,jil,jl->j", x_next, p, x_next) + g.r * da**2
-    w_true = x_next - jnp.einsum("jab,jb->ja", model.phi, x_true) - cmd.c0 + model.gam * da[:, None]
+    w_true = x_next - jnp.einsum("jab,jb->ja", model.est.phi, x_true) - cmd.c0 + model.est.gam * da[:, None]
     tip = kin.tip_position(arm, y.q)
-    tip_des = kin.tip_position(model.arm_nom, model.ref_q[i0])
+    tip_des = kin.tip_position(model.arm_nom, model.ref.q[i0])
     finite = jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.qd)) & jnp.all(jnp.abs(y1.q) < 1e3)
     mis_peak = jnp.max(jnp.abs(s.mismatch), 0)
     out = dict(
-        t=k * spec.ts, q=y.q, qd=y.qd, q_des=model.ref_q[i0], q_meas=meas.q_meas, tau=s.tau[0],
+        t=k * spec.ts, q=y.q, qd=y.qd, q_des=model.ref.q[i0], q_meas=meas.q_meas, tau=s.tau[0],
         tau_peak=jnp.max(jnp.abs(s.tau), 0), tau_chatter=jnp.sum(jnp.diff(s.tau, axis=0) ** 2, axis=0),
         payload_hat=obs[3], tau_load=s.tau_load[0], depth=soil_mod.cut_depth(model.soil, tip), payload=y.payload,
         tip=tip, tip_des=tip_des, tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1],
         x_hat=post.x_hat, delta_a=da, cost_bound=cmd.cost_bound, cost=cost, contained=contained,
-        eta_in=mon.eta_in(s.eta, model.eta_lo[k], model.eta_hi[k]),
-        w_in=mon.disturbance_in(tmpl, model.w_support[k], w_true, spec.containment_tol),
-        eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= model.mismatch_bound[k],
+        eta_in=mon.eta_in(s.eta, b.eta_lo[k], b.eta_hi[k]),
+        w_in=mon.disturbance_in(tmpl, model.est.w_support[k], w_true, spec.containment_tol),
+        eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= b.mismatch_bound[k],
         accel_peak=jnp.max(jnp.abs(s.accel), 0),
-        payload_err=y.payload - (obs[3] if spec.payload_estimate is PayloadEstimate.ESTIMATED else model.payload_nom[i0]),
+        payload_err=y.payload - (obs[3] if spec.payload_estimate is PayloadEstimate.ESTIMATED
+                                 else model.ref.payload[i0]),
         observer_peak=jnp.max(jnp.abs(s.eta - s.mismatch), 0), set_support=post.h, track_bound=post.track_bound,
         edot_halfwidth=post.edot_halfwidth, empty=post.empty, finite=finite, noise_in=meas.noise_in, e_sub=s.e,
         tip_err_sub=s.tip_err, tip_err_peak=jnp.max(s.tip_err),
         e_peak=jnp.maximum(jnp.max(jnp.abs(s.e), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
         eta_ratio=eta_ratio, tube_ratio=jnp.max(s.tube, axis=0), eps_peak=prem_peak[:2],
         payload_err_peak=prem_peak[2, 0], depth_peak=prem_peak[3, 0],
-        depth_in=~(prem_peak[3, 0] > model.depth_bound[k]),
-        payload_in=~(y1.payload > model.payload_cap),  # NaN (a failed sample) is counted as failed, not here
+        depth_in=~(prem_peak[3, 0] > b.depth_bound[k]),
+        payload_in=~(y1.payload > b.payload_cap),  # NaN (a failed sample) is counted as failed, not here
         # the largest realised value over its stated premise (above 1: the premise broke)
         premise_ratio=jnp.max(jnp.stack([
-            jnp.max(prem_peak[:2] / model.premise_scale), prem_peak[2, 0] / model.payload_error,
-            prem_peak[3, 0] / model.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / model.accel_bound),
-            jnp.max(mis_peak / model.mismatch_bound[k]), y1.payload / model.payload_cap])),
-        da_in=~(jnp.abs(da) > model.da_bound[k] * (1 + 1e-9)),
-        observer_ratio=model.free_space[k] * jnp.max(jnp.abs(s.eta - s.mismatch), 0) / model.observer_noise_bound,
+            jnp.max(prem_peak[:2] / b.premise_scale), prem_peak[2, 0] / b.payload_error,
+            prem_peak[3, 0] / b.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound),
+            jnp.max(mis_peak / b.mismatch_bound[k]), y1.payload / b.payload_cap])),
+        da_in=~(jnp.abs(da) > b.da_bound[k] * (1 + 1e-9)),
+        observer_ratio=b.free_space[k] * jnp.max(jnp.abs(s.eta - s.mismatch), 0) / b.observer_noise_bound,
     )
     if spec.diagnostics:
         out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6],
@@ -341,23 +342,36 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
     return Step(**out)
 
 
+def check_agree(model, spec):
+    """Raise ValueError where the model was built for another loop than ``spec`` (the static
+    part): the plan on another substep grid, or a horizon longer than the model's. Shapes
+    only, so it costs nothing at run time."""
+    periods, n_grid = model.bounds.eta_lo.shape[-2], model.ref.q.shape[-2]
+    if n_grid != periods * spec.n_sub + 1 or model.est.w_support.shape[-3] != periods:
+        raise ValueError(f"the model's plan has {n_grid} substep points for {periods} periods; this spec has "
+                         f"{spec.n_sub} substeps per period (build the model and the spec from one Config)")
+    if spec.n_steps > periods:
+        raise ValueError(f"this spec runs {spec.n_steps} periods; the model covers {periods}")
+
+
 def rollout(model, sample, spec):
     """One dig: a ``lax.scan`` over control periods that wires the stages. Returns a ``Step``
     of per-control-step arrays (leading axis n_steps); the fields at the plant's rate are
     per-period peaks over every 1 ms substep, or (e_sub, tip_err_sub) every substep."""
+    check_agree(model, spec)
     if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
         raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "
                          f"({spec.n_steps}, {n_noise(spec)}, 3)")
-    tmpl = sets.Template(model.normals, model.vertex_maps)
+    tmpl = sets.Template(model.est.normals, model.est.vertex_maps)
     arm = true_arm(model, sample)
     ctrl = CONTROLLERS[spec.controller]
-    p = ctl.p_blocks(model.gains)  # the cost's P blocks: once per rollout, not per period
+    p = ctl.p_blocks(model.ctrl.gains)  # the cost's P blocks: once per rollout, not per period
 
     def period(carry, xs):
         y, h_pred, q_meas_prev, obs = carry
         k, noise = xs  # noise: (n_noise, 3) this period's angle noise [rad]
         i0 = k * spec.n_sub
-        x_true = jnp.stack([model.ref_q[i0] - y.q, model.ref_qd[i0] - y.qd], axis=-1)  # (3, 2), for the monitor
+        x_true = jnp.stack([model.ref.q[i0] - y.q, model.ref.qd[i0] - y.qd], axis=-1)  # (3, 2), for the monitor
         meas = measure(model, spec, y, noise, k, i0, q_meas_prev)
         post, contained, margin = ctrl.estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
         cmd = ctrl.command(model, spec, tmpl, p, post, meas, k, i0, h_pred)
@@ -365,14 +379,14 @@ def rollout(model, sample, spec):
         out = record(model, spec, tmpl, p, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs)
         return (y1, cmd.h_next, meas.q_meas, obs1), out
 
-    q0 = model.ref_q[0] - sample.x0[:, 0]
-    y0 = plant.PlantState(q0, model.ref_qd[0] - sample.x0[:, 1], jnp.zeros((), q0.dtype))
+    q0 = model.ref.q[0] - sample.x0[:, 0]
+    y0 = plant.PlantState(q0, model.ref.qd[0] - sample.x0[:, 1], jnp.zeros((), q0.dtype))
     # the inner observer starts from the plan (it does not know the initial error),
     # one substep before t = 0 so that its first prediction lands on t = 0
     dt = spec.ts / spec.n_sub
-    obs0 = (model.ref_q[0] - dt * model.ref_qd[0], model.ref_qd[0] - dt * model.ref_qdd[0], model.ref_qdd[0],
+    obs0 = (model.ref.q[0] - dt * model.ref.qd[0], model.ref.qd[0] - dt * model.ref.qdd[0], model.ref.qdd[0],
             jnp.zeros((), q0.dtype))
     body = jax.checkpoint(period) if spec.remat else period
-    _, out = jax.lax.scan(body, (y0, model.init_support, q0, obs0),
+    _, out = jax.lax.scan(body, (y0, model.est.init_support, q0, obs0),
                           (jnp.arange(spec.n_steps), sample.noise[: spec.n_steps]))
     return out

@@ -49,54 +49,84 @@ class LoopSpec:
 
 
 @pytree_dataclass
-class Model:
-    """Traced static model of one study (arrays only)."""
+class Reference:
+    """The plan, on the substep grid (n_steps * n_sub + 1 points) unless said otherwise."""
 
-    arm_nom: Arm
-    soil: Soil
-    soil_ctl: Soil  # the controller's soil model (its own force-fade speed, comp_speed_eps)
-    gains: ctl.Gains
-    noise: jnp.ndarray  # (3,) half-width of the angle noise the controller assumes [rad]
-    noise_true: jnp.ndarray  # (3,) half-width of the noise sampled (wider to break the assumption)
-    kc_nom: jnp.ndarray
-    rho_nom: jnp.ndarray
-    knots_x: jnp.ndarray  # (K,)
-    ref_q: jnp.ndarray  # (n_steps*n_sub + 1, 3) desired angles on the substep grid
-    ref_qd: jnp.ndarray
-    ref_qdd: jnp.ndarray
-    payload_nom: jnp.ndarray  # (n_steps*n_sub + 1,) controller's payload estimate [kg]
+    q: jnp.ndarray  # (n_grid, 3) desired angles [rad]
+    qd: jnp.ndarray  # (n_grid, 3) [rad/s]
+    qdd: jnp.ndarray  # (n_grid, 3) [rad/s^2]
+    tip: jnp.ndarray  # (n_grid, 2) desired tip position [m]
+    payload: jnp.ndarray  # (n_grid,) payload swept along the plan (the controller's estimate, plan mode) [kg]
     d_shift: jnp.ndarray  # (n_steps, 3, 2) known desired-path term of the single-rate model
+
+
+@pytree_dataclass
+class ControllerModel:
+    """What the controller believes and its parameters."""
+
+    soil: Soil  # its soil model (its own force-fade speed, comp_speed_eps)
+    gains: ctl.Gains
+    noise: jnp.ndarray  # (3,) half-width of the angle noise it assumes [rad]
+    kc_nom: jnp.ndarray  # () nominal k_c [N/m^2]
+    rho_nom: jnp.ndarray  # () nominal soil density [kg/m^3]
+    pd_kp: jnp.ndarray  # (3,) torque gains of the PD baseline [N m/rad]
+    pd_kd: jnp.ndarray  # (3,) [N m s/rad]
+    obs_alpha: jnp.ndarray  # (3,) the inner alpha-beta observer's gains
+    obs_beta: jnp.ndarray
+    torque_limit: jnp.ndarray  # (3,) [N m]
+    da_limit: jnp.ndarray  # () |delta_a| limit [rad/s^2]
+
+
+@pytree_dataclass
+class EstimatorModel:
+    """The information-set estimator's data: the design model and the template."""
+
     phi: jnp.ndarray  # (3, 2, 2) design-model state matrix per joint
     gam: jnp.ndarray  # (3, 2) design-model input vector per joint
+    w_support: jnp.ndarray  # (n_steps, 3, M) supports of B_d Omega_eta
+    init_support: jnp.ndarray  # (3, M) initial information set
+    normals: jnp.ndarray  # (M, 2) template
+    vertex_maps: jnp.ndarray  # (M, 2, 2)
+
+
+@pytree_dataclass
+class Bounds:
+    """Omega_eta, the a-priori tube and the premises the monitor checks them against."""
+
     eta_lo: jnp.ndarray  # (n_steps, 3) Omega_eta per period [rad/s^2]
     eta_hi: jnp.ndarray
     eta_lo_base: jnp.ndarray  # (n_steps, 3) the same before the gain-dependent inflation
     eta_hi_base: jnp.ndarray
-    w_support: jnp.ndarray  # (n_steps, 3, M) supports of B_d Omega_eta
     dinv_abs: jnp.ndarray  # (n_steps, 3, 3) bound on |D^-1| elementwise (derived method)
     mismatch_bound: jnp.ndarray  # (n_steps, 3) bound on |a - qdd| the method assumes (diagnostic)
     obs_resp: obs_mod.Responses  # impulse responses of the inner observer's error (derived)
     eps0: jnp.ndarray  # (3, 2) bound on the observer's first predicted error
-    init_support: jnp.ndarray  # (3, M) initial information set
-    normals: jnp.ndarray  # (M, 2) template
-    vertex_maps: jnp.ndarray  # (M, 2, 2)
-    pd_kp: jnp.ndarray  # (3,) torque gains of the PD baseline [N m/rad]
-    pd_kd: jnp.ndarray
-    obs_alpha: jnp.ndarray
-    obs_beta: jnp.ndarray
-    torque_limit: jnp.ndarray  # (3,)
-    da_limit: jnp.ndarray  # ()
-    ref_tip: jnp.ndarray  # (n_steps*n_sub + 1, 2) desired tip position on the substep grid [m]
     observer_noise_bound: jnp.ndarray  # (3,) l1 bound of |Kp eps0 + Kv eps1| from the angle noise alone
     free_space: jnp.ndarray  # (n_steps,) 1 in the periods from 1 s to the plan's first soil contact, else 0
-    tube_e: jnp.ndarray  # (n_steps*n_sub + 1, 3) a-priori bound on |e| at every substep [rad] (inf: none)
-    tube_edot: jnp.ndarray  # (n_steps*n_sub + 1, 3) the same for |e_dot| [rad/s]
+    tube_e: jnp.ndarray  # (n_grid, 3) a-priori bound on |e| at every substep [rad] (inf: none)
+    tube_edot: jnp.ndarray  # (n_grid, 3) the same for |e_dot| [rad/s]
     da_bound: jnp.ndarray  # (n_steps, 3) bound on |delta_a| the tube rests on [rad/s^2] (inf: none)
     depth_bound: jnp.ndarray  # (n_steps,) cut depth the envelope assumes per period [m] (inf: none)
     payload_cap: jnp.ndarray  # () heaviest payload the |D^-1| bound covers [kg] (inf: none)
     premise_scale: jnp.ndarray  # (2, 3) stated observer-error bounds (structured) [rad, rad/s] (inf: none)
     payload_error: jnp.ndarray  # () stated payload-error bound [kg] (inf: none)
     accel_bound: jnp.ndarray  # (3,) stated |a| bound [rad/s^2] (inf: none)
+
+
+@pytree_dataclass
+class Model:
+    """Traced static model of one study (arrays only), by what each part is: the plant's
+    truth and the sampler's (here), the plan (``ref``), the controller's beliefs
+    (``ctrl``), the estimator's data (``est``) and the bounds the monitor checks (``bounds``)."""
+
+    arm_nom: Arm  # the nominal arm (the plant's is it scaled by the sample's mass_scale)
+    soil: Soil  # the plant's soil (the sample gives k_c, rho_s along the cut)
+    knots_x: jnp.ndarray  # (K,) soil profile knots along x [m]
+    noise_true: jnp.ndarray  # (3,) half-width of the noise sampled (wider to break the assumption)
+    ref: Reference
+    ctrl: ControllerModel
+    est: EstimatorModel
+    bounds: Bounds
 
 
 @pytree_dataclass
@@ -172,18 +202,20 @@ def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
     two_rate = cfg.structure == "two_rate"
     phi, gam, b_s = ctl.design_model(gains.kp, gains.kv, cfg.ts, two_rate)
     mis_bound, pad = dist.METHODS[cfg.eta_method].pad(model, cfg, gains.kp, gains.kv)
-    lo, hi = model.eta_lo_base - pad, model.eta_hi_base + pad
-    g_noise, _ = obs_mod.l1_gains(model.obs_resp, gains.kp, gains.kv, cfg.ts / cfg.n_sub)
-    tmpl = sets.Template(model.normals, model.vertex_maps)
+    lo, hi = model.bounds.eta_lo_base - pad, model.bounds.eta_hi_base + pad
+    g_noise, _ = obs_mod.l1_gains(model.bounds.obs_resp, gains.kp, gains.kv, cfg.ts / cfg.n_sub)
+    tmpl = sets.Template(model.est.normals, model.est.vertex_maps)
     w_sup = jnp.stack([sets.segment_integral_supports(tmpl, b_s[j], cfg.ts, lo[:, j], hi[:, j])
                        for j in range(3)], axis=1)
     # the a-priori tube is computed on the host for the build's gains (``apriori_tube``):
     # with new gains it is unknown, marked inf, until recomputed
     inf = jnp.inf
-    return replace(model, gains=gains, phi=phi, gam=gam, eta_lo=lo, eta_hi=hi, w_support=w_sup,
-                   mismatch_bound=mis_bound, observer_noise_bound=model.noise * g_noise,
-                   tube_e=jnp.full_like(model.tube_e, inf), tube_edot=jnp.full_like(model.tube_edot, inf),
-                   da_bound=jnp.full_like(model.da_bound, inf))
+    b = model.bounds
+    return replace(model, ctrl=replace(model.ctrl, gains=gains),
+                   est=replace(model.est, phi=phi, gam=gam, w_support=w_sup),
+                   bounds=replace(b, eta_lo=lo, eta_hi=hi, mismatch_bound=mis_bound,
+                                  observer_noise_bound=model.ctrl.noise * g_noise, tube_e=jnp.full_like(b.tube_e, inf),
+                                  tube_edot=jnp.full_like(b.tube_edot, inf), da_bound=jnp.full_like(b.da_bound, inf)))
 
 
 def tube_defined(cfg: Config) -> bool:
@@ -198,12 +230,12 @@ def apriori_tube(model: Model, cfg: Config):
     Raises ``tube.TubeDiverged`` where delta_a's bound has no fixed point."""
     if not tube_defined(cfg):
         return None
-    g = model.gains
+    g = model.ctrl.gains
     _, _, b_s = ctl.design_model(g.kp, g.kv, cfg.ts, True)
-    eta = np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi))
-    return tube_mod.compute(cfg, model.ref_q, model.ref_qd, model.ref_qdd, np.asarray(model.mismatch_bound), eta,
-                            np.asarray(model.eps0), *(np.asarray(a) for a in (g.kp, g.kv, g.r)),
-                            np.asarray(model.phi), np.asarray(model.gam), np.asarray(b_s),
+    eta = np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi))
+    return tube_mod.compute(cfg, model.ref.q, model.ref.qd, model.ref.qdd, np.asarray(model.bounds.mismatch_bound), eta,
+                            np.asarray(model.bounds.eps0), *(np.asarray(a) for a in (g.kp, g.kv, g.r)),
+                            np.asarray(model.est.phi), np.asarray(model.est.gam), np.asarray(b_s),
                             np.asarray(ctl.p_blocks(g)))
 
 
@@ -247,27 +279,29 @@ def build_model(cfg: Config) -> Model:
     init, d0, ref_tip = _set_arrays(cfg, arm, q)
     wn = cfg.pd_wn
     model = Model(
-        noise_true=noise * cfg.noise_sample_scale, arm_nom=arm, soil=soil,
-        soil_ctl=dist.controller_soil(soil, cfg), gains=gains, noise=noise,
-        kc_nom=kc_nom, rho_nom=rho_nom,
-        knots_x=np.asarray(cfg.knots_x), ref_q=q, ref_qd=qd, ref_qdd=qdd, payload_nom=m_nom,
-        d_shift=d_shift, phi=np.zeros((3, 2, 2)), gam=np.zeros((3, 2)),
-        eta_lo=np.asarray(lo), eta_hi=np.asarray(hi), eta_lo_base=np.asarray(lo), eta_hi_base=np.asarray(hi),
-        w_support=np.zeros((n, 3, cfg.n_dirs)), dinv_abs=dinv, mismatch_bound=np.zeros((n, 3)),
-        obs_resp=obs_mod.Responses(*(np.asarray(r) for r in resp)), eps0=eps0,
-        init_support=np.broadcast_to(np.asarray(init), (3, init.shape[0])),
-        normals=template.normals, vertex_maps=template.vertex_maps,
-        pd_kp=np.diag(np.asarray(d0)) * wn**2, pd_kd=np.diag(np.asarray(d0)) * 2 * wn,
-        obs_alpha=np.full(3, cfg.observer_alpha), obs_beta=np.full(3, cfg.observer_beta),
-        torque_limit=np.asarray(cfg.torque_limit, float), da_limit=np.asarray(cfg.da_limit, float),
-        ref_tip=np.asarray(ref_tip), observer_noise_bound=np.zeros(3),
-        free_space=free_space_mask(np.asarray(ref_tip), cfg),
-        tube_e=np.zeros((n * ns + 1, 3)), tube_edot=np.zeros((n * ns + 1, 3)), da_bound=np.zeros((n, 3)),
-        **dist.premise_limits(arm, soil, q, m_nom, cfg),
-        premise_scale=np.deg2rad(np.stack([cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg]))
-        if cfg.eta_method == "structured" else np.full((2, 3), np.inf),
-        payload_error=np.asarray(cfg.payload_error if cfg.eta_method in ("derived", "structured") else np.inf),
-        accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3, float),
+        arm_nom=arm, soil=soil, knots_x=np.asarray(cfg.knots_x), noise_true=noise * cfg.noise_sample_scale,
+        ref=Reference(q=q, qd=qd, qdd=qdd, tip=np.asarray(ref_tip), payload=m_nom, d_shift=d_shift),
+        ctrl=ControllerModel(
+            soil=dist.controller_soil(soil, cfg), gains=gains, noise=noise, kc_nom=kc_nom, rho_nom=rho_nom,
+            pd_kp=np.diag(np.asarray(d0)) * wn**2, pd_kd=np.diag(np.asarray(d0)) * 2 * wn,
+            obs_alpha=np.full(3, cfg.observer_alpha), obs_beta=np.full(3, cfg.observer_beta),
+            torque_limit=np.asarray(cfg.torque_limit, float), da_limit=np.asarray(cfg.da_limit, float)),
+        est=EstimatorModel(
+            phi=np.zeros((3, 2, 2)), gam=np.zeros((3, 2)), w_support=np.zeros((n, 3, cfg.n_dirs)),
+            init_support=np.broadcast_to(np.asarray(init), (3, init.shape[0])),
+            normals=template.normals, vertex_maps=template.vertex_maps),
+        bounds=Bounds(
+            eta_lo=np.asarray(lo), eta_hi=np.asarray(hi), eta_lo_base=np.asarray(lo), eta_hi_base=np.asarray(hi),
+            dinv_abs=dinv, mismatch_bound=np.zeros((n, 3)),
+            obs_resp=obs_mod.Responses(*(np.asarray(r) for r in resp)), eps0=eps0,
+            observer_noise_bound=np.zeros(3), free_space=free_space_mask(np.asarray(ref_tip), cfg),
+            tube_e=np.zeros((n * ns + 1, 3)), tube_edot=np.zeros((n * ns + 1, 3)), da_bound=np.zeros((n, 3)),
+            **dist.premise_limits(arm, soil, q, m_nom, cfg),
+            premise_scale=np.deg2rad(np.stack([cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg]))
+            if cfg.eta_method == "structured" else np.full((2, 3), np.inf),
+            payload_error=np.asarray(cfg.payload_error if cfg.eta_method in ("derived", "structured") else np.inf),
+            accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3,
+                                   float)),
     )
     model = jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
     try:
@@ -275,8 +309,8 @@ def build_model(cfg: Config) -> Model:
     except tube_mod.TubeDiverged:  # no a-priori bound for these gains: the tube stays inf (unknown),
         tube = None  # the loop and every other check run; the summary says the tube did not settle
     if tube is not None:
-        model = replace(model, tube_e=jnp.asarray(tube.e), tube_edot=jnp.asarray(tube.edot),
-                        da_bound=jnp.asarray(tube.da))
+        model = replace(model, bounds=replace(model.bounds, tube_e=jnp.asarray(tube.e),
+                                              tube_edot=jnp.asarray(tube.edot), da_bound=jnp.asarray(tube.da)))
     return model
 
 
@@ -297,7 +331,7 @@ def nominal_sample(model: Model, spec: LoopSpec, key=None) -> Sample:
     bound from ``key`` (default key(0))."""
     k = model.knots_x.shape[0]
     noise = noise_from_key(model, spec, jax.random.key(0) if key is None else key)
-    return Sample(kc=jnp.full(k, model.kc_nom), rho=jnp.full(k, model.rho_nom), noise=noise,
+    return Sample(kc=jnp.full(k, model.ctrl.kc_nom), rho=jnp.full(k, model.ctrl.rho_nom), noise=noise,
                   x0=jnp.zeros((3, 2)), mass_scale=jnp.ones(3))
 
 

@@ -63,7 +63,8 @@ def per_step_max(model, cfg, spec, samples, chunk=64):
         out = f(part)
         ok = np.asarray(jnp.all(out.finite, axis=-1))
         for v in (*MATCH.values(), "eps_peak"):
-            m = np.asarray(getattr(out, v))[ok].max(axis=0) if ok.any() else np.zeros_like(np.asarray(getattr(out, v))[0])
+            val = np.asarray(getattr(out, v))
+            m = val[ok].max(axis=0) if ok.any() else np.zeros_like(val[0])
             best[v] = m if v not in best else np.maximum(best[v], m)
         reds.append({k: np.asarray(v) for k, v in mc.reduce_rollout(out).items()})
         print(f"[ingredients] {min(s0 + chunk, n)}/{n} realisations", file=sys.stderr, flush=True)
@@ -108,7 +109,7 @@ def main(argv=None):
     else:
         bound["soil"] = parts["corner_envelope_margin"]
         bound["payload_state"] = parts["payload"]
-    bound["mismatch"] = np.asarray(model.mismatch_bound)
+    bound["mismatch"] = np.asarray(model.bounds.mismatch_bound)
     table = {}
     for name, key_r in MATCH.items():
         row = {}

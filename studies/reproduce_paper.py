@@ -135,7 +135,7 @@ def fig6_8(out, title):
 
 def fig7(model, out, t_s=4.0):
     k = int(round(t_s / float(out["t"][0, 1] - out["t"][0, 0])))
-    tmpl = sets.Template(model.normals, model.vertex_maps)
+    tmpl = sets.Template(model.est.normals, model.est.vertex_maps)
     fig, axs = plt.subplots(1, 3, figsize=(12, 3.4))
     for j, n in enumerate(JOINTS):
         h = out["set_support"][0, k, j]

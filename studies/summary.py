@@ -69,7 +69,7 @@ def checked_premises(cfg, model, has_tube):
         acc = ", ".join(f"{v:g}" for v in cfg.accel_bound)
         out.append(f"|a - qdd| <= M, payload error <= {cfg.payload_error:g} kg, |a| <= ({acc}) rad/s^2 "
                    f"(every 1 ms substep)")
-        out.append(f"payload <= {float(model.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step)")
+        out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step)")
     if cfg.eta_method == "derived" and cfg.controller != "pd":
         rho = float(dist.contraction_factor(model, cfg))
         out.append(f"the friction fixed point contracts (rho = {rho:.3f} < 1, at build)")
@@ -111,7 +111,7 @@ def intersample_counts(a, sel=None):
 
 def _has_tube(model):
     """Whether the model carries an a-priori tube (inf or zeros where none was computed)."""
-    tube = np.asarray(model.tube_e)
+    tube = np.asarray(model.bounds.tube_e)
     return bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
 
 
@@ -135,11 +135,11 @@ def tightness(arrays, model, sources="random", stepmax=None):
     sm = stepmax if stepmax is not None else [step_maxima(p) for p in parts]
     sm = sm if isinstance(sm, (list, tuple)) else [sm]
     cat.update({k: np.stack([x[k] for x in sm]) for k in STEP_KEYS})  # (sources, n, 3)
-    hw = np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi))  # (n, 3)
+    hw = np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi))  # (n, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
         eta_step = hw / cat["step_eta"].max(axis=0)
         edot_step = cat["step_edot_halfwidth"].max(axis=0) / cat["step_edot"].max(axis=0)
-    tube = np.asarray(model.tube_e)
+    tube = np.asarray(model.bounds.tube_e)
     has_tube = _has_tube(model)
     worst_e = cat["peak_e_sub"].max(axis=0)
     out = dict(sources=sources, samples=int(sum(o.sum() for o in ok)),
@@ -160,7 +160,7 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
     n = int(a["index"].shape[0])
     ok = a["finite"].astype(bool)
     failed = int((~ok).sum())
-    steps = int(model.eta_lo.shape[0])
+    steps = int(model.bounds.eta_lo.shape[0])
     sets_on = cfg.controller != "pd"
     sel = ok if ok.any() else np.ones_like(ok)
     track = {j: _stats(np.rad2deg(a["max_e"][sel, i])) for i, j in enumerate(JOINTS)}
@@ -170,7 +170,7 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
     cont_v = int(a["containment_violations"].sum()) if sets_on else 0
     cost_v = int(a["cost_violations"].sum()) if sets_on else 0
     eta_v = int(a["eta_violations"].sum()) if sets_on else 0
-    tube = np.asarray(model.tube_e)
+    tube = np.asarray(model.bounds.tube_e)
     has_tube = sets_on and _has_tube(model)
     apriori = {j: float(np.rad2deg(tube[:, i].max())) for i, j in enumerate(JOINTS)} if has_tube else None
     tube_v = int((a["max_tube_ratio"].max(axis=(-2, -1)) > 1 + 1e-9).sum()) if has_tube else 0
@@ -228,7 +228,7 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
                        mismatch_violations=int(a["mismatch_violations"].sum()) if sets_on else 0,
                        max_payload_error_kg=float(a["max_payload_err"][sel].max()),
                        max_cut_depth_m=float(a["max_depth"][sel].max()),
-                       envelope_depth_m=float(np.max(model.depth_bound)) if np.isfinite(np.max(model.depth_bound))
+                       envelope_depth_m=float(np.max(model.bounds.depth_bound)) if np.isfinite(np.max(model.bounds.depth_bound))
                        else None,
                        peak_commanded_accel=[float(v) for v in a["peak_accel"][sel].max(axis=0)]),
         empty_sets=int(a["empty_sets"].sum()),

@@ -67,9 +67,9 @@ def main(argv=None):
     s = mc.sample_one(model, cfg, jax.random.key(1), 0)
     out = sim.as_arrays(jax.jit(sim.rollout, static_argnums=2)(model, s, spec))
     j, ts = args.joint, cfg.ts
-    phi, gam = np.asarray(model.phi[j]), np.asarray(model.gam[j])
-    normals = np.asarray(model.normals)
-    noise = float(model.noise[j])
+    phi, gam = np.asarray(model.est.phi[j]), np.asarray(model.est.gam[j])
+    normals = np.asarray(model.est.normals)
+    noise = float(model.ctrl.noise[j])
     b_s = np.asarray(ctl.design_model(cfg.kp, cfg.kv, ts, cfg.structure == "two_rate")[2][j])
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     poly = np.array([[-e0, -v0], [e0, -v0], [e0, v0], [-e0, v0]])
@@ -86,9 +86,9 @@ def main(argv=None):
         if cfg.structure == "two_rate":
             c0 = np.zeros(2)
         else:
-            fb = float(model.gains.kp[j]) * x_hat[0] + float(model.gains.kv[j]) * x_hat[1]
-            c0 = -gam * fb + np.asarray(model.d_shift[k, j])
-        w = bang_bang_points(b_s, ts, float(model.eta_lo[k, j]), float(model.eta_hi[k, j]))
+            fb = float(model.ctrl.gains.kp[j]) * x_hat[0] + float(model.ctrl.gains.kv[j]) * x_hat[1]
+            c0 = -gam * fb + np.asarray(model.ref.d_shift[k, j])
+        w = bang_bang_points(b_s, ts, float(model.bounds.eta_lo[k, j]), float(model.bounds.eta_hi[k, j]))
         pred = (exact @ phi.T + c0 - gam * da)[:, None, :] + w[None, :, :]
         poly, _ = hull_points(pred.reshape(-1, 2))
     ratios = np.array([r["area_ratio"] for r in rows])

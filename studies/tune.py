@@ -95,7 +95,7 @@ def main(argv=None):
     spec = dataclasses.replace(sim.spec_of(cfg), remat=True)
     train_key = jax.random.key(args.seed)
     batch = jax.vmap(lambda i: mc.sample_one(model, cfg, train_key, i))(jnp.arange(args.train_samples))
-    params = tu.params_from_gains(model.gains)
+    params = tu.params_from_gains(model.ctrl.gains)
     step, init = tu.make_step(model, cfg, spec, optimizer)
     opt_state = init(params)
     history = []
@@ -125,7 +125,7 @@ def main(argv=None):
 
     val_seed = args.seed + 1000
     rows = {}
-    for name, g in (("paper gains (Kp=I, Kv=1.2I)", paper_gains()), ("start (config) gains", model.gains),
+    for name, g in (("paper gains (Kp=I, Kv=1.2I)", paper_gains()), ("start (config) gains", model.ctrl.gains),
                     ("tuned gains", tuned)):
         rows[name] = validate(model, cfg, g, args.val_samples, val_seed)
         print(f"[tune] validation {name}: max {np.round(rows[name]['max_deg'], 3)} deg", file=sys.stderr, flush=True)
@@ -137,7 +137,7 @@ def main(argv=None):
                    config=dataclasses.asdict(cfg), train_samples=args.train_samples, iters=args.iters, optimizer=opt_name, seed=args.seed,
                    validation_seed=val_seed, train_s=train_s, validation=rows,
                    epsilon_beta_1e3=scenario_epsilon(args.val_samples, 1e-3),
-                   start=tu.gains_to_json(model.gains), tuned=tu.gains_to_json(tuned))
+                   start=tu.gains_to_json(model.ctrl.gains), tuned=tu.gains_to_json(tuned))
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     write_report(args.out, summary, history)
     mark_latest(args.out, "tune")

@@ -134,7 +134,9 @@ def integration_check(arrays, fine_fn, k, spec, rel_tol=0.01, abs_tol_deg=0.01):
         out["figures"][name] = dict(samples=p, run=run_v, fine=fine_v, run_max=max(run_v), fine_max=max(fine_v),
                                     max_abs_dev=max(abs(a - b) for a, b in zip(run_v, fine_v)), tol=tol, agree=agree)
         if not agree:
-            bad.append(f"{name} {max(run_v):.3g} here, {max(fine_v):.3g} at the fine step")
+            unit = "cm" if name == "digging_cm" else "deg"
+            bad.append(f"{name.removesuffix('_cm')} peak {max(run_v):.3g} {unit} at the run's step, "
+                       f"{max(fine_v):.3g} {unit} at a tenth of it (its worst samples re-run)")
     out["converged"] = not bad
     out["remark"] = ("integration check: the worst samples' maxima agree at a tenth of the step" if not bad else
                      "integration check FAILED, the plant's step changes the headline: " + ", ".join(bad))
@@ -479,9 +481,9 @@ def main(argv=None):
         o = args.adversarial_objective
         print(f"[worst_case] adversarial worst {o}: {fmt(facts['worst'][o])} against the random "
               f"{fmt(summary['objectives_random'][o])} ({facts['wall_s']:.0f} s)", file=sys.stderr, flush=True)
-    bounds = dict(tube_e=np.asarray(model.tube_e), tube_edot=np.asarray(model.tube_edot),
-                  eta_halfwidth=np.maximum(-np.asarray(model.eta_lo), np.asarray(model.eta_hi)),
-                  mismatch_bound=np.asarray(model.mismatch_bound))
+    bounds = dict(tube_e=np.asarray(model.bounds.tube_e), tube_edot=np.asarray(model.bounds.tube_edot),
+                  eta_halfwidth=np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi)),
+                  mismatch_bound=np.asarray(model.bounds.mismatch_bound))
     if cfg.eta_method in ("structured", "derived") and cfg.controller != "pd":
         from exjax import disturbance as dist
 
@@ -500,8 +502,8 @@ def main(argv=None):
     bounds.update({f"stepmax_{k}": v for k, v in stepmax.items()})
     np.savez(out_dir / "bounds.npz", **bounds)
     np.savez(out_dir / "samples.npz", **arrays)
-    np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.eta_lo),
-             eta_hi=np.asarray(model.eta_hi), normals=np.asarray(model.normals), vertex_maps=np.asarray(model.vertex_maps), **trace)
+    np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.bounds.eta_lo),
+             eta_hi=np.asarray(model.bounds.eta_hi), normals=np.asarray(model.est.normals), vertex_maps=np.asarray(model.est.vertex_maps), **trace)
     summary["timing"]["analysis_s"] = time.perf_counter() - t_start  # start to summary, what the report shows
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     t_report = time.perf_counter()

@@ -78,12 +78,12 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     # the derived method's premise held, and the observer's part stayed inside its
     # derived (l1) bound at every step: eta = m + Kp eps0 + Kv eps1
     assert out["mismatch_in"].all()
-    base = np.maximum(-np.asarray(model.eta_lo_base), np.asarray(model.eta_hi_base))
-    obs_pad = (np.asarray(model.eta_hi) - np.asarray(model.eta_hi_base)) - (np.asarray(model.mismatch_bound) - base)
+    base = np.maximum(-np.asarray(model.bounds.eta_lo_base), np.asarray(model.bounds.eta_hi_base))
+    obs_pad = (np.asarray(model.bounds.eta_hi) - np.asarray(model.bounds.eta_hi_base)) - (np.asarray(model.bounds.mismatch_bound) - base)
     assert np.all(out["observer_peak"] <= obs_pad) and np.all(obs_pad > 0)
     assert out["observer_peak"].max() > 0.1 * obs_pad.min()  # a bound of the right order, not vacuous
     # the guarantee check must catch a deliberately too-small Omega_eta
-    small = replace(model, w_support=model.w_support * 0.01)
+    small = replace(model, est=replace(model.est, w_support=model.est.w_support * 0.01))
     bad = as_np(batched_rollout(small, batch, spec))
     assert (~bad["w_in"]).sum() > 0
     assert (~bad["contained"]).sum() > 0
@@ -104,3 +104,14 @@ def test_plant_step_convergence():
         outs.append(as_np(jax.jit(sim.rollout, static_argnums=2)(m, sim.nominal_sample(m, sim.spec_of(c)), sim.spec_of(c))))
     diff = np.abs(outs[0]["q"][:15] - outs[1]["q"][:15]).max()
     assert np.isfinite(diff) and np.rad2deg(diff) < 0.01, np.rad2deg(diff)
+
+
+def test_model_and_spec_must_agree(model, spec):
+    """A spec whose substep grid or horizon the model was not built for is refused at trace
+    time, before anything runs on misaligned plan indices."""
+    import dataclasses
+
+    s = jax.tree_util.tree_map(lambda a: a[0], make_batch(model, 1, seed=0))
+    for bad in (dataclasses.replace(spec, n_sub=spec.n_sub * 2), dataclasses.replace(spec, n_steps=spec.n_steps + 1)):
+        with pytest.raises(ValueError, match="spec"):
+            jax.eval_shape(lambda m, x: sim.rollout(m, x, bad), model, s)

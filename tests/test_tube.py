@@ -30,7 +30,7 @@ def test_recursion_is_the_loops_and_tube_holds(two_rate_diag, batched_rollout):
     dt = cfg.ts / cfg.n_sub
     f, g = np.array([[1.0, dt], [0.0, 1.0]]), np.array([dt**2 / 2, dt])
     a_o, k_o, b_n = obs_mod.matrices(cfg.observer_alpha, cfg.observer_beta, dt)
-    q, qd, qdd = (np.asarray(a) for a in (model.ref_q, model.ref_qd, model.ref_qdd))
+    q, qd, qdd = (np.asarray(a) for a in (model.ref.q, model.ref.qd, model.ref.qdd))
     for s in range(2):
         x = np.stack([out["e_sub"][s], out["edot_sub"][s]], -2).reshape(-1, 2, 3)  # (S, 2, 3)
         eps = out["eps_sub"][s].reshape(-1, 2, 3)
@@ -47,7 +47,7 @@ def test_recursion_is_the_loops_and_tube_holds(two_rate_diag, batched_rollout):
                 worst = max(worst, np.max(np.abs(pred - eps[i + 1, :, j]) / (np.abs(eps[i + 1, :, j]) + 1e-6)))
         assert worst < 1e-6, worst
     # every state inside the a-priori tube, at every substep, and delta_a inside its bound
-    te, tv = np.asarray(model.tube_e), np.asarray(model.tube_edot)
+    te, tv = np.asarray(model.bounds.tube_e), np.asarray(model.bounds.tube_edot)
     s_len = out["e_sub"].shape[1] * cfg.n_sub
     assert np.all(np.abs(out["e_sub"].reshape(2, -1, 3)) <= te[:s_len])
     assert np.all(np.abs(out["edot_sub"].reshape(2, -1, 3)) <= tv[:s_len])

@@ -25,16 +25,16 @@ def short(cfg, model):
 
 
 def test_gains_parametrisation_round_trip(model):
-    p = tu.params_from_gains(model.gains)
+    p = tu.params_from_gains(model.ctrl.gains)
     g = tu.gains_from_params(p)
     for k in ("kp", "kv", "p11", "p12", "p22", "r"):
-        np.testing.assert_allclose(getattr(g, k), getattr(model.gains, k), rtol=1e-12)
+        np.testing.assert_allclose(getattr(g, k), getattr(model.ctrl.gains, k), rtol=1e-12)
 
 
 @pytest.mark.slow
 def test_gradient_matches_finite_differences(cfg, model, short):
     spec, batch = short
-    p = tu.params_from_gains(model.gains)
+    p = tu.params_from_gains(model.ctrl.gains)
     loss = jax.jit(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"])
     g = jax.grad(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"])(p)
     rng = np.random.default_rng(0)
@@ -54,7 +54,7 @@ def test_gradient_matches_finite_differences(cfg, model, short):
 def test_few_iterations_lower_the_objective(cfg, model, short):
     spec, batch = short
     opt = optax.adam(0.05)
-    p = tu.params_from_gains(model.gains)
+    p = tu.params_from_gains(model.ctrl.gains)
     step, init = tu.make_step(model, cfg, spec, opt)
     state = init(p)
     losses = []
@@ -66,7 +66,7 @@ def test_few_iterations_lower_the_objective(cfg, model, short):
 
 @pytest.mark.slow
 def test_gains_file_round_trips_into_worst_case(tmp_path, model):
-    g = tu.gains_to_json(dataclasses.replace(model.gains, kp=model.gains.kp * 2.0))
+    g = tu.gains_to_json(dataclasses.replace(model.ctrl.gains, kp=model.ctrl.gains.kp * 2.0))
     f = tmp_path / "gains.json"
     f.write_text(json.dumps(dict(gains=g)))
     assert run_cli(worst_case.main, ["--samples", "2", "--gains", str(f), "--out", str(tmp_path / "o"),
