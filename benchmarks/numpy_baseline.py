@@ -130,7 +130,8 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     (``two_rate``): noise (n_steps, n_sub, 3), one angle sample per substep; an alpha-beta
     observer and computed torque at every substep, the payload estimated along the
     observer's path with the nominal density (explicit Euler), the estimator on the
-    period's first sample and the design model (A_d, B_d) of the model.
+    period's first sample and the design model (A_d, B_d) of the model. Two-rate here means
+    the default's payload_estimate = "estimated" (the plan's payload is not implemented).
 
     Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
     """
@@ -192,11 +193,12 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 res = q + noise[k, j] - th_p
                 th, thd = th_p + alpha * res, thd_p + beta / dt * res
                 a_prev = ref_qdd[i] + kp * (ref_q[i] - th) + kv * (ref_qd[i] - thd) + da
+                # the payload swept along the observer's path: the plant's soil geometry, nominal density
                 _, joints, _, _, jtip = nom.geometry(th)
                 v_h = jtip @ thd
-                h_h = nom.hw * np.logaddexp(0.0, (nom.zg - joints[3][1]) / nom.hw)
+                h_h = true.hw * np.logaddexp(0.0, (true.zg - joints[3][1]) / true.hw)
                 tau = np.clip(ctc(nom, th, thd, a_prev, m_hat, kc_nom, kc_k, rho_k), -lim, lim)
-                m_hat += dt * rho_nom * nom.b * h_h * (np.sqrt(v_h @ v_h + nom.veps**2) - nom.veps)
+                m_hat += dt * rho_nom * true.b * h_h * (np.sqrt(v_h @ v_h + true.veps**2) - true.veps)
 
             def f(qq, vv, mm):
                 qdd, mdot, *_ = true.derivative(qq, vv, mm, tau, kc_k, rho_k)

@@ -165,9 +165,10 @@ class Evaluator:
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
         self.model, self.cfg, self.spec = model, cfg, spec
-        nd = len(jax.devices())
+        devices = jax.local_devices()  # in a multi-process run, process 0 searches on its own devices
+        nd = len(devices)
         self.batch, self.starts = -(-batch // nd) * nd, -(-starts // nd) * nd
-        self.sharding = NamedSharding(Mesh(np.array(jax.devices()), ("batch",)), PartitionSpec("batch"))
+        self.sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
         self.mid, self.half = box(cfg, model, spec)
         self.grad_spec = dataclasses.replace(spec, remat=remat)
         self._fwd = jax.jit(jax.vmap(lambda m, s: self.reduce(sim.rollout(m, s, spec)), (None, 0)))

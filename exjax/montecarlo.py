@@ -116,14 +116,14 @@ def reduce_rollout(out):
     )
 
 
-def fine_step_program(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, n: int, plant_steps: int = 10):
+def fine_step_program(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, n: int, finer: int = 10):
     """A compiled program: n sample indices -> their reductions with the plant integrated by
-    RK4 at substep / plant_steps (the integration check of the worst samples, A47)."""
+    RK4 at a ``finer``-th of the spec's own integrator step (the integration check, A47)."""
     import dataclasses
 
     from exjax.config import Integrator
 
-    fine = dataclasses.replace(spec, integrator=Integrator.RK4, plant_steps=plant_steps)
+    fine = dataclasses.replace(spec, integrator=Integrator.RK4, plant_steps=finer * spec.plant_steps)
     f = jax.jit(jax.vmap(lambda i: reduce_rollout(sim.rollout(model, sample_one(model, cfg, seed_key, i), fine))))
     return f.lower(jnp.zeros(n, int)).compile()
 

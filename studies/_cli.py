@@ -154,7 +154,9 @@ def setup_host_devices():
     """On CPU, expose one XLA host device per core so the batch can be sharded (before jax import)."""
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={os.cpu_count() or 1}".strip()
+        # the cores this process may use (a Slurm task's, not the node's), where the OS says
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={cores}".strip()
 
 
 def enable_compile_cache():

@@ -36,6 +36,9 @@ def page_verdict(s):
     else:
         status, head = "unclaimed", "Guarantee not claimed: premises broken (no bound violated)"
     text = s["verdict"]
+    ic = s.get("integration_check")
+    if ic:  # said once, on a line of its own below
+        text = text.replace("; " + ic["remark"], "")
     if "; checked and inside their ranges: " in text:
         text = text.split("; checked and inside their ranges: ")[0] + "."
     worst = {j: s["tracking_error_deg"][j]["max"] for j in JOINTS}

@@ -114,7 +114,8 @@ def integration_check(arrays, fine_fn, k, spec, rel_tol=0.01, abs_tol_deg=0.01):
     figs["digging_cm"] = 100 * arrays["peak_tip_sub"]
     picks = {name: [int(i) for i in np.argsort(-np.where(ok, v, -np.inf))[:k] if ok[i]] for name, v in figs.items()}
     idx = sorted({i for p in picks.values() for i in p})
-    out = dict(reference=f"RK4 at {1e3 * spec.ts / spec.n_sub / 10:g} ms", plant=f"{spec.integrator.value} x "
+    step_ms = 1e3 * spec.ts / spec.n_sub / spec.plant_steps  # the run's integrator step
+    out = dict(reference=f"RK4 at {step_ms / 10:g} ms", plant=f"{spec.integrator.value} x "
                f"{spec.plant_steps} per {1e3 * spec.ts / spec.n_sub:g} ms substep", samples_per_figure=k, figures={})
     if not idx:
         return dict(out, converged=False, remark="integration check: no finite sample to re-run")
@@ -130,13 +131,14 @@ def integration_check(arrays, fine_fn, k, spec, rel_tol=0.01, abs_tol_deg=0.01):
         run_v = [float(figs[name][i]) for i in p]
         fine_v = [float(fine[name][pos[i]]) for i in p]
         tol = max(rel_tol * max(run_v), 1.0 if name == "digging_cm" else abs_tol_deg)
-        agree = abs(max(run_v) - max(fine_v)) <= tol
-        out["figures"][name] = dict(samples=p, run=run_v, fine=fine_v, run_max=max(run_v), fine_max=max(fine_v),
-                                    max_abs_dev=max(abs(a - b) for a, b in zip(run_v, fine_v)), tol=tol, agree=agree)
+        # a fine re-run that fails (NaN) disagrees: the comparison below is False for NaN
+        agree = bool(np.all(np.isfinite(fine_v)) and abs(np.max(run_v) - np.max(fine_v)) <= tol)
+        out["figures"][name] = dict(samples=p, run=run_v, fine=fine_v, run_max=max(run_v), fine_max=float(np.max(fine_v)),
+                                    max_abs_dev=float(np.max(np.abs(np.subtract(run_v, fine_v)))), tol=tol, agree=agree)
         if not agree:
             unit = "cm" if name == "digging_cm" else "deg"
             bad.append(f"{name.removesuffix('_cm')} peak {max(run_v):.3g} {unit} at the run's step, "
-                       f"{max(fine_v):.3g} {unit} at a tenth of it (its worst samples re-run)")
+                       f"{np.max(fine_v):.3g} {unit} at a tenth of it (its worst samples re-run)")
     out["converged"] = not bad
     out["remark"] = ("integration check: the worst samples' maxima agree at a tenth of the step" if not bad else
                      "integration check FAILED, the plant's step changes the headline: " + ", ".join(bad))
@@ -150,7 +152,9 @@ def start_distributed(args):
         return 0, 1
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     try:
-        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+        # the other processes wait at exit for process 0's summary, report and any adversarial search
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id,
+                                   shutdown_timeout_seconds=6 * 3600)
     except (ValueError, RuntimeError) as e:
         raise CliError(f"--distributed: JAX's distributed runtime did not start: {str(e).splitlines()[0]}") from None
     return jax.process_index(), jax.process_count()
@@ -161,7 +165,11 @@ def barrier(name, count):
     if count > 1:
         from jax.experimental import multihost_utils
 
-        multihost_utils.sync_global_devices(name)
+        try:
+            multihost_utils.sync_global_devices(name)  # it also checks that every process names it alike
+        except AssertionError:
+            raise CliError(f"the processes disagree at '{name}': were they started with different arguments "
+                           "(config, seed, dtype, chunk)?") from None
 
 
 def shard_spec(text):
@@ -299,7 +307,7 @@ def main(argv=None):
             for f in [*chunk_dir.glob("chunk_*.npz"), *chunk_dir.glob("chunk_*.part")]:
                 f.unlink()
         meta_path.write_text(json.dumps({"hash": h, "config": dataclasses.asdict(cfg)}, default=str))
-    barrier("exjax: --out prepared", n_proc)
+    barrier(f"exjax: --out prepared for run {h}", n_proc)
 
     t_build = time.perf_counter()
     model = sim.build_model(cfg)
@@ -370,7 +378,9 @@ def main(argv=None):
             finish(pending)
     except KeyboardInterrupt:
         progress.close()
-        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun with --resume --out {out_dir}", file=sys.stderr)
+        how = ("in one process, without --distributed" if n_proc > 1 else "")
+        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun {how}{' ' if how else ''}with --resume "
+              f"--out {out_dir}", file=sys.stderr)
         return 130
     progress.close()
     if n_proc > 1:  # process 0 goes on when every process has saved its chunks
@@ -428,8 +438,6 @@ def main(argv=None):
         t_check = time.perf_counter()
         summary["integration_check"] = integration_check(arrays, fine_fn, args.integration_check, spec)
         timing["integration_check_s"] = time.perf_counter() - t_check
-        if not summary["integration_check"]["converged"]:
-            summary["verdict"] += "; " + summary["integration_check"]["remark"]
     if args.adversarial:
         t_adv = time.perf_counter()
         print(f"[worst_case] adversarial search: {args.adversarial} starts on {args.adversarial_objective}, "
@@ -505,6 +513,8 @@ def main(argv=None):
     np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.bounds.eta_lo),
              eta_hi=np.asarray(model.bounds.eta_hi), normals=np.asarray(model.est.normals), vertex_maps=np.asarray(model.est.vertex_maps), **trace)
     summary["timing"]["analysis_s"] = time.perf_counter() - t_start  # start to summary, what the report shows
+    if not summary.get("integration_check", {}).get("converged", True):  # after the adversarial verdict
+        summary["verdict"] += "; " + summary["integration_check"]["remark"]
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     t_report = time.perf_counter()
     write_report(out_dir)

@@ -367,9 +367,14 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
     outs = [open(tmp_path / f"p{i}.log", "w") for i in range(3)]  # files, not pipes: no process blocks on one
     procs = [subprocess.Popen(c, env=env, stdout=outs[i], stderr=subprocess.STDOUT,
                               cwd=pathlib.Path(__file__).parents[1]) for i, c in enumerate(cmds)]
-    for p, f in zip(procs, outs):
-        p.wait(timeout=300)
-        f.close()
+    try:
+        for p in procs:
+            p.wait(timeout=300)
+    finally:  # a hung or failed run leaves no process behind
+        for p, f in zip(procs, outs):
+            if p.poll() is None:
+                p.kill()
+            f.close()
     logs = [(tmp_path / f"p{i}.log").read_text() for i in range(3)]
     assert [p.returncode for p in procs] == [0, 0, 0], logs
     assert "process 0 writes the summary" in logs[1]
