@@ -363,6 +363,17 @@ def main(argv=None):
         failed[0] += int((~res["finite"].astype(bool)).sum())
         progress.update(s1 - s0, f"chunk {ci + 1}/{len(starts)}, {failed[0]} failed so far")
 
+    # SIGTERM (a batch system's time limit, kill) stops the run like Ctrl-C: the saved chunks
+    # stay and the message says how to resume. (A job started in the background by a
+    # non-interactive shell ignores SIGINT, so this is its way to stop cleanly.)
+    import signal
+    import threading
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    on_main = threading.current_thread() is threading.main_thread()
+    old_term = signal.signal(signal.SIGTERM, on_term) if on_main else None
     try:
         for ci in mine:
             s0, s1, path = starts[ci], min(starts[ci] + chunk, n), paths[ci]
@@ -382,6 +393,9 @@ def main(argv=None):
         print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun {how}{' ' if how else ''}with --resume "
               f"--out {out_dir}", file=sys.stderr)
         return 130
+    finally:
+        if on_main:
+            signal.signal(signal.SIGTERM, old_term)
     progress.close()
     if n_proc > 1:  # process 0 goes on when every process has saved its chunks
         barrier("exjax: chunks saved", n_proc)

@@ -407,3 +407,35 @@ def test_integration_check_agrees_or_says_not(four):
     bad = worst_case.integration_check(a, moved, 2, spec)
     assert not bad["converged"] and "bucket" in bad["remark"] and bad["figures"]["bucket"]["agree"] is False
     assert bad["figures"]["stick"]["agree"]
+
+
+def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
+    """SIGTERM (a batch system's time limit) stops a run like Ctrl-C: exit 130, the saved
+    chunks kept, a message naming --resume; the resumed run covers every sample."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o"
+    cmd = [sys.executable, "-m", "studies.worst_case", "--samples", "400", "--chunk", "4", "--config", str(LITERAL),
+           "--integration-check", "0", "--out", str(out)]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         cwd=pathlib.Path(__file__).parents[1])
+    try:
+        deadline = time.time() + 120
+        while len(list((out / "chunks").glob("chunk_*.npz"))) < 2 and time.time() < deadline and p.poll() is None:
+            time.sleep(0.2)
+        p.send_signal(signal.SIGTERM)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err[-500:]
+    assert "rerun with --resume" in err
+    kept = len(list((out / "chunks").glob("chunk_*.npz")))
+    assert 2 <= kept < 100 and not (out / "summary.json").exists()
+    assert run(["--samples", 400, "--chunk", 4, "--config", LITERAL, "--out", out, "--resume"]) == 0
+    assert json.loads((out / "summary.json").read_text())["samples"] == 400
