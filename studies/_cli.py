@@ -37,7 +37,7 @@ def check_out_dir(path):
         raise CliError(f"--out {path} exists and is not a directory")
     try:
         path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".write_test"
+        probe = path / f".write_test.{os.getpid()}"  # per process: several may check one --out at once
         probe.write_text("")
         probe.unlink()
     except OSError as e:
