@@ -16,7 +16,7 @@ import numpy as np
 from exjax import montecarlo as mc
 from exjax import simulate as sim
 from exjax.config import Config
-from exjax.falsify import OBJECTIVES, Evaluator, Objective, from_unit, to_unit
+from exjax.falsify import FIELDS, OBJECTIVES, Evaluator, Objective, from_unit, to_unit
 
 
 @dataclasses.dataclass
@@ -28,6 +28,25 @@ class RunResult:
     sims_to_falsify: float | None
     failed_evaluations: int
     wall_s: float
+
+
+def save_run(path, res: RunResult):
+    """One search run as .npz, exactly (the worst realisation in float64), for a process
+    that runs it to hand it to the one that summarises."""
+    best = {} if res.best is None else {f"best_{f}": np.asarray(getattr(res.best, f)) for f in FIELDS}
+    np.savez(path, best_value=res.best_value, history=np.asarray(res.history, float).reshape(-1, 2),
+             sims_used=res.sims_used, sims_to_falsify=np.nan if res.sims_to_falsify is None else res.sims_to_falsify,
+             failed_evaluations=res.failed_evaluations, wall_s=res.wall_s, **best)
+
+
+def load_run(path) -> RunResult:
+    with np.load(path) as z:
+        best = (sim.Sample(**{f: jnp.asarray(z[f"best_{f}"]) for f in FIELDS}) if f"best_{FIELDS[0]}" in z.files
+                else None)
+        to_f = float(z["sims_to_falsify"])
+        return RunResult(float(z["best_value"]), best, [(float(a), float(b)) for a, b in z["history"]],
+                         float(z["sims_used"]), None if np.isnan(to_f) else to_f, int(z["failed_evaluations"]),
+                         float(z["wall_s"]))
 
 
 class _Tracker:

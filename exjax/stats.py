@@ -6,7 +6,12 @@ extreme-value estimate of each joint's error tail.
   k > 0 too. At k = 0 it equals the scenario epsilon 1 - beta^(1/n).
 - ``gev_tail``: a GEV fit (``scipy.stats.genextreme``) of the per-sample maxima, the
   level exceeded with probability 1/T per sample (T = 10^6 by default), and a bootstrap
-  interval of that level. SciPy's shape c is minus the usual xi: c > 0 is a bounded
+  interval of that level. Beyond 10^4 samples the fit takes block maxima (the largest of
+  B consecutive samples, B = ceil(N / 10^4)), so its cost stays flat in N: one SciPy fit
+  of 10^6 points takes 9-16 s here, and the bootstrap refits 100 times per joint. The
+  maximum of B independent samples has the distribution F^B, so the per-sample level
+  1 - 1/T is the block level (1 - 1/T)^B; the block maximum is also what the GEV
+  describes in the first place (Fisher-Tippett), so larger blocks fit its tail better. SciPy's shape c is minus the usual xi: c > 0 is a bounded
   (Weibull-type) tail, c < 0 a heavy (Frechet-type) one. An estimate, never a guarantee:
   it extrapolates a fitted model beyond the data.
 """
@@ -30,35 +35,51 @@ def violation_bounds(counts: dict, n: int, betas=(1e-3, 1e-6)) -> dict:
             for kind, k in counts.items()}
 
 
-def gev_tail(maxima, period: float = 1e6, n_boot: int = 100, conf: float = 0.95, seed: int = 0) -> dict:
+def block_maxima(x, block: int):
+    """The largest of each ``block`` consecutive values (a remainder short of a block is left out)."""
+    x = np.asarray(x, float)
+    m = x.size // block
+    return x[:m * block].reshape(m, block).max(axis=1)
+
+
+def gev_tail(maxima, period: float = 1e6, n_boot: int = 100, conf: float = 0.95, seed: int = 0,
+             max_fit: int = 10_000, keep_boot: bool = False) -> dict:
     """GEV fit of per-sample maxima and the 1-in-``period`` level with a bootstrap interval.
 
-    Returns the SciPy parameters (c, loc, scale), xi = -c, the level, its percentile
-    bootstrap interval at ``conf`` (resampling the maxima, each refit warm-started at the
-    fit), and the largest observed value."""
+    Returns the SciPy parameters (c, loc, scale) of the fitted block maximum, xi = -c, the
+    block size (1 up to ``max_fit`` finite maxima), the per-sample level, its percentile
+    bootstrap interval at ``conf`` (resampling the fitted maxima, each refit warm-started
+    at the fit), and the largest observed value; with ``keep_boot`` the bootstrap's
+    (c, loc, scale) too."""
     x = np.asarray(maxima, float)
     x = x[np.isfinite(x)]
     if x.size < 50:
         return dict(samples=int(x.size), note="fewer than 50 finite maxima: no fit")
+    block = max(1, -(-x.size // max_fit))
+    observed, n_finite = float(x.max()), int(x.size)
+    x = block_maxima(x, block)
     c, loc, scale = stats.genextreme.fit(x)
-    q = 1.0 - 1.0 / period
+    q = (1.0 - 1.0 / period) ** block  # the block maximum's quantile of the per-sample level
     level = float(stats.genextreme.ppf(q, c, loc, scale))
     rng = np.random.default_rng(seed)
-    boot = []
+    boot, params = [], []
     for _ in range(n_boot):
         cb, lb, sb = stats.genextreme.fit(rng.choice(x, x.size), c, loc=loc, scale=scale)
         boot.append(stats.genextreme.ppf(q, cb, lb, sb))
+        params.append([float(cb), float(lb), float(sb)])
     boot = np.asarray(boot, float)
     boot = boot[np.isfinite(boot)]
     lo, hi = (np.percentile(boot, [50 * (1 - conf), 50 * (1 + conf)]) if boot.size else (np.nan, np.nan))
-    return dict(samples=int(x.size), c=float(c), xi=float(-c), loc=float(loc), scale=float(scale),
-                period=period, level=level, level_ci=[float(lo), float(hi)], ci_conf=conf,
-                bootstrap=int(boot.size), observed_max=float(x.max()),
-                note=f"estimate from a fitted GEV, not a guarantee: the level exceeded once in {period:g} samples")
+    return dict(samples=n_finite, block=int(block), fitted_maxima=int(x.size), c=float(c), xi=float(-c),
+                loc=float(loc), scale=float(scale), period=period, level=level, level_ci=[float(lo), float(hi)],
+                ci_conf=conf, bootstrap=int(boot.size), observed_max=observed,
+                note=f"estimate from a fitted GEV, not a guarantee: the level exceeded once in {period:g} samples",
+                **(dict(boot_params=params) if keep_boot else {}))
 
 
 def qq_points(maxima, fit: dict):
-    """(theoretical, empirical) quantiles of the finite maxima under the fitted GEV."""
-    x = np.sort(np.asarray(maxima, float)[np.isfinite(maxima)])
+    """(theoretical, empirical) quantiles of the fitted (block) maxima under the fitted GEV."""
+    x = np.asarray(maxima, float)
+    x = np.sort(block_maxima(x[np.isfinite(x)], fit.get("block", 1)))
     p = (np.arange(1, x.size + 1) - 0.5) / x.size
     return stats.genextreme.ppf(p, fit["c"], fit["loc"], fit["scale"]), x

@@ -105,7 +105,7 @@ class Progress:
 
     def __init__(self, total, desc, unit="sample", every=5.0):
         self.total, self.desc, self.unit, self.every = total, desc, unit, every
-        self.n, self._last = 0, -math.inf
+        self.n, self._kept, self._last = 0, 0, -math.inf
         self._t0 = time.perf_counter()
         self._bar = None
         if sys.stderr.isatty():
@@ -113,8 +113,10 @@ class Progress:
 
             self._bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
 
-    def update(self, k=1, note=""):
+    def update(self, k=1, note="", kept=False):
+        """k more done; ``kept``: found done already (a resumed run), not counted in the rate."""
         self.n += k
+        self._kept += k if kept else 0
         if self._bar is not None:
             self._bar.update(k)
             if note:
@@ -123,8 +125,9 @@ class Progress:
         now = time.perf_counter()
         if now - self._last >= self.every or self.n >= self.total:
             self._last = now
-            rate = self.n / max(now - self._t0, 1e-9)
-            speed = f"{rate:.3g} {self.unit}s/s" if rate >= 1 else f"{1 / rate:.3g} s per {self.unit}"
+            rate = (self.n - self._kept) / max(now - self._t0, 1e-9)
+            speed = ("nothing run yet" if rate == 0 else f"{rate:.3g} {self.unit}s/s" if rate >= 1
+                     else f"{1 / rate:.3g} s per {self.unit}")
             print(f"[{self.desc}] {self.n}/{self.total} {self.unit}s, {speed}"
                   + (f", {note}" if note else ""), file=sys.stderr, flush=True)
 
@@ -147,6 +150,16 @@ def positive_int(text):
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if v <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def nonneg_int(text):
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
     return v
 
 

@@ -21,6 +21,7 @@ import pathlib
 import sys
 import time
 
+from studies import _dist, _store
 from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, enable_compile_cache, mark_latest,
                           output_dir, positive_int, run_cli, setup_host_devices)
 
@@ -75,7 +76,10 @@ def parse(argv):
     ap.add_argument("--full-budget", action="store_true",
                     help="keep searching after a run has falsified (default: a falsified run stops there)")
     add_out_options(ap, "falsify")
-    return ap.parse_args(argv)
+    _dist.add_options(ap, "search runs (numbered over objectives, methods and runs)")
+    args = ap.parse_args(argv)
+    _dist.check(args)
+    return args
 
 
 def load_baseline(path: pathlib.Path, cfg):
@@ -86,7 +90,7 @@ def load_baseline(path: pathlib.Path, cfg):
 
     try:
         summary = json.loads((path / "summary.json").read_text())
-        arrays = dict(np.load(path / "samples.npz"))
+        arrays = _store.load_samples(path)
     except FileNotFoundError as e:
         raise CliError(f"--baseline {path}: missing {pathlib.Path(e.filename).name}") from None
     except (json.JSONDecodeError, ValueError, OSError) as e:
@@ -123,6 +127,8 @@ def main(argv=None):
     cfg = load_config(args.config, None, args.gains, base=None if args.config else TWO_RATE)
     baseline = load_baseline(args.baseline, cfg) if args.baseline else None
     output_dir(args, "falsify", f"{args.config.stem if args.config else 'default'}-{'-'.join(args.objective)}")
+    args.proc, args.n_proc = _dist.start(args)
+    _dist.barrier("exjax falsify: --out checked", args.n_proc)  # before any process writes there
     jax.config.update("jax_enable_x64", True)
     from exjax import provenance
 
@@ -141,10 +147,18 @@ def main(argv=None):
     try:
         search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces)
     except KeyboardInterrupt:  # keep what is finished: the entries done so far are written below
+        if args.n_proc > 1:
+            print(f"[falsify] process {args.proc}: interrupted; its finished runs are in {args.out / 'runs'}",
+                  file=sys.stderr)
+            return 130
         print(f"[falsify] interrupted: writing the {len(results)} finished entries", file=sys.stderr)
         interrupted = True
     else:
         interrupted = False
+    if args.proc != 0:
+        print(f"[falsify] process {args.proc}/{args.n_proc}: its runs are saved in {args.out / 'runs'}; "
+              "process 0 writes the summary", file=sys.stderr)
+        return 0
     if not results:
         return 130
     write_outputs(args, cfg, ev, results, traces, t_start, interrupted)
@@ -152,37 +166,69 @@ def main(argv=None):
 
 
 def search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces):
-    """Every (objective, method) entry in turn, appended to ``results`` as it finishes."""
-    progress = Progress(len(args.objective) * len(args.method) * args.runs, "falsify", unit="run", every=0.0)
+    """Every (objective, method) entry, appended to ``results``: in one process as each
+    finishes; with P processes, process I runs the runs j with j % P == I (numbered over
+    objectives, methods and runs), saves each in --out/runs/, and process 0 summarises
+    them all once every process is done."""
+    jobs = [(o, m, r) for o in args.objective for m in args.method for r in range(args.runs)]
+    mine = set(jobs[args.proc::args.n_proc])
+    progress = Progress(len(mine), "falsify", unit="run", every=0.0)
+    (args.out / "runs").mkdir(exist_ok=True)
     try:
-        _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces, progress)
+        _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces, progress, mine)
     finally:
         progress.close()
 
 
-def _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces, progress):
+def run_path(args, oname, method, r):
+    return args.out / "runs" / f"{oname}_{method}_{r:03d}.npz"
+
+
+def _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces, progress, mine):
+    from exjax import search
+
+    grad_costs = {}
     for oname in args.objective:
         obj = fz.OBJECTIVES[oname]
         grad_cost = None
         if "gradient" in args.method:
             t0 = time.perf_counter()
-            grad_cost = ev.measure_grad_cost(obj)
+            # process 0 measures it and every process counts its budget in it: the runs of
+            # P processes spend their budgets as one process would
+            if args.proc == 0:
+                grad_cost = ev.measure_grad_cost(obj)
+            grad_cost = ev.grad_cost = _dist.from_process_0(grad_cost or 0.0, args.n_proc)
             progress.write(f"[falsify] {oname}: gradient costs {grad_cost:.1f} simulations "
                            f"({time.perf_counter() - t0:.0f} s to compile and measure)")
+        grad_costs[oname] = grad_cost
         for method in args.method:
             runs = []
             for r in range(args.runs):
+                if (oname, method, r) not in mine:
+                    continue
                 seed = 1000 + 100 * args.seed + r
                 stop = obj.falsified is not None and not args.full_budget
                 res = run_one(fz, ev, obj, method, args, seed, stop)
+                search.save_run(run_path(args, oname, method, r), res)
                 runs.append(res)
                 fals = "" if obj.falsified is None else (
                     f", falsified after {res.sims_to_falsify:.0f}" if res.sims_to_falsify is not None else
                     ", not falsified")
                 progress.update(1, f"{oname} / {method} run {r + 1}/{args.runs}: {res.best_value:.6g} {obj.unit}"
                                    f"{fals} ({res.sims_used:.0f} sims, {res.wall_s:.1f} s)")
-            results.append(summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, replay_fn,
-                                           baseline, traces))
+            if args.n_proc == 1:
+                results.append(summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, replay_fn,
+                                               baseline, traces))
+    if args.n_proc == 1:
+        return
+    _dist.barrier("exjax falsify: runs saved", args.n_proc)
+    if args.proc != 0:
+        return
+    for oname in args.objective:
+        for method in args.method:
+            runs = [search.load_run(run_path(args, oname, method, r)) for r in range(args.runs)]
+            results.append(summarise_entry(fz, fz.OBJECTIVES[oname], method, runs, args, grad_costs[oname], ev,
+                                           model, spec, replay_fn, baseline, traces))
 
 
 def write_outputs(args, cfg, ev, results, traces, t_start, interrupted):
@@ -194,7 +240,7 @@ def write_outputs(args, cfg, ev, results, traces, t_start, interrupted):
                    config_file=str(args.config) if args.config else None, seed=args.seed,
                    budget=args.budget, runs=args.runs, results=results,
                    device=f"{len(jax.devices())} x {jax.devices()[0].device_kind} ({jax.devices()[0].platform})",
-                   forward_s_per_sample=getattr(ev, "forward_s_per_sample", None),
+                   forward_s_per_sample=getattr(ev, "forward_s_per_sample", None), processes=args.n_proc,
                    total_s=time.perf_counter() - t_start)
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     np.savez(args.out / "traces.npz", **{f"{k}__{f}": v for k, tr in traces.items() for f, v in tr.items()})

@@ -37,7 +37,7 @@ MATCH = dict(soil="m_soil_peak", friction="m_fric_peak", payload_state="m_rest_p
 
 
 def parse(argv):
-    from studies.worst_case import nonneg_int
+    from studies._cli import nonneg_int
 
     p = Parser(prog="python -m studies.ingredients", description=__doc__.split("\n\n")[0],
                epilog="Run time here at the defaults: about 3 minutes.")

@@ -14,6 +14,7 @@ import sys
 import numpy as np
 
 from exjax.report import PAPER_DEG
+from studies import _store
 from studies._cli import CliError, Parser, run_cli
 from studies.report_parts import (apriori_section, fig7_section, histogram, ingredients_section, objectives_table,
                                   tail_section)
@@ -90,7 +91,7 @@ def write_report(out_dir: pathlib.Path):
     from exjax.tuning import TORQUE_LIMITS
 
     s = json.loads((out_dir / "summary.json").read_text())
-    a = dict(np.load(out_dir / "samples.npz"))
+    a = _store.load_samples(out_dir)
     w = dict(np.load(out_dir / "worst.npz"))
     ok = a["finite"].astype(bool)
     n_fail = int((~ok).sum())
@@ -259,9 +260,11 @@ def main(argv=None):
     ap = Parser(prog="python -m studies.report", description=__doc__.splitlines()[0])
     ap.add_argument("dir", type=pathlib.Path, help="output folder of the run (holds summary.json)")
     args = ap.parse_args(argv)
-    for f in ("summary.json", "samples.npz", "worst.npz"):
+    for f in ("summary.json", "worst.npz"):
         if not (args.dir / f).exists():
             raise CliError(f"{args.dir / f} is missing: not a worst_case output folder")
+    if not _store.has_samples(args.dir):
+        raise CliError(f"{args.dir} holds no samples/ (or samples.npz): not a worst_case output folder")
     write_report(args.dir)
     print(f"wrote {args.dir / 'report.html'}")
     return 0

@@ -13,7 +13,7 @@ Without --out each run writes a new reports/worst_case/<date>-<time>-<tag>/ and
 reports/worst_case/latest points to the last finished one; an existing non-empty --out
 needs --force (or --resume).
 
-Writes DIR/summary.json, DIR/samples.npz (per-sample worst figures and the
+Writes DIR/summary.json, DIR/samples/*.npy (per-sample worst figures, memory-mapped on load; the
 uncertainty behind them), DIR/worst.npz (traces of the worst sample) and
 DIR/report.html; ``python -m studies.report DIR`` remakes the report. Every
 falsification objective (exjax.falsify) is recorded per sample at the plant's rate,
@@ -32,8 +32,9 @@ import pathlib
 import sys
 import time
 
+from studies import _dist
 from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, enable_compile_cache, mark_latest,
-                          output_dir, positive_int, run_cli, setup_host_devices)
+                          nonneg_int, output_dir, positive_int, run_cli, setup_host_devices)
 
 setup_host_devices()
 
@@ -75,29 +76,13 @@ def parse(argv):
     ap.add_argument("--integration-check", type=nonneg_int, default=4, metavar="K",
                     help="re-integrate the K worst samples of each joint and of the digging error with the plant "
                          "at a tenth of its step (RK4) and report both (A47); 0: skip")
-    g = ap.add_argument_group("multi-process runs on JAX's distributed runtime (README, Splitting a run)")
-    g.add_argument("--distributed", action="store_true",
-                   help="start jax.distributed: process I of P runs the chunks ci with ci %% P == I into --out (a "
-                        "folder every process sees), process 0 waits for all and writes the summary and report; "
-                        "without the three options below JAX takes them from the environment (Slurm, Open MPI)")
-    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help="address of process 0's coordination service (implies --distributed)")
-    g.add_argument("--num-processes", type=positive_int, default=None, metavar="P", help="number of processes")
-    g.add_argument("--process-id", type=nonneg_int, default=None, metavar="I", help="this process's index, 0..P-1")
+    _dist.add_options(ap, "chunks of samples")
     args = ap.parse_args(argv)
     if args.shard and (args.resume or args.adversarial):
         raise CliError("--shard runs chunks only: --resume and --adversarial belong to the merge")
-    given = [v is not None for v in (args.coordinator, args.num_processes, args.process_id)]
-    if any(given) and not all(given):
-        raise CliError("--coordinator, --num-processes and --process-id go together (or --distributed alone: "
-                       "from the environment)")
-    args.distributed = args.distributed or all(given)
-    if all(given) and args.process_id >= args.num_processes:
-        raise CliError(f"--process-id {args.process_id} is not below --num-processes {args.num_processes}")
+    _dist.check(args)
     if args.distributed and (args.shard or args.resume):
         raise CliError("--distributed shards the run itself: no --shard or --resume with it")
-    if args.distributed and args.out is None:
-        raise CliError("--distributed needs --out DIR, one folder that every process sees")
     return args
 
 
@@ -145,33 +130,6 @@ def integration_check(arrays, fine_fn, k, spec, rel_tol=0.01, abs_tol_deg=0.01):
     return out
 
 
-def start_distributed(args):
-    """(process index, process count): 0, 1 unless --distributed, else JAX's distributed
-    runtime started (CPU collectives over gloo, for the barriers)."""
-    if not args.distributed:
-        return 0, 1
-    jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    try:
-        # the other processes wait at exit for process 0's summary, report and any adversarial search
-        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id,
-                                   shutdown_timeout_seconds=6 * 3600)
-    except (ValueError, RuntimeError) as e:
-        raise CliError(f"--distributed: JAX's distributed runtime did not start: {str(e).splitlines()[0]}") from None
-    return jax.process_index(), jax.process_count()
-
-
-def barrier(name, count):
-    """Every process waits here for all the others (nothing to wait for in one process)."""
-    if count > 1:
-        from jax.experimental import multihost_utils
-
-        try:
-            multihost_utils.sync_global_devices(name)  # it also checks that every process names it alike
-        except AssertionError:
-            raise CliError(f"the processes disagree at '{name}': were they started with different arguments "
-                           "(config, seed, dtype, chunk)?") from None
-
-
 def shard_spec(text):
     """I/P with 0 <= I < P."""
     import argparse
@@ -187,18 +145,6 @@ def shard_spec(text):
 
 def fmt(v):
     return "none (no finite sample)" if v is None else f"{v:.4g}"
-
-
-def nonneg_int(text):
-    import argparse
-
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
-    return v
 
 
 def load_config(config_path=None, controller=None, gains_path=None, base=None):
@@ -285,9 +231,9 @@ def main(argv=None):
     if args.adversarial and cfg.controller == "pd" and args.adversarial_objective in ("containment", "cost"):
         raise CliError("the pd controller has no information sets: no containment or cost objective to search")
     out_dir = output_dir(args, "worst_case", run_tag(args, cfg))
-    proc, n_proc = start_distributed(args)
+    proc, n_proc = _dist.start(args)
     # every process has checked --out above; only then does process 0 clear it
-    barrier("exjax: --out checked", n_proc)
+    _dist.barrier("exjax: --out checked", n_proc)
     shard = args.shard if n_proc == 1 else (proc, n_proc)
     from exjax import provenance
 
@@ -307,7 +253,7 @@ def main(argv=None):
             for f in [*chunk_dir.glob("chunk_*.npz"), *chunk_dir.glob("chunk_*.part")]:
                 f.unlink()
         meta_path.write_text(json.dumps({"hash": h, "config": dataclasses.asdict(cfg)}, default=str))
-    barrier(f"exjax: --out prepared for run {h}", n_proc)
+    _dist.barrier(f"exjax: --out prepared for run {h}", n_proc)
 
     t_build = time.perf_counter()
     model = sim.build_model(cfg)
@@ -379,7 +325,7 @@ def main(argv=None):
             s0, s1, path = starts[ci], min(starts[ci] + chunk, n), paths[ci]
             if path.exists():
                 done += s1 - s0
-                progress.update(s1 - s0, "kept from the interrupted run")
+                progress.update(s1 - s0, "kept from the interrupted run", kept=True)
                 continue
             job = (ci, s0, s1, path, runner.dispatch(s0, s1))
             if pending is not None:
@@ -398,7 +344,7 @@ def main(argv=None):
             signal.signal(signal.SIGTERM, old_term)
     progress.close()
     if n_proc > 1:  # process 0 goes on when every process has saved its chunks
-        barrier("exjax: chunks saved", n_proc)
+        _dist.barrier("exjax: chunks saved", n_proc)
         if proc != 0:
             print(f"[worst_case] process {proc}/{n_proc}: {len(mine)} chunks saved in {chunk_dir}; process 0 "
                   "writes the summary", file=sys.stderr)
@@ -414,17 +360,14 @@ def main(argv=None):
               f"python -m studies.merge DIR... --out DIR makes the summary", file=sys.stderr)
         return 0
 
-    parts = [dict(np.load(f)) for f in sorted(chunk_dir.glob("chunk_*.npz"))]
-    arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    del parts  # the per-sample results are the only memory that grows with N: one copy
-    if any(f"stepmax_{k}" not in arrays for k in mc.STEP_KEYS):
+    from studies import _store
+
+    try:  # one chunk in memory at a time: the merge's memory does not grow with N
+        arrays, stepmax = _store.merge_chunks(sorted(chunk_dir.glob("chunk_*.npz")), out_dir, n)
+    except _store.ChunkError as e:
+        raise CliError(str(e)) from None
+    if any(k not in stepmax for k in mc.STEP_KEYS):
         raise CliError(f"the chunks in {chunk_dir} predate this version (no per-step maxima): rerun without --resume")
-    stepmax = {k: arrays.pop(f"stepmax_{k}").max(axis=0) for k in mc.STEP_KEYS}  # over the chunks
-    if np.any(np.diff(arrays["index"]) < 0):  # file names sort by index, so normally in order
-        order = np.argsort(arrays["index"])
-        arrays = {k: v[order] for k, v in arrays.items()}
-    if len(arrays["index"]) != n or np.any(arrays["index"] != np.arange(n)):
-        raise CliError("finished chunks do not cover the samples exactly (stale chunk files?)")
 
     # worst sample's traces (reproducible from seed and index)
     ok = arrays["finite"]
@@ -523,7 +466,6 @@ def main(argv=None):
                  "studies.ingredients splits the realised mismatch into its parts")
     bounds.update({f"stepmax_{k}": v for k, v in stepmax.items()})
     np.savez(out_dir / "bounds.npz", **bounds)
-    np.savez(out_dir / "samples.npz", **arrays)
     np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.bounds.eta_lo),
              eta_hi=np.asarray(model.bounds.eta_hi), normals=np.asarray(model.est.normals), vertex_maps=np.asarray(model.est.vertex_maps), **trace)
     summary["timing"]["analysis_s"] = time.perf_counter() - t_start  # start to summary, what the report shows

@@ -43,3 +43,45 @@ def test_gev_fit_recovers_a_known_tail():
 
 def test_too_few_maxima_give_no_fit():
     assert "level" not in xs.gev_tail(np.arange(10.0))
+
+
+def test_gev_fit_on_block_maxima_keeps_the_per_sample_level():
+    """Above max_fit samples the fit takes block maxima; the GEV is max-stable, so the
+    per-sample 1-in-10^4 level it reports is still the drawn distribution's."""
+    c, loc, scale = 0.2, 5.0, 1.0
+    x = ss.genextreme.rvs(c, loc=loc, scale=scale, size=20000, random_state=3)
+    fit = xs.gev_tail(x, period=1e4, n_boot=30, seed=4, max_fit=2000)
+    assert fit["block"] == 10 and fit["fitted_maxima"] == 2000 and fit["samples"] == 20000
+    assert fit["observed_max"] == x.max()
+    true_level = ss.genextreme.ppf(1 - 1e-4, c, loc, scale)
+    assert fit["level_ci"][0] <= true_level <= fit["level_ci"][1]
+    assert fit["level"] == pytest.approx(true_level, rel=0.03)  # the block's level is 6 % higher
+    th, em = xs.qq_points(x, fit)
+    assert th.size == 2000 and np.corrcoef(th, em)[0, 1] > 0.999
+
+
+def test_tail_check_finds_a_right_fit_calibrated_and_a_wrong_one_not(tmp_path):
+    """studies.tail_check on peaks drawn from one GEV: the fit of the first tenth puts the
+    maximum of all within its predictive range; where the later samples are 30 % larger
+    (a heavier tail than the fitted ones show) it says the fit underestimates."""
+    import json
+
+    from studies import tail_check
+    from studies._cli import run_cli
+
+    x = ss.genextreme.rvs(0.1, loc=2.0, scale=0.5, size=(20000, 3), random_state=5)
+    np.savez(tmp_path / "samples.npz", peak_e_sub=np.deg2rad(x), finite=np.ones(20000, bool))
+    assert run_cli(tail_check.main, [str(tmp_path), "--fit-samples", "2000", "--bootstrap", "20",
+                                     "--out", str(tmp_path / "t.json")]) == 0
+    r = json.loads((tmp_path / "t.json").read_text())["joints"]
+    # P(max of N <= observed) under the fit is uniform on (0, 1) if the fit is right
+    assert all(0.002 < v["fit_p_max_below_observed"] < 0.998 for v in r.values())
+    assert sum(v["fit_max_N_95"][0] <= v["observed_max_N"] <= v["fit_max_N_95"][1] for v in r.values()) >= 2
+    y = x.copy()
+    y[2000:] *= 1.3
+    np.savez(tmp_path / "samples.npz", peak_e_sub=np.deg2rad(y), finite=np.ones(20000, bool))
+    assert run_cli(tail_check.main, [str(tmp_path), "--fit-samples", "2000", "--bootstrap", "20",
+                                     "--out", str(tmp_path / "t.json")]) == 0
+    r = json.loads((tmp_path / "t.json").read_text())["joints"]
+    assert all(v["fit_p_max_below_observed"] > 0.998 and v["observed_side"] == "above" for v in r.values()), r
+    assert run_cli(tail_check.main, [str(tmp_path), "--fit-samples", "5000"]) == 2  # more than a tenth

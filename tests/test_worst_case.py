@@ -2,12 +2,14 @@
 import html.parser
 import json
 import pathlib
+import time
 
 import numpy as np
 import pytest
 
 from studies import report, worst_case
 from studies._cli import run_cli
+from studies._store import load_samples
 
 KEYS = {"samples", "seed", "controller", "tracking_error_deg", "tracking_bound_deg", "digging_error", "cost",
         "containment", "eta_bound", "failed_samples", "scenario", "timing"}
@@ -51,7 +53,7 @@ def test_summary_keys_and_values(four):
     assert s["cost"]["violations_while_assumptions_held"] == 0
     assert 0 < s["scenario"]["epsilon"] < 1
     assert {"compile_s", "run_s", "samples_per_s", "device"} <= set(s["timing"])
-    a = np.load(four / "samples.npz")
+    a = load_samples(four)
     assert a["max_e"].shape == (4, 3) and a["kc_mean"].shape == (4,)
     # failed samples are counted, not dropped
     assert s["failed_samples"] == int((~a["finite"].astype(bool)).sum())
@@ -76,7 +78,7 @@ def test_chunking_gives_the_same_samples_and_summary(tmp_path):
     cfg = pathlib.Path(__file__).parents[1] / "configs" / "two_rate.toml"
     for chunk in (4, 2):
         assert run(["--samples", 4, "--chunk", chunk, "--out", tmp_path / str(chunk), "--config", cfg]) == 0
-    a, b = np.load(tmp_path / "4" / "samples.npz"), np.load(tmp_path / "2" / "samples.npz")
+    a, b = load_samples(tmp_path / "4"), load_samples(tmp_path / "2")
     np.testing.assert_array_equal(a["kc_mean"], b["kc_mean"])  # same samples, by seed and index
     for k in ("max_e", "max_tip_err", "max_cost_ratio"):
         np.testing.assert_allclose(a[k], b[k], rtol=1e-6)
@@ -303,10 +305,16 @@ def test_progress_is_plain_lines_off_a_terminal(capsys):
     p.close()
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines[-1].startswith("[demo] 3/3 samples") and "\r" not in "".join(lines) and len(lines) == 3
+    q = Progress(10, "demo", every=0.0)  # a resumed run: what was kept does not count as speed
+    q.update(9, "kept", kept=True)
+    assert "nothing run yet" in capsys.readouterr().err
+    q.update(1)
+    rate = float(capsys.readouterr().err.split("samples, ")[1].split(" samples/s")[0])
+    assert rate < 9 / (time.perf_counter() - q._t0)
 
 
 @pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
-                                   "ingredients", "tightness", "report", "screenshots", "merge"])
+                                   "ingredients", "tightness", "report", "screenshots", "merge", "tail_check"])
 def test_every_study_has_help_with_defaults(study, capsys):
     """--help names the study as it is run, shows every option's default, and states the
     run time where the default run takes over a minute."""
@@ -322,6 +330,38 @@ def test_every_study_has_help_with_defaults(study, capsys):
     assert text.count("(default:") >= len(opts) - sum("--force" in o or "--resume" in o for o in opts) - 1
     if study in ("worst_case", "falsify", "tune", "reproduce_paper", "ingredients"):
         assert "minute" in text
+
+
+def run_distributed(study, args, single_args, tmp_path, timeout=300):
+    """``python -m studies.STUDY args`` as 2 processes on a localhost coordinator, one CPU
+    device each, beside one process of ``single_args`` on one device; their logs."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    cmd = [sys.executable, "-m", f"studies.{study}", *map(str, args), "--coordinator", f"127.0.0.1:{port}",
+           "--num-processes", "2"]
+    cmds = [cmd + ["--process-id", str(i)] for i in (0, 1)] + [[sys.executable, "-m", f"studies.{study}",
+                                                               *map(str, single_args)]]
+    outs = [open(tmp_path / f"{study}_p{i}.log", "w") for i in range(3)]  # files, not pipes: none blocks
+    procs = [subprocess.Popen(c, env=env, stdout=outs[i], stderr=subprocess.STDOUT,
+                              cwd=pathlib.Path(__file__).parents[1]) for i, c in enumerate(cmds)]
+    try:
+        for p in procs:
+            p.wait(timeout=timeout)
+    finally:  # a hung or failed run leaves no process behind
+        for p, f in zip(procs, outs):
+            if p.poll() is None:
+                p.kill()
+            f.close()
+    logs = [(tmp_path / f"{study}_p{i}.log").read_text() for i in range(3)]
+    assert [p.returncode for p in procs] == [0, 0, 0], logs
+    return logs
 
 
 def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
@@ -343,49 +383,47 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
     for key in ("timing", "provenance"):
         one.pop(key), merged.pop(key)
     assert merged == one
-    a, b = np.load(tmp_path / "single" / "samples.npz"), np.load(tmp_path / "m" / "samples.npz")
-    assert set(a.files) == set(b.files)
-    for k in a.files:
+    a, b = load_samples(tmp_path / "single"), load_samples(tmp_path / "m")
+    assert set(a) == set(b) and not (tmp_path / "m" / "samples.partial").exists()
+    assert all(isinstance(v, np.memmap) for v in a.values())  # mapped, not read
+    for k in a:
         np.testing.assert_array_equal(a[k], b[k])
     # the same run as 2 processes on JAX's distributed runtime, one CPU device each
-    import os
-    import socket
-    import subprocess
-    import sys
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
     base = base + ["--integration-check", 0]  # as run() adds
-    cmd = [sys.executable, "-m", "studies.worst_case", *map(str, base), "--out", str(tmp_path / "d"),
-           "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2"]
     # the one-process reference on one device too: a device's batch of 2 samples compiles to
     # other vector code than a batch of 1, and the literal loop amplifies the round-off
-    single1 = [sys.executable, "-m", "studies.worst_case", *map(str, base), "--out", str(tmp_path / "one1")]
-    cmds = [cmd + ["--process-id", str(i)] for i in (0, 1)] + [single1]
-    outs = [open(tmp_path / f"p{i}.log", "w") for i in range(3)]  # files, not pipes: no process blocks on one
-    procs = [subprocess.Popen(c, env=env, stdout=outs[i], stderr=subprocess.STDOUT,
-                              cwd=pathlib.Path(__file__).parents[1]) for i, c in enumerate(cmds)]
-    try:
-        for p in procs:
-            p.wait(timeout=300)
-    finally:  # a hung or failed run leaves no process behind
-        for p, f in zip(procs, outs):
-            if p.poll() is None:
-                p.kill()
-            f.close()
-    logs = [(tmp_path / f"p{i}.log").read_text() for i in range(3)]
-    assert [p.returncode for p in procs] == [0, 0, 0], logs
+    logs = run_distributed("worst_case", base + ["--out", tmp_path / "d"], base + ["--out", tmp_path / "one1"],
+                           tmp_path)
     assert "process 0 writes the summary" in logs[1]
     dist, one1 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("d", "one1"))
     assert dist["timing"]["processes"] == 2 and dist["provenance"]["processes"] == 2
     for key in ("timing", "provenance"):
         dist.pop(key), one1.pop(key)
     assert dist == one1
-    c, d = np.load(tmp_path / "d" / "samples.npz"), np.load(tmp_path / "one1" / "samples.npz")
-    for k in a.files:
+    c, d = load_samples(tmp_path / "d"), load_samples(tmp_path / "one1")
+    for k in a:
         np.testing.assert_array_equal(d[k], c[k])
+
+
+@pytest.mark.slow
+def test_falsify_runs_split_over_two_processes(tmp_path):
+    """studies.falsify on 2 processes: process 0 takes the first run (random), process 1
+    the second (gradient, its budget counted in process 0's measured gradient cost), and
+    process 0 summarises both; the random run is the one a single process finds, bit for bit."""
+    base = ["--objective", "bucket", "--budget", 60, "--runs", 1, "--starts", 2, "--seed", 3, "--config", LITERAL]
+    logs = run_distributed("falsify", base + ["--method", "random", "gradient", "--out", tmp_path / "d"],
+                           base + ["--method", "random", "--out", tmp_path / "one"], tmp_path)
+    assert "process 0 writes the summary" in logs[1]
+    d, one = (json.loads((tmp_path / k / "summary.json").read_text()) for k in ("d", "one"))
+    assert d["processes"] == 2 and [e["method"] for e in d["results"]] == ["random", "gradient"]
+    rd, r1 = d["results"][0], one["results"][0]
+    for k in ("best", "best_per_run", "history", "sims_used_per_run", "best_all_objectives"):
+        assert rd[k] == r1[k], k
+    g = d["results"][1]
+    assert g["timing"]["grad_cost_sims"] > 1 and max(g["sims_used_per_run"]) <= 60 and g["npz_rerun_bitwise"]
+    assert len(g["history"][0]) >= 2  # the pool and a gradient step, run by process 1
+    assert sorted(f.name for f in (tmp_path / "d" / "runs").iterdir()) == ["bucket_gradient_000.npz",
+                                                                           "bucket_random_000.npz"]
 
 
 def test_integration_check_agrees_or_says_not(four):
@@ -398,7 +436,7 @@ def test_integration_check_agrees_or_says_not(four):
     ic = s["integration_check"]
     assert ic["reference"] == "RK4 at 1 ms" and set(ic["figures"]) == {"boom", "stick", "bucket", "digging_cm"}
     assert ic["converged"] == all(f["agree"] for f in ic["figures"].values())
-    a = dict(np.load(four / "samples.npz"))
+    a = load_samples(four)
     spec = types.SimpleNamespace(ts=0.1, n_sub=100, plant_steps=1, integrator=types.SimpleNamespace(value="rk4"))
     same = lambda idx: {"peak_e_sub": a["peak_e_sub"][idx], "peak_tip_sub": a["peak_tip_sub"][idx]}  # noqa: E731
     assert worst_case.integration_check(a, same, 2, spec)["converged"]
