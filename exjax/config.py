@@ -25,6 +25,12 @@ class PayloadEstimate(enum.Enum):
     ESTIMATED = "estimated"  # swept along the inner observer's estimated path (two-rate)
 
 
+class SoilFeedforward(enum.Enum):
+    """Where the computed torque's soil-force estimate takes its direction (``LoopSpec.soil_ff``)."""
+    ESTIMATED = "estimated"  # the paper's CTC: the estimated tip velocity (a relay inside the loop)
+    PLAN = "plan"  # the planned joint rates at the estimated pose: no feedback through the direction
+
+
 class Integrator(enum.Enum):
     """The plant's integrator over one substep (``exjax.plant.INTEGRATORS``)."""
     RK4 = "rk4"
@@ -70,6 +76,8 @@ class Config:
     comp_speed_eps: float = 0.01  # speed below which the controller's soil estimate fades [m/s]
     payload_estimate: str = "plan"  # plan: integrated along the desired path; estimated: along
     # the inner observer's estimated path, at the substep rate (two-rate only)
+    soil_ff: str = "estimated"  # direction of the CTC's soil-force estimate: the estimated tip
+    # velocity (the paper), or the planned one at the estimated pose (A48)
     # arm and soil
     com_fraction: float = 0.5
     inertia_about: str = "com"
@@ -150,6 +158,8 @@ class Config:
             raise ValueError(f"unknown eta_method {self.eta_method!r}; choose from {', '.join(ETA_METHODS)}")
         if self.payload_estimate not in ("plan", "estimated"):
             raise ValueError(f"unknown payload_estimate {self.payload_estimate!r}; choose from plan, estimated")
+        if self.soil_ff not in ("estimated", "plan"):
+            raise ValueError(f"unknown soil_ff {self.soil_ff!r}; choose from estimated, plan")
         if self.payload_estimate == "estimated" and self.structure != "two_rate":
             raise ValueError("payload_estimate = 'estimated' needs structure = 'two_rate'")
         if self.eta_method in ("derived", "structured") and self.structure != "two_rate":
@@ -210,6 +220,7 @@ FIELD_INFO = dict(
     observer_vel_bound=(INNER, "rad/s", "assumed bound on its velocity error (corner, envelope methods)"),
     comp_speed_eps=(INNER, "m/s", "tip speed below which the soil-force estimate fades"),
     payload_estimate=(INNER, "", "plan: payload along the desired path; estimated: along the observer's path"),
+    soil_ff=(INNER, "", "direction of the CTC's soil-force estimate: estimated tip velocity (paper) or planned (A48)"),
     com_fraction=(ARM, "", "link centre of mass as a fraction of its length"),
     inertia_about=(ARM, "", "link inertia taken about"),
     friction_scale=(ARM, "", "viscous joint friction, times the default"),

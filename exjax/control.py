@@ -181,11 +181,13 @@ def min_max_dual(verts, g_vec, p, r):
     return jnp.max(jnp.where(dual >= best, s_bar, -jnp.inf)) / a, best
 
 
-def computed_torque(arm_nom: Arm, soil: Soil, kc_nom, q_hat, qd_hat, acc, payload_nom):
-    """(3,) torque of (7): D^(q^) a + N^(q^, qd^) + tau_L^(q^, qd^), nominal parameters."""
+def computed_torque(arm_nom: Arm, soil: Soil, kc_nom, q_hat, qd_hat, acc, payload_nom, qd_soil=None):
+    """(3,) torque of (7): D^(q^) a + N^(q^, qd^) + tau_L^(q^, qd^), nominal parameters.
+    ``qd_soil``: the joint rates the soil-force estimate takes its direction from (default
+    qd^, the paper; the plan's, ``SoilFeedforward.PLAN``)."""
     d = dyn.mass_matrix(arm_nom, q_hat, payload_nom)
     n = dyn.bias_forces(arm_nom, q_hat, qd_hat, payload_nom)
-    tl = soil_mod.load_torque(arm_nom, soil, q_hat, qd_hat, kc_nom)
+    tl = soil_mod.load_torque(arm_nom, soil, q_hat, qd_hat if qd_soil is None else qd_soil, kc_nom)
     return d @ acc + n + tl
 
 

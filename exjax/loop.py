@@ -29,7 +29,7 @@ from exjax import observer as obs_mod
 from exjax import plant
 from exjax import sets
 from exjax import soil as soil_mod
-from exjax.config import Controller, PayloadEstimate
+from exjax.config import Controller, PayloadEstimate, SoilFeedforward
 from exjax.params import replace
 
 ROUND_OUT = 1e-12  # [rad, rad/s] outward rounding of the exact sets (initial set, measurement strip)
@@ -68,7 +68,7 @@ class Substeps(NamedTuple):
 
 class Step(NamedTuple):
     """The per-control-step outputs of ``rollout`` (under ``lax.scan`` every field gains a
-    leading axis n_steps; under vmap, the batch before it). The last five are None unless
+    leading axis n_steps; under vmap, the batch before it). The last seven are None unless
     ``spec.diagnostics``. ``as_arrays`` gives them as a dict of NumPy arrays."""
     t: jnp.ndarray  # () time of the control step [s]
     q: jnp.ndarray  # (3,) true joint angles at the step [rad]
@@ -126,6 +126,8 @@ class Step(NamedTuple):
     m_rest_peak: jnp.ndarray | None = None  # (3,) diagnostics: the rest (payload, rigid body) [rad/s^2]
     edot_sub: jnp.ndarray | None = None  # (n_sub, 3) diagnostics: e_dot at every substep [rad/s]
     eps_sub: jnp.ndarray | None = None  # (n_sub, 2, 3) diagnostics: the observer's corrected error
+    tau_sub: jnp.ndarray | None = None  # (n_sub, 3) diagnostics: torque at every substep [N m]
+    tau_load_sub: jnp.ndarray | None = None  # (n_sub, 3) diagnostics: soil load torque at every substep [N m]
 
 
 
@@ -188,8 +190,8 @@ class SetController:
         verts = jax.vmap(sets.vertices, (None, 0))(tmpl, h0)
         da, bound_x = self.correction(verts, model.est.gam, p, g.r, model.ctrl.da_limit)
         acc = model.ref.qdd[i0] + feedback + da
-        tau0 = _ctc(model, model.ref.q[i0] - post.x_hat[:, 0], model.ref.qd[i0] - post.x_hat[:, 1], acc,
-                    model.ref.payload[i0])
+        tau0 = _ctc(model, spec, i0, model.ref.q[i0] - post.x_hat[:, 0], model.ref.qd[i0] - post.x_hat[:, 1],
+                    acc, model.ref.payload[i0])
         return Command(da, bound_x, est.shift(tmpl, h0, model.est.gam, da), c0, acc,
                        jnp.clip(tau0, -model.ctrl.torque_limit, model.ctrl.torque_limit))
 
@@ -218,8 +220,10 @@ CONTROLLERS = {Controller.PAPER: SetController(ctl.correction_minmax), Controlle
 """Each controller's estimate and command stages, chosen once per rollout (at trace time)."""
 
 
-def _ctc(model, qh, qdh, a, payload_hat):
-    return ctl.computed_torque(model.arm_nom, model.ctrl.soil, model.ctrl.kc_nom, qh, qdh, a, payload_hat)
+def _ctc(model, spec, i, qh, qdh, a, payload_hat):
+    """Computed torque at the estimate; its soil force's direction as ``spec.soil_ff`` says."""
+    qd_soil = model.ref.qd[i] if spec.soil_ff is SoilFeedforward.PLAN else None
+    return ctl.computed_torque(model.arm_nom, model.ctrl.soil, model.ctrl.kc_nom, qh, qdh, a, payload_hat, qd_soil)
 
 
 def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inner_loop: bool):
@@ -244,7 +248,7 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
                 m_hat = m_hat + dt * soil_mod.payload_rate(soil, tip_h, v_h, model.ctrl.rho_nom)
             else:
                 m_use = model.ref.payload[i]
-            tau = jnp.clip(_ctc(model, th, thd, a, m_use), -model.ctrl.torque_limit, model.ctrl.torque_limit)
+            tau = jnp.clip(_ctc(model, spec, i, th, thd, a, m_use), -model.ctrl.torque_limit, model.ctrl.torque_limit)
             obs = (th, thd, a, m_hat)
         else:
             a, tau = cmd.acc, cmd.tau0
@@ -284,7 +288,8 @@ def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i,
                           soil, kin.tip_position(model.arm_nom, th_i))), (3,))])
     if spec.diagnostics:
         d_true = dyn.mass_matrix(arm, y.q, y.payload)
-        tl_hat = soil_mod.load_torque(model.arm_nom, model.ctrl.soil, th_i, thd_i, model.ctrl.kc_nom)
+        qd_soil = model.ref.qd[i] if spec.soil_ff is SoilFeedforward.PLAN else thd_i  # as _ctc
+        tl_hat = soil_mod.load_torque(model.arm_nom, model.ctrl.soil, th_i, qd_soil, model.ctrl.kc_nom)
         m_soil = dyn.solve3(d_true, tl - tl_hat)
         m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
         prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric), jnp.abs(mismatch - m_soil - m_fric),
@@ -338,7 +343,7 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
     )
     if spec.diagnostics:
         out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6],
-                   edot_sub=s.premise[:, 7], eps_sub=s.premise[:, 8:10])
+                   edot_sub=s.premise[:, 7], eps_sub=s.premise[:, 8:10], tau_sub=s.tau, tau_load_sub=s.tau_load)
     return Step(**out)
 
 

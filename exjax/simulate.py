@@ -24,7 +24,7 @@ from exjax import sets
 from exjax import soil as soil_mod
 from exjax import trajectory as traj
 from exjax import tube as tube_mod
-from exjax.config import Config, Controller, Integrator, PayloadEstimate
+from exjax.config import Config, Controller, Integrator, PayloadEstimate, SoilFeedforward
 from exjax.params import (DEFAULT_COULOMB, DEFAULT_VISCOUS, Arm, Soil, default_arm, default_soil, pytree_dataclass,
                           replace)
 
@@ -46,6 +46,7 @@ class LoopSpec:
     diagnostics: bool = False  # also split the realised mismatch into its ingredients (slower)
     integrator: Integrator = Integrator.RK4  # the plant's, over one substep
     plant_steps: int = 1  # integrator steps per substep (> 1: a fine-step reference)
+    soil_ff: SoilFeedforward = SoilFeedforward.ESTIMATED  # direction of the CTC's soil-force estimate
 
 
 @pytree_dataclass
@@ -151,7 +152,7 @@ def spec_of(cfg: Config) -> LoopSpec:
     return LoopSpec(controller=Controller(cfg.controller), two_rate=cfg.structure == "two_rate",
                     n_steps=cfg.n_steps, n_sub=cfg.n_sub, ts=cfg.ts,
                     payload_estimate=PayloadEstimate(cfg.payload_estimate), integrator=Integrator(cfg.integrator),
-                    plant_steps=cfg.plant_steps)
+                    plant_steps=cfg.plant_steps, soil_ff=SoilFeedforward(cfg.soil_ff))
 
 
 def arms_of(cfg: Config):

@@ -11,8 +11,9 @@ extreme-value estimate of each joint's error tail.
   of 10^6 points takes 9-16 s here, and the bootstrap refits 100 times per joint. The
   maximum of B independent samples has the distribution F^B, so the per-sample level
   1 - 1/T is the block level (1 - 1/T)^B; the block maximum is also what the GEV
-  describes in the first place (Fisher-Tippett), so larger blocks fit its tail better. SciPy's shape c is minus the usual xi: c > 0 is a bounded
-  (Weibull-type) tail, c < 0 a heavy (Frechet-type) one. An estimate, never a guarantee:
+  describes in the first place (Fisher-Tippett), so larger blocks fit its tail better.
+  SciPy's shape c is minus the usual xi: c > 0 is a bounded (Weibull-type) tail, c < 0 a
+  heavy (Frechet-type) one. An estimate, never a guarantee:
   it extrapolates a fitted model beyond the data.
 """
 from __future__ import annotations

@@ -13,6 +13,8 @@ class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+JOINTS = ("boom", "stick", "bucket")  # the order of every per-joint array
+
 # the adversarial objectives (exjax.falsify.OBJECTIVES, tested equal), named here so that
 # --help needs no JAX
 OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "observer")

@@ -86,8 +86,6 @@ def load_baseline(path: pathlib.Path, cfg):
     """Per-sample reductions of a worst_case run of the same configuration."""
     import dataclasses
 
-    import numpy as np
-
     try:
         summary = json.loads((path / "summary.json").read_text())
         arrays = _store.load_samples(path)

@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 
-from studies._cli import CliError, Parser, run_cli
+from studies._cli import JOINTS, CliError, Parser, run_cli
 
 
 def _falsifiable():
@@ -20,7 +20,7 @@ def _falsifiable():
 
     return {k for k, o in fz.OBJECTIVES.items() if o.falsified is not None}
 
-JOINTS = ("boom", "stick", "bucket")
+
 COLORS = dict(gradient="tab:red", cmaes="tab:blue", random="tab:gray")
 
 

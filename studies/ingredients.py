@@ -17,7 +17,7 @@ import time
 
 import jax
 
-from studies._cli import CliError, Parser, add_out_options, mark_latest, output_dir, run_cli
+from studies._cli import JOINTS, CliError, Parser, add_out_options, mark_latest, output_dir, run_cli
 
 jax.config.update("jax_enable_x64", True)
 
@@ -30,7 +30,6 @@ from exjax import search  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
 
-JOINTS = ("boom", "stick", "bucket")
 # bound ingredient -> the realised quantity it bounds (rollout keys with diagnostics)
 MATCH = dict(soil="m_soil_peak", friction="m_fric_peak", payload_state="m_rest_peak", mismatch="mismatch_peak",
              observer="observer_peak", total="eta_peak")

@@ -10,7 +10,7 @@ import sys
 
 import jax
 
-from studies._cli import Parser, add_out_options, mark_latest, output_dir, run_cli
+from studies._cli import JOINTS, Parser, add_out_options, mark_latest, output_dir, run_cli
 
 jax.config.update("jax_enable_x64", True)
 
@@ -20,8 +20,6 @@ import numpy as np  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
 from exjax.config import Config, two_rate_config  # noqa: E402
 from exjax.report import GUARANTEE_MEANING, Verdict, fig_to_img, page, paper_accuracy, table  # noqa: E402
-
-JOINTS = ("boom", "stick", "bucket")
 
 
 def figures(model, out, title_suffix=""):

@@ -17,7 +17,7 @@ import json
 import sys
 import time
 
-from studies._cli import (Parser, add_out_options, enable_compile_cache, mark_latest, output_dir, positive_int, run_cli,
+from studies._cli import (JOINTS, Parser, add_out_options, enable_compile_cache, mark_latest, output_dir, positive_int, run_cli,
                           setup_host_devices)
 
 setup_host_devices()
@@ -36,7 +36,6 @@ from exjax import simulate as sim  # noqa: E402
 from exjax.config import TWO_RATE, Config  # noqa: E402
 from exjax.report import GUARANTEE_MEANING, Verdict, fig_to_img, page, paper_accuracy, table  # noqa: E402
 
-JOINTS = ("boom", "stick", "bucket")
 PAPER = dict(boom=0.1, stick=0.2, bucket=1.0, dig_cm=1.2, dig_pct=3.5)
 
 

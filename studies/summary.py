@@ -10,8 +10,8 @@ import numpy as np
 
 from exjax import disturbance as dist
 from exjax.simulate import tube_defined as sim_tube_defined
+from studies._cli import JOINTS
 
-JOINTS = ("boom", "stick", "bucket")
 CUT_DEPTH_M = 0.34  # the paper's 1.2 cm = 3.5 % implies percentages of the cut depth
 
 

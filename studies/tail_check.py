@@ -21,9 +21,7 @@ import json
 import pathlib
 import sys
 
-from studies._cli import CliError, Parser, positive_int, run_cli
-
-JOINTS = ("boom", "stick", "bucket")
+from studies._cli import JOINTS, CliError, Parser, positive_int, run_cli
 
 
 def compare(peaks_deg, n_fit: int, n_boot: int = 100) -> dict:

@@ -94,8 +94,10 @@ def integration_check(arrays, fine_fn, k, spec, rel_tol=0.01, abs_tol_deg=0.01):
     It can miss a sample that only the fine step puts on top (it re-runs the run's top K)."""
     import numpy as np
 
+    from studies.summary import JOINTS
+
     ok = arrays["finite"].astype(bool)
-    figs = {j: np.rad2deg(arrays["peak_e_sub"][:, i]) for i, j in enumerate(("boom", "stick", "bucket"))}
+    figs = {j: np.rad2deg(arrays["peak_e_sub"][:, i]) for i, j in enumerate(JOINTS)}
     figs["digging_cm"] = 100 * arrays["peak_tip_sub"]
     picks = {name: [int(i) for i in np.argsort(-np.where(ok, v, -np.inf))[:k] if ok[i]] for name, v in figs.items()}
     idx = sorted({i for p in picks.values() for i in p})
@@ -107,7 +109,7 @@ def integration_check(arrays, fine_fn, k, spec, rel_tol=0.01, abs_tol_deg=0.01):
     pad = np.array(idx + [idx[-1]] * (4 * k - len(idx)))
     red = {key: np.asarray(v)[: len(idx)] for key, v in fine_fn(pad).items()}
     pos = {i: n for n, i in enumerate(idx)}
-    fine = {j: np.rad2deg(red["peak_e_sub"][:, i]) for i, j in enumerate(("boom", "stick", "bucket"))}
+    fine = {j: np.rad2deg(red["peak_e_sub"][:, i]) for i, j in enumerate(JOINTS)}
     fine["digging_cm"] = 100 * red["peak_tip_sub"]
     bad = []
     for name, p in picks.items():
@@ -382,7 +384,7 @@ def main(argv=None):
                   device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})", processes=n_proc,
                   total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
     from studies.report import write_report
-    from studies.summary import intersample_counts, summarise
+    from studies.summary import JOINTS, intersample_counts, summarise
 
     summary = summarise(arrays, cfg, args, model, timing, stepmax)
     summary["provenance"] = prov
@@ -458,9 +460,9 @@ def main(argv=None):
                         total=arrays["max_eta_peak"])
         sel = arrays["finite"].astype(bool)
         summary["omega_eta_ingredients"] = dict(
-            units="rad/s^2", bound_max={k: dict(zip(("boom", "stick", "bucket"), map(float, v.max(axis=0))))
+            units="rad/s^2", bound_max={k: dict(zip(JOINTS, map(float, v.max(axis=0))))
                                         for k, v in parts.items()},
-            realised_max_random={k: dict(zip(("boom", "stick", "bucket"), map(float, v[sel].max(axis=0))))
+            realised_max_random={k: dict(zip(JOINTS, map(float, v[sel].max(axis=0))))
                                  for k, v in realised.items()},
             note="bound parts add up to the half-width (total); mismatch = every part but the observer's; "
                  "studies.ingredients splits the realised mismatch into its parts")

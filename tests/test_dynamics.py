@@ -194,3 +194,26 @@ def test_inertia_about_joint_option():
     b = exjax.default_arm(com_fraction=0.3)
     np.testing.assert_allclose(a.inertia + a.mass * a.com_dist**2, b.inertia)
     assert kin.com_positions(a, jnp.zeros(3)).shape == (3, 2)
+
+
+def test_soil_feedforward_direction_from_the_plan(arm):
+    """soil_ff = plan: the computed torque's soil estimate takes its direction from the
+    plan's rates, so reversing the estimated rates changes only the rigid-body terms;
+    the paper's form (default) is the soil torque at the estimated rates."""
+    from exjax import control as ctl
+    from exjax.config import two_rate_config
+
+    soil = replace(default_soil(), ground_z=jnp.asarray(5.0))  # the teeth deep in the soil
+    q, qd_plan, acc = jnp.array([0.3, -1.2, -0.9]), jnp.array([0.05, 0.2, 0.4]), jnp.zeros(3)
+    kc, m = jnp.asarray(1e5), jnp.asarray(500.0)
+
+    def soil_part(qd_hat, qd_soil):
+        full = ctl.computed_torque(arm, soil, kc, q, qd_hat, acc, m, qd_soil)
+        return full - dyn.bias_forces(arm, q, qd_hat, m)
+
+    tl_plan = soil_mod.load_torque(arm, soil, q, qd_plan, kc)
+    assert float(jnp.max(jnp.abs(tl_plan))) > 1e4  # a real cutting torque
+    np.testing.assert_allclose(soil_part(-qd_plan, qd_plan), tl_plan, rtol=1e-12)
+    np.testing.assert_allclose(soil_part(-qd_plan, None), -tl_plan, rtol=1e-9)  # the relay: it turns round
+    with pytest.raises(ValueError, match="soil_ff"):
+        two_rate_config(soil_ff="measured")

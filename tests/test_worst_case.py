@@ -314,7 +314,8 @@ def test_progress_is_plain_lines_off_a_terminal(capsys):
 
 
 @pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
-                                   "ingredients", "tightness", "report", "screenshots", "merge", "tail_check"])
+                                   "ingredients", "tightness", "report", "screenshots", "merge", "tail_check",
+                                   "zigzag", "zigzag_report"])
 def test_every_study_has_help_with_defaults(study, capsys):
     """--help names the study as it is run, shows every option's default, and states the
     run time where the default run takes over a minute."""
@@ -477,3 +478,20 @@ def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
     assert 2 <= kept < 100 and not (out / "summary.json").exists()
     assert run(["--samples", 400, "--chunk", 4, "--config", LITERAL, "--out", out, "--resume"]) == 0
     assert json.loads((out / "summary.json").read_text())["samples"] == 400
+
+
+@pytest.mark.slow
+def test_zigzag_study_tells_the_relay_from_the_fix(tmp_path):
+    """studies.zigzag on the default run's worst bucket sample: the baseline's bucket error
+    changes sign at most control steps in the cut, the plan-direction soil estimate
+    removes it, and the page says so first."""
+    from studies import zigzag
+
+    out = tmp_path / "z"
+    assert run_cli(zigzag.main, ["--variants", "baseline", "soil_ff_plan", "--indices", "3969", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    base, fix = (s["variants"][k]["samples"]["3969"] for k in ("baseline", "soil_ff_plan"))
+    assert base["error_sign_changes_cut"] > 10 and 3 < base["dominant_hz"] < 6
+    assert fix["error_sign_changes_cut"] <= 3 and s["removed_by"] == ["soil_ff_plan"]
+    html = (out / "report.html").read_text()
+    assert html.index("removed by: soil_ff_plan") < html.index("Variants")
