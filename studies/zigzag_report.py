@@ -23,6 +23,14 @@ def verdict(s):
             f"sample {i}: {v['error_sign_changes_cut']} sign changes of the bucket error in {v['control_steps_cut']} "
             f"control steps in the soil, {v['dominant_hz']:.2f} Hz, peak {v['bucket_peak_deg']:.2f} deg"
             for i, v in b.items()) + ".")
+    def peaks(r):
+        v = [x["bucket_peak_deg"] for x in r["samples"].values()]
+        return f"{min(v):.1f}-{max(v):.1f} deg"
+
+    if removed:
+        details.append("Bucket peak at 1 ms where it is removed: " + ", ".join(
+            f"{n} {peaks(s['variants'][n])}" for n in removed) + (f", against {peaks(base)} in the baseline"
+                                                                 if base else "") + ".")
     kept = [n for n, r in s["variants"].items() if n != "baseline" and not r["zigzag_removed"]]
     if kept:
         details.append(f"Still there with: {', '.join(kept)}.")
