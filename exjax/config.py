@@ -275,6 +275,17 @@ TWO_RATE_CORNER = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.
 observer velocity-error bound; insufficient (README, docs/estimator.md), kept to show it."""
 
 
+# Keys added after runs were saved, with the value those runs had: a saved configuration
+# without the key, or with it at this value, is the same configuration (resume, merge,
+# baselines and hashes compare ``comparable`` dicts).
+LATER_KEYS = {"soil_ff": "estimated"}
+
+
+def comparable(d: dict) -> dict:
+    """A configuration dict without the later keys at the value older runs had."""
+    return {k: v for k, v in d.items() if not (k in LATER_KEYS and v == LATER_KEYS[k])}
+
+
 def two_rate_config(**changes) -> Config:
     """Config of the two-rate structure with its documented defaults (TWO_RATE)."""
     return dataclasses.replace(Config(**TWO_RATE), **changes).validate()

@@ -116,7 +116,8 @@ class Progress:
             self._bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True)
 
     def update(self, k=1, note="", kept=False):
-        """k more done; ``kept``: found done already (a resumed run), not counted in the rate."""
+        """k more done; ``kept``: found done already (a resumed run), not counted in the
+        plain lines' rate (tqdm's bar, on a terminal, smooths its own rate over time)."""
         self.n += k
         self._kept += k if kept else 0
         if self._bar is not None:

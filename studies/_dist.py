@@ -60,7 +60,7 @@ def barrier(name, count):
             multihost_utils.sync_global_devices(name)  # it also checks that every process names it alike
         except AssertionError:
             raise CliError(f"the processes disagree at '{name}': were they started with different arguments "
-                           "(config, seed, dtype, chunk)?") from None
+                           "(the configuration or an option the work depends on)?") from None
 
 
 def from_process_0(value: float, count: int) -> float:

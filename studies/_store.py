@@ -2,7 +2,7 @@
 
 A run keeps them as ``DIR/samples/KEY.npy``, one NumPy file per array with the samples
 along the first axis. ``load_samples`` maps them into memory (``mmap_mode="r"``), so a
-million-sample run opens at once and a reader touches only the columns it uses; any
+million-sample run opens at once and a reader reads only the arrays it uses; any
 ``.npy`` reader (NumPy, or ``np.lib.format`` offsets from C) reads them. ``merge_chunks``
 writes them from the chunk files one chunk at a time, so the merge never holds more
 than one chunk beside the output files: its memory does not grow with N.
@@ -40,12 +40,13 @@ def load_samples(out_dir, mmap: bool = True) -> dict:
         return {k: z[k] for k in z.files}
 
 
-def merge_chunks(chunk_files, out_dir, n: int):
+def merge_chunks(chunk_files, out_dir, n: int, require=()):
     """Write the chunks' per-sample arrays to ``out_dir/samples/`` in index order.
 
     Returns (samples, stepmax): the written arrays, memory-mapped, and each step-maxima
-    array reduced over the chunks. The files are written into ``samples.partial`` and
-    renamed at the end, so an interrupted merge leaves no half-written folder."""
+    array reduced over the chunks. ``require``: arrays every chunk must hold (checked
+    before anything is written). The files are written into ``samples.partial`` and
+    renamed at the end, so an interrupted or refused merge leaves no half-written folder."""
     out_dir = pathlib.Path(out_dir)
     spans = []
     for f in chunk_files:
@@ -59,9 +60,25 @@ def merge_chunks(chunk_files, out_dir, n: int):
         raise ChunkError("finished chunks do not cover the samples exactly (stale chunk files?)")
     with np.load(spans[0][2]) as z:
         layout = {k: (z[k].dtype, z[k].shape[1:]) for k in z.files}
+    lacking = [k for k in require if k not in layout]
+    if lacking:
+        raise ChunkError(f"{spans[0][2].name} lacks {', '.join(lacking)} (written by an older version)")
     tmp = out_dir / (FOLDER + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
+    try:
+        stepmax = _fill(tmp, spans, layout, n)
+    except BaseException:  # a refused chunk, a full disk or Ctrl-C: no half-written folder stays
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    final = out_dir / FOLDER
+    shutil.rmtree(final, ignore_errors=True)
+    tmp.rename(final)
+    return load_samples(out_dir), stepmax
+
+
+def _fill(tmp, spans, layout, n):
+    """Write every chunk's rows into ``tmp``/KEY.npy; the step maxima reduced over chunks."""
     outs = {k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=dt, shape=(n, *shape))
             for k, (dt, shape) in layout.items() if not k.startswith(STEPMAX)}
     stepmax = {}
@@ -75,12 +92,10 @@ def merge_chunks(chunk_files, out_dir, n: int):
                     m = v.max(axis=0)
                     key = k[len(STEPMAX):]
                     stepmax[key] = m if key not in stepmax else np.maximum(stepmax[key], m)
+                elif v.shape != (s1 - s0, *layout[k][1]):
+                    raise ChunkError(f"{f.name}: {k} has shape {v.shape}, not ({s1 - s0}, ...) as its span")
                 else:
                     outs[k][s0:s1] = v
-    for v in outs.values():
-        v.flush()
-    del outs
-    final = out_dir / FOLDER
-    shutil.rmtree(final, ignore_errors=True)
-    tmp.rename(final)
-    return load_samples(out_dir), stepmax
+    for m in outs.values():
+        m.flush()
+    return stepmax

@@ -93,7 +93,9 @@ def load_baseline(path: pathlib.Path, cfg):
         raise CliError(f"--baseline {path}: missing {pathlib.Path(e.filename).name}") from None
     except (json.JSONDecodeError, ValueError, OSError) as e:
         raise CliError(f"--baseline {path}: unreadable ({e})") from None
-    if summary.get("config") != json.loads(json.dumps(dataclasses.asdict(cfg))):
+    from exjax.config import comparable
+
+    if comparable(summary.get("config") or {}) != comparable(json.loads(json.dumps(dataclasses.asdict(cfg)))):
         raise CliError(f"--baseline {path} was run with another configuration")
     if summary.get("dtype", "float64") != "float64":
         raise CliError(f"--baseline {path} ran in {summary['dtype']}; the searches run in float64")
@@ -115,6 +117,19 @@ def random_best(obj, arrays):
     return float(np.max(v[ok]) if obj.sense == "max" else np.min(v[ok]))
 
 
+def job_hash(cfg, args):
+    """What every process's list of runs and their budgets depend on."""
+    import dataclasses
+    import hashlib
+
+    from exjax.config import comparable
+
+    blob = json.dumps([comparable(dataclasses.asdict(cfg)), args.objective, args.method, args.runs, args.seed,
+                       args.budget, args.starts, args.lr, args.pool_fraction, args.full_budget], sort_keys=True,
+                      default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
 def main(argv=None):
     args = parse(argv)
     t_start = time.perf_counter()
@@ -125,9 +140,11 @@ def main(argv=None):
     cfg = load_config(args.config, None, args.gains, base=None if args.config else TWO_RATE)
     baseline = load_baseline(args.baseline, cfg) if args.baseline else None
     output_dir(args, "falsify", f"{args.config.stem if args.config else 'default'}-{'-'.join(args.objective)}")
-    args.proc, args.n_proc = _dist.start(args)
-    _dist.barrier("exjax falsify: --out checked", args.n_proc)  # before any process writes there
     jax.config.update("jax_enable_x64", True)
+    args.proc, args.n_proc = _dist.start(args)
+    # before any process writes there; the name carries what the job list depends on, so
+    # processes started with different arguments stop here with a one-line error
+    _dist.barrier(f"exjax falsify: --out checked for {job_hash(cfg, args)}", args.n_proc)
     from exjax import provenance
 
     args.provenance = provenance.collect("studies.falsify", argv, args.config, args.seed)
@@ -145,10 +162,13 @@ def main(argv=None):
     try:
         search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces)
     except KeyboardInterrupt:  # keep what is finished: the entries done so far are written below
-        if args.n_proc > 1:
-            print(f"[falsify] process {args.proc}: interrupted; its finished runs are in {args.out / 'runs'}",
-                  file=sys.stderr)
-            return 130
+        if args.n_proc > 1:  # the others wait for it in a collective: leave at once, not at shutdown
+            print(f"[falsify] process {args.proc}: interrupted; the other processes stop when JAX's "
+                  "coordination service misses it (its heartbeat, about 100 s); rerun the search",
+                  file=sys.stderr, flush=True)
+            import os
+
+            os._exit(130)
         print(f"[falsify] interrupted: writing the {len(results)} finished entries", file=sys.stderr)
         interrupted = True
     else:
@@ -186,19 +206,21 @@ def _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces,
     from exjax import search
 
     grad_costs = {}
-    for oname in args.objective:
-        obj = fz.OBJECTIVES[oname]
-        grad_cost = None
-        if "gradient" in args.method:
+    if "gradient" in args.method:  # all up front: the processes meet once, before any run
+        for oname in args.objective:
             t0 = time.perf_counter()
             # process 0 measures it and every process counts its budget in it: the runs of
             # P processes spend their budgets as one process would
-            if args.proc == 0:
-                grad_cost = ev.measure_grad_cost(obj)
-            grad_cost = ev.grad_cost = _dist.from_process_0(grad_cost or 0.0, args.n_proc)
-            progress.write(f"[falsify] {oname}: gradient costs {grad_cost:.1f} simulations "
-                           f"({time.perf_counter() - t0:.0f} s to compile and measure)")
-        grad_costs[oname] = grad_cost
+            cost = ev.measure_grad_cost(fz.OBJECTIVES[oname]) if args.proc == 0 else 0.0
+            grad_costs[oname] = _dist.from_process_0(cost, args.n_proc)
+            how = "to compile and measure" if args.proc == 0 else "waiting for process 0's measurement"
+            progress.write(f"[falsify] {oname}: gradient costs {grad_costs[oname]:.1f} simulations "
+                           f"({time.perf_counter() - t0:.0f} s {how})")
+    for oname in args.objective:
+        obj = fz.OBJECTIVES[oname]
+        grad_cost = grad_costs.get(oname)
+        if grad_cost is not None:
+            ev.grad_cost = grad_cost
         for method in args.method:
             runs = []
             for r in range(args.runs):

@@ -214,11 +214,14 @@ def tail_section(s, a, ok, fig_to_img, table):
             lim = [min(th.min(), em.min()), max(th.max(), em.max())]
             ax.plot(lim, lim, "k--", lw=0.8, label="y = x")
             ax.set_title(f"{j}: xi = {g['xi']:+.3f}"), ax.set_xlabel("fitted GEV quantile [deg]")
-            ax.set_ylabel("observed per-sample peak |e| [deg]")
+            b = g.get("block", 1)
+            ax.set_ylabel("observed per-sample peak |e| [deg]" if b == 1 else
+                          f"observed max of {b} samples' peak |e| [deg]")
             ax.legend(fontsize=7)
         fig.tight_layout()
         body += fig_to_img(fig, "GEV QQ plots") + (
-            "<p>A GEV fit of the per-sample peak errors at 1 ms (finite samples) and the level a sample "
+            "<p>A GEV fit of the per-sample peak errors at 1 ms (finite samples; beyond 10^4 samples, of the "
+            "maxima of blocks of consecutive samples, read back per sample) and the level a sample "
             "exceeds with probability 1e-6 under that fit: <b>an estimate, not a guarantee</b>; the interval "
             "resamples the maxima (bootstrap), not the model. xi &lt; 0: a bounded tail. Points off the line "
             "in the QQ plot's top end mean the fit misjudges the tail; the boom's peak is mostly its sampled "

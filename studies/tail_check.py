@@ -10,9 +10,10 @@ Per joint, on the per-sample peak |e| at 1 ms (exjax.stats.gev_tail):
   observed maximum of all N (the level the maximum of N samples reaches with probability
   1 - 1/e = 0.63), and how many of the N exceed that level (about 1 if the fit is right);
 - the maximum of N is itself random, so the check that can fail is its calibration: under
-  the fit, P(max of N <= observed) = F(observed)^N averaged over the bootstrap's fits (near
-  0: the fit overestimates the tail, near 1: it underestimates it), and the 95 %
-  predictive interval of that maximum under the same fits;
+  the fit, and given the n fitted samples, P(max of N <= observed) = F(observed)^(N - n),
+  averaged over the bootstrap's fits (near 0: the fit overestimates the tail, near 1: it
+  underestimates it; uniform if the fit is right), and the 95 % predictive interval of
+  that maximum under the same fits;
 - the 1-in-10^6 level from the first n and from all N.
 """
 from __future__ import annotations
@@ -25,40 +26,42 @@ from studies._cli import JOINTS, CliError, Parser, positive_int, run_cli
 
 
 def compare(peaks_deg, n_fit: int, n_boot: int = 100) -> dict:
-    """{joint: figures} for per-sample peaks (N, 3) in deg, fitting the first ``n_fit``."""
+    """{joint: figures} for per-sample peaks (N, 3) in deg (NaN: failed, left out), fitting
+    the finite ones among the first ``n_fit``."""
     import numpy as np
+    from scipy import stats
 
     from exjax import stats as xs
 
     out = {}
-    n = peaks_deg.shape[0]
     for i, j in enumerate(JOINTS):
-        x = np.asarray(peaks_deg[:, i], float)
-        small = xs.gev_tail(x[:n_fit], period=n, n_boot=n_boot, keep_boot=True)
+        x_all = np.asarray(peaks_deg[:, i], float)
+        first, x = x_all[:n_fit], x_all[np.isfinite(x_all)]
+        first = first[np.isfinite(first)]
+        n, n_first = x.size, first.size  # finite samples, all and in the fitted part
+        small = xs.gev_tail(first, period=n, n_boot=n_boot, keep_boot=True)
         if "level" not in small:
             raise CliError(f"{j}: {small['note']}")
-        small_1e6 = xs.gev_tail(x[:n_fit], period=1e6, n_boot=n_boot)
+        small_1e6 = xs.gev_tail(first, period=1e6, n_boot=n_boot)
         full_1e6 = xs.gev_tail(x, period=1e6, n_boot=n_boot)
-        obs = float(np.nanmax(x))
+        obs, obs_first = float(x.max()), float(first.max())
         lo, hi = small["level_ci"]
-        from scipy import stats
-
-        # the fit's parameters as the bootstrap spreads them: the point fit alone would be
-        # overconfident, for the maximum of N extrapolates N / n times past the data
-        blocks = n / small["block"]  # blocks of the fit in N samples
+        # The maximum of N contains the n fitted samples: given them, P(max of N <= y) =
+        # F(y)^(N - n) for y >= their maximum. The fit's parameters as the bootstrap spreads
+        # them: the point fit alone would be overconfident, for this extrapolates N / n times.
+        rest = (n - n_first) / small["block"]  # blocks of the fit in the samples not fitted
         rng = np.random.default_rng(0)
         pit, draws = [], []
-        for cb, lb, sb in small["boot_params"]:
+        for cb, lb, sb in small.pop("boot_params"):
             g = stats.genextreme(cb, lb, sb)
-            pit.append(np.exp(blocks * g.logcdf(obs)))
-            draws.append(g.ppf(rng.uniform(size=50) ** (1 / blocks)))  # maxima of N under this fit
-        pit = float(np.mean(pit))
+            pit.append(np.exp(rest * g.logcdf(obs)))
+            draws.append(np.maximum(obs_first, g.ppf(rng.uniform(size=50) ** (1 / rest))))
+        pit = float(np.nanmean(pit))
         pred = [float(v) for v in np.nanpercentile(np.concatenate(draws), [2.5, 97.5])]
-        small.pop("boot_params")
         out[j] = dict(
-            fit_samples=n_fit, samples=n, xi_fit=small["xi"], xi_all=full_1e6["xi"],
+            fit_samples=n_first, samples=n, xi_fit=small["xi"], xi_all=full_1e6["xi"],
             fit_level_1_in_N=small["level"], fit_ci_1_in_N=small["level_ci"], observed_max_N=obs,
-            observed_in_ci=bool(lo <= obs <= hi),
+            observed_max_fitted=obs_first, observed_in_ci=bool(lo <= obs <= hi),
             observed_side="inside" if lo <= obs <= hi else ("below" if obs < lo else "above"),
             exceed_fit_level_1_in_N=int(np.sum(x > small["level"])), fit_p_max_below_observed=pit,
             fit_max_N_95=pred,
@@ -81,7 +84,16 @@ def main(argv=None):
 
     if not _store.has_samples(args.run_dir):
         raise CliError(f"{args.run_dir} holds no samples/ (or samples.npz): not a worst_case output folder")
+    if args.out is not None:  # before minutes of fitting, not after
+        try:
+            with open(args.out, "a"):
+                pass
+        except OSError as e:
+            raise CliError(f"--out {args.out}: cannot be written ({e.strerror})") from None
     a = _store.load_samples(args.run_dir)
+    missing = {"finite", "peak_e_sub"} - set(a)
+    if missing:
+        raise CliError(f"{args.run_dir}: no {', '.join(sorted(missing))} per sample (a run before the 1 ms peaks)")
     n = int(a["finite"].shape[0])
     if args.fit_samples * 10 > n:
         raise CliError(f"--fit-samples {args.fit_samples} against {n} samples: fit at most a tenth of the run")

@@ -193,7 +193,10 @@ def resolve_config(args):
 
 
 def config_hash(cfg, args):
-    blob = json.dumps([dataclasses.asdict(cfg), args.seed, args.dtype, args.chunk], sort_keys=True, default=str)
+    from exjax.config import comparable
+
+    blob = json.dumps([comparable(dataclasses.asdict(cfg)), args.seed, args.dtype, args.chunk], sort_keys=True,
+                      default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -365,11 +368,10 @@ def main(argv=None):
     from studies import _store
 
     try:  # one chunk in memory at a time: the merge's memory does not grow with N
-        arrays, stepmax = _store.merge_chunks(sorted(chunk_dir.glob("chunk_*.npz")), out_dir, n)
+        arrays, stepmax = _store.merge_chunks(sorted(chunk_dir.glob("chunk_*.npz")), out_dir, n,
+                                              require=[f"{_store.STEPMAX}{k}" for k in mc.STEP_KEYS])
     except _store.ChunkError as e:
-        raise CliError(str(e)) from None
-    if any(k not in stepmax for k in mc.STEP_KEYS):
-        raise CliError(f"the chunks in {chunk_dir} predate this version (no per-step maxima): rerun without --resume")
+        raise CliError(f"{e}; rerun without --resume" if "older version" in str(e) else str(e)) from None
 
     # worst sample's traces (reproducible from seed and index)
     ok = arrays["finite"]

@@ -61,11 +61,14 @@ def variant_setup(name, cfg):
     cfg_v = dataclasses.replace(cfg, **changes).validate()
     model_fn, sample_fn = ident, ident
     if name == "noise_free":
-        sample_fn = lambda s: dataclasses.replace(s, noise=jnp.zeros_like(s.noise))  # noqa: E731
+        def sample_fn(s):
+            return dataclasses.replace(s, noise=jnp.zeros_like(s.noise))
     elif name == "plant_fade":
-        model_fn = lambda m: dataclasses.replace(m, soil=dataclasses.replace(m.soil, speed_eps=jnp.asarray(0.3)))  # noqa: E731
+        def model_fn(m):
+            return dataclasses.replace(m, soil=dataclasses.replace(m.soil, speed_eps=jnp.asarray(0.3)))
     elif name == "no_soil_ff":
-        model_fn = lambda m: dataclasses.replace(m, ctrl=dataclasses.replace(m.ctrl, kc_nom=jnp.zeros(())))  # noqa: E731
+        def model_fn(m):
+            return dataclasses.replace(m, ctrl=dataclasses.replace(m.ctrl, kc_nom=jnp.zeros(())))
     return cfg_v, model_fn, sample_fn
 
 
@@ -129,34 +132,47 @@ def parse(argv):
     ap.add_argument("--run", type=pathlib.Path, default=None,
                     help="a studies.worst_case output: take its --worst worst bucket samples (its seed)")
     ap.add_argument("--worst", type=positive_int, default=3, help="how many of --run's worst samples")
-    ap.add_argument("--indices", type=int, nargs="+", default=list(DEFAULT_INDICES),
-                    help="sample indices (without --run): the default run's three worst bucket samples")
-    ap.add_argument("--seed", type=int, default=0, help="seed of the samples (without --run)")
+    ap.add_argument("--indices", type=int, nargs="+", default=None,
+                    help=f"sample indices (without --run); default: {' '.join(map(str, DEFAULT_INDICES))}, the "
+                         "default run's three worst bucket samples")
+    ap.add_argument("--seed", type=int, default=None, help="seed of the samples (without --run); default: 0")
     ap.add_argument("--variants", nargs="+", choices=tuple(VARIANTS), default=list(VARIANTS), help="variants to run")
     add_out_options(ap, "zigzag")
     args = ap.parse_args(argv)
+    if args.run is not None and (args.indices is not None or args.seed is not None):
+        raise CliError("--run takes its seed and samples from the run: no --indices or --seed with it")
+    args.indices = list(DEFAULT_INDICES) if args.indices is None else args.indices
+    args.seed = 0 if args.seed is None else args.seed
     if any(i < 0 for i in args.indices):
         raise CliError(f"--indices must be non-negative sample indices, got {args.indices}")
     return args
 
 
-def pick_samples(args):
-    """(seed, indices, source) from --run or --indices."""
+def pick_samples(args, cfg):
+    """(seed, indices, source) from --run (of the same configuration) or --indices."""
     import numpy as np
 
+    from exjax.config import comparable
     from studies import _store
 
     if args.run is None:
         return args.seed, [int(i) for i in args.indices], "given indices"
     try:
         s = json.loads((args.run / "summary.json").read_text())
-    except (FileNotFoundError, json.JSONDecodeError) as e:
+    except (OSError, json.JSONDecodeError) as e:
         raise CliError(f"--run {args.run}: no readable summary.json ({e})") from None
+    if comparable(s.get("config") or {}) != comparable(json.loads(json.dumps(dataclasses.asdict(cfg)))):
+        raise CliError(f"--run {args.run} was run with another configuration than this study's (--config)")
     if not _store.has_samples(args.run):
         raise CliError(f"--run {args.run}: no per-sample results")
     a = _store.load_samples(args.run)
-    score = np.where(np.asarray(a["finite"], bool), np.asarray(a["peak_e_sub"])[:, 2], -np.inf)
-    idx = [int(i) for i in np.argsort(-score)[: args.worst]]
+    if "seed" not in s or not {"finite", "peak_e_sub"} <= set(a):
+        raise CliError(f"--run {args.run}: no seed or no per-sample 1 ms peaks (a run before them)")
+    ok = np.asarray(a["finite"], bool)
+    score = np.where(ok, np.asarray(a["peak_e_sub"])[:, 2], -np.inf)
+    idx = [int(i) for i in np.argsort(-score)[: min(args.worst, int(ok.sum()))]]
+    if not idx:
+        raise CliError(f"--run {args.run}: no finite sample")
     return int(s["seed"]), idx, f"the {len(idx)} worst bucket samples of {args.run}"
 
 
@@ -179,7 +195,7 @@ def main(argv=None):
     cfg = load_config(args.config, None, None, base=None if args.config else TWO_RATE)
     if cfg.structure != "two_rate":
         raise CliError("the zigzag study needs the two-rate structure (the inner loop at 1 ms)")
-    seed, idx, source = pick_samples(args)
+    seed, idx, source = pick_samples(args, cfg)
     out_dir = output_dir(args, "zigzag", args.config.stem if args.config else "default")
     prov = provenance.collect("studies.zigzag", argv, args.config, seed)
     key = jax.random.key(seed)

@@ -1,4 +1,6 @@
 """The closed loop: batching, recompilation, soundness of the sets and of the cost bound."""
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -109,9 +111,27 @@ def test_plant_step_convergence():
 def test_model_and_spec_must_agree(model, spec):
     """A spec whose substep grid or horizon the model was not built for is refused at trace
     time, before anything runs on misaligned plan indices."""
-    import dataclasses
-
     s = jax.tree_util.tree_map(lambda a: a[0], make_batch(model, 1, seed=0))
     for bad in (dataclasses.replace(spec, n_sub=spec.n_sub * 2), dataclasses.replace(spec, n_steps=spec.n_steps + 1)):
         with pytest.raises(ValueError, match="spec"):
             jax.eval_shape(lambda m, x: sim.rollout(m, x, bad), model, s)
+
+
+def test_soil_ff_plan_changes_only_the_cut_and_stays_sound(two_rate, batched_rollout):
+    """soil_ff = plan is wired through the loop: the same torques as the paper's form until
+    the teeth reach the soil, others in it, and the sets stay sound (the structured soil
+    bound allows the estimate any direction)."""
+    from exjax.config import SoilFeedforward
+
+    model, spec = two_rate
+    batch = make_batch(model, 4, seed=5, spec=spec)  # test_two_rate_sound's: its program is reused
+    paper = as_np(batched_rollout(model, batch, spec))
+    plan = as_np(batched_rollout(model, batch, dataclasses.replace(spec, soil_ff=SoilFeedforward.PLAN)))
+    # in the air the smooth depth leaves a vanishing force, so the torques agree to far below 1 N m
+    dry = np.all(paper["depth"] < 1e-4, axis=0) & (np.arange(spec.n_steps) < 8)
+    in_soil = np.all(paper["depth"] > 0.05, axis=0)
+    assert dry.any() and in_soil.any()
+    assert np.max(np.abs(plan["tau"][:, dry] - paper["tau"][:, dry])) < 1.0  # N m
+    assert np.max(np.abs(plan["tau"][:, in_soil] - paper["tau"][:, in_soil])) > 1e3  # N m
+    assert plan["w_in"].all() and plan["contained"].all()
+    assert np.all(plan["cost"] <= plan["cost_bound"] * (1 + 1e-9))

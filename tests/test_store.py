@@ -45,3 +45,18 @@ def test_an_older_folder_with_samples_npz_still_loads(tmp_path):
     np.savez(tmp_path / "samples.npz", max_e=np.ones((2, 3)))
     assert _store.has_samples(tmp_path)
     assert _store.load_samples(tmp_path)["max_e"].shape == (2, 3)
+
+
+def test_a_refused_chunk_leaves_no_folder(tmp_path):
+    """A chunk whose rows do not match its span, or a required array missing, is refused
+    with nothing written."""
+    rng = np.random.default_rng(2)
+    write_chunk(tmp_path, 0, 3, rng)
+    np.savez(tmp_path / "chunk_00000003_00000005.npz", index=np.arange(3, 5), max_e=np.zeros((3, 3)),
+             finite=np.ones(2, bool), stepmax_step_eta=rng.random((1, 5, 3)))  # 3 rows for 2 samples
+    files = sorted(tmp_path.glob("chunk_*.npz"))
+    with pytest.raises(_store.ChunkError, match="shape"):
+        _store.merge_chunks(files, tmp_path, 5)
+    with pytest.raises(_store.ChunkError, match="older version"):
+        _store.merge_chunks(files, tmp_path, 5, require=["stepmax_step_edot"])
+    assert not (tmp_path / "samples").exists() and not (tmp_path / "samples.partial").exists()

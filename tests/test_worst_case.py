@@ -2,7 +2,6 @@
 import html.parser
 import json
 import pathlib
-import time
 
 import numpy as np
 import pytest
@@ -296,7 +295,7 @@ def test_default_out_is_a_new_folder_each_run(four, monkeypatch):
     assert (root / "latest").resolve() == runs[-1].resolve()  # names sort by start time, then -2
 
 
-def test_progress_is_plain_lines_off_a_terminal(capsys):
+def test_progress_is_plain_lines_off_a_terminal(capsys, monkeypatch):
     from studies._cli import Progress
 
     p = Progress(3, "demo", every=0.0)
@@ -305,12 +304,31 @@ def test_progress_is_plain_lines_off_a_terminal(capsys):
     p.close()
     lines = capsys.readouterr().err.strip().splitlines()
     assert lines[-1].startswith("[demo] 3/3 samples") and "\r" not in "".join(lines) and len(lines) == 3
+    import studies._cli as cli
+
+    clock = iter([0.0, 1.0, 2.0])  # start, then the two updates: 1 sample run in 2 s
+    monkeypatch.setattr(cli.time, "perf_counter", lambda: next(clock))
     q = Progress(10, "demo", every=0.0)  # a resumed run: what was kept does not count as speed
     q.update(9, "kept", kept=True)
     assert "nothing run yet" in capsys.readouterr().err
     q.update(1)
-    rate = float(capsys.readouterr().err.split("samples, ")[1].split(" samples/s")[0])
-    assert rate < 9 / (time.perf_counter() - q._t0)
+    assert "2 s per sample" in capsys.readouterr().err  # not (9 + 1) / 2 = 5 samples/s
+
+
+def test_config_hash_keeps_older_runs_resumable():
+    """A key added later, at the value older runs had, leaves the run hash as it was (a run
+    saved before it can still be resumed, merged, used as a baseline); another value does not."""
+    import dataclasses
+    import types
+
+    from exjax.config import LATER_KEYS, comparable, two_rate_config
+
+    args = types.SimpleNamespace(seed=0, dtype="float64", chunk=250)
+    cfg = two_rate_config()
+    old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in LATER_KEYS}
+    assert comparable(dataclasses.asdict(cfg)) == old
+    assert worst_case.config_hash(cfg, args) == worst_case.config_hash(cfg, args)
+    assert worst_case.config_hash(dataclasses.replace(cfg, soil_ff="plan"), args) != worst_case.config_hash(cfg, args)
 
 
 @pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
