@@ -122,12 +122,12 @@ def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     """
     a, s, c = _min_max_terms(verts, g_vec, p, r)
 
-    def active(x, pick):
-        """(E(x), s of the active line continuing to the right (min) or left (max))."""
+    def active(x, right: bool):
+        """(E(x), s of the active line continuing to the right (the smallest s) or left)."""
         val = c - 2 * s * x
         m = jnp.max(val)
         on = val >= m
-        return m, (jnp.min(jnp.where(on, s, jnp.inf)) if pick == "min" else jnp.max(jnp.where(on, s, -jnp.inf)))
+        return m, (jnp.min(jnp.where(on, s, jnp.inf)) if right else jnp.max(jnp.where(on, s, -jnp.inf)))
 
     lo = jnp.clip(jnp.min(s) / a, -limit, limit)
     hi = jnp.clip(jnp.max(s) / a, -limit, limit)
@@ -135,7 +135,7 @@ def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     def body(_, lohi):
         lo, hi = lohi
         mid = 0.5 * (lo + hi)
-        right = a * mid > active(mid, "max")[1]  # every subgradient at mid is positive
+        right = a * mid > active(mid, False)[1]  # every subgradient at mid is positive
         return jnp.where(right, lo, mid), jnp.where(right, mid, hi)
 
     lo, hi = jax.lax.fori_loop(0, iters, body, (lo, hi))
@@ -145,8 +145,8 @@ def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     # (implicit differentiation of the optimality condition; the bisection's own
     # iterates carry none). c of an active line at x is E(x) + 2 s x.
     lo, hi = jax.lax.stop_gradient(lo), jax.lax.stop_gradient(hi)
-    e_lo, s_lo = active(lo, "min")
-    e_hi, s_hi = active(hi, "max")
+    e_lo, s_lo = active(lo, True)
+    e_hi, s_hi = active(hi, False)
     ds = s_hi - s_lo
     kink = (e_hi + 2 * s_hi * hi - e_lo - 2 * s_lo * lo) / (2 * jnp.where(ds != 0, ds, 1.0))
     da = jnp.where(ds == 0, s_hi / a, kink)
