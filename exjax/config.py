@@ -286,6 +286,13 @@ def comparable(d: dict) -> dict:
     return {k: v for k, v in d.items() if not (k in LATER_KEYS and v == LATER_KEYS[k])}
 
 
+def same_as_saved(saved: dict | None, cfg: "Config") -> bool:
+    """Whether a configuration saved in a summary.json (JSON types) is ``cfg``."""
+    import json
+
+    return comparable(saved or {}) == comparable(json.loads(json.dumps(dataclasses.asdict(cfg))))
+
+
 def two_rate_config(**changes) -> Config:
     """Config of the two-rate structure with its documented defaults (TWO_RATE)."""
     return dataclasses.replace(Config(**TWO_RATE), **changes).validate()

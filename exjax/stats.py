@@ -60,22 +60,27 @@ def gev_tail(maxima, period: float = 1e6, n_boot: int = 100, conf: float = 0.95,
     observed, n_finite = float(x.max()), int(x.size)
     x = block_maxima(x, block)
     c, loc, scale = stats.genextreme.fit(x)
-    q = (1.0 - 1.0 / period) ** block  # the block maximum's quantile of the per-sample level
-    level = float(stats.genextreme.ppf(q, c, loc, scale))
     rng = np.random.default_rng(seed)
-    boot, params = [], []
-    for _ in range(n_boot):
-        cb, lb, sb = stats.genextreme.fit(rng.choice(x, x.size), c, loc=loc, scale=scale)
-        boot.append(stats.genextreme.ppf(q, cb, lb, sb))
-        params.append([float(cb), float(lb), float(sb)])
-    boot = np.asarray(boot, float)
+    params = [[float(v) for v in stats.genextreme.fit(rng.choice(x, x.size), c, loc=loc, scale=scale)]
+              for _ in range(n_boot)]
+    fit = dict(samples=n_finite, block=int(block), fitted_maxima=int(x.size), c=float(c), xi=float(-c),
+               loc=float(loc), scale=float(scale), boot_params=params)
+    fit.update(level_at(fit, period, conf), observed_max=observed,
+               note=f"estimate from a fitted GEV, not a guarantee: the level exceeded once in {period:g} samples")
+    if not keep_boot:
+        fit.pop("boot_params")
+    return fit
+
+
+def level_at(fit: dict, period: float, conf: float = 0.95) -> dict:
+    """The 1-in-``period`` per-sample level of a ``gev_tail(..., keep_boot=True)`` fit and
+    its percentile interval over the fit's bootstrap refits (another period, no refit)."""
+    q = (1.0 - 1.0 / period) ** fit["block"]  # the block maximum's quantile of the per-sample level
+    level = float(stats.genextreme.ppf(q, fit["c"], fit["loc"], fit["scale"]))
+    boot = np.asarray([stats.genextreme.ppf(q, *p) for p in fit["boot_params"]], float)
     boot = boot[np.isfinite(boot)]
     lo, hi = (np.percentile(boot, [50 * (1 - conf), 50 * (1 + conf)]) if boot.size else (np.nan, np.nan))
-    return dict(samples=n_finite, block=int(block), fitted_maxima=int(x.size), c=float(c), xi=float(-c),
-                loc=float(loc), scale=float(scale), period=period, level=level, level_ci=[float(lo), float(hi)],
-                ci_conf=conf, bootstrap=int(boot.size), observed_max=observed,
-                note=f"estimate from a fitted GEV, not a guarantee: the level exceeded once in {period:g} samples",
-                **(dict(boot_params=params) if keep_boot else {}))
+    return dict(period=period, level=level, level_ci=[float(lo), float(hi)], ci_conf=conf, bootstrap=int(boot.size))
 
 
 def qq_points(maxima, fit: dict):

@@ -84,8 +84,6 @@ def parse(argv):
 
 def load_baseline(path: pathlib.Path, cfg):
     """Per-sample reductions of a worst_case run of the same configuration."""
-    import dataclasses
-
     try:
         summary = json.loads((path / "summary.json").read_text())
         arrays = _store.load_samples(path)
@@ -93,9 +91,9 @@ def load_baseline(path: pathlib.Path, cfg):
         raise CliError(f"--baseline {path}: missing {pathlib.Path(e.filename).name}") from None
     except (json.JSONDecodeError, ValueError, OSError) as e:
         raise CliError(f"--baseline {path}: unreadable ({e})") from None
-    from exjax.config import comparable
+    from exjax.config import same_as_saved
 
-    if comparable(summary.get("config") or {}) != comparable(json.loads(json.dumps(dataclasses.asdict(cfg)))):
+    if not same_as_saved(summary.get("config"), cfg):
         raise CliError(f"--baseline {path} was run with another configuration")
     if summary.get("dtype", "float64") != "float64":
         raise CliError(f"--baseline {path} ran in {summary['dtype']}; the searches run in float64")

@@ -216,7 +216,7 @@ def tail_section(s, a, ok, fig_to_img, table):
             ax.set_title(f"{j}: xi = {g['xi']:+.3f}"), ax.set_xlabel("fitted GEV quantile [deg]")
             b = g.get("block", 1)
             ax.set_ylabel("observed per-sample peak |e| [deg]" if b == 1 else
-                          f"observed max of {b} samples' peak |e| [deg]")
+                          f"max of {b} samples' peak |e| [deg]")
             ax.legend(fontsize=7)
         fig.tight_layout()
         body += fig_to_img(fig, "GEV QQ plots") + (

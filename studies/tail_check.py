@@ -42,7 +42,7 @@ def compare(peaks_deg, n_fit: int, n_boot: int = 100) -> dict:
         small = xs.gev_tail(first, period=n, n_boot=n_boot, keep_boot=True)
         if "level" not in small:
             raise CliError(f"{j}: {small['note']}")
-        small_1e6 = xs.gev_tail(first, period=1e6, n_boot=n_boot)
+        small_1e6 = xs.level_at(small, 1e6)  # the same fit and refits, another period
         full_1e6 = xs.gev_tail(x, period=1e6, n_boot=n_boot)
         obs, obs_first = float(x.max()), float(first.max())
         lo, hi = small["level_ci"]
@@ -52,7 +52,7 @@ def compare(peaks_deg, n_fit: int, n_boot: int = 100) -> dict:
         rest = (n - n_first) / small["block"]  # blocks of the fit in the samples not fitted
         rng = np.random.default_rng(0)
         pit, draws = [], []
-        for cb, lb, sb in small.pop("boot_params"):
+        for cb, lb, sb in small["boot_params"]:
             g = stats.genextreme(cb, lb, sb)
             pit.append(np.exp(rest * g.logcdf(obs)))
             draws.append(np.maximum(obs_first, g.ppf(rng.uniform(size=50) ** (1 / rest))))

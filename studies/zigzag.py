@@ -51,24 +51,35 @@ CUT_M = 0.01  # "in the soil": the true tip deeper than 1 cm at the control step
 MAX_FLIPS = 3  # at most this many sign changes of the bucket error in the cut: no zigzag
 
 
-def variant_setup(name, cfg):
-    """(config, model transform, sample transform) of one variant."""
+def _same(x):
+    return x
+
+
+def _zero_noise(s):
     import jax.numpy as jnp
 
-    ident = lambda x: x  # noqa: E731
+    return dataclasses.replace(s, noise=jnp.zeros_like(s.noise))
+
+
+def _plant_fade(m):
+    import jax.numpy as jnp
+
+    return dataclasses.replace(m, soil=dataclasses.replace(m.soil, speed_eps=jnp.asarray(0.3)))
+
+
+def _no_soil_ff(m):
+    import jax.numpy as jnp
+
+    return dataclasses.replace(m, ctrl=dataclasses.replace(m.ctrl, kc_nom=jnp.zeros(())))
+
+
+def variant_setup(name, cfg):
+    """(config, model transform, sample transform) of one variant."""
     changes = dict(no_delta_a=dict(controller="ctc"), comp_fade=dict(comp_speed_eps=0.3),
                    soil_ff_plan=dict(soil_ff="plan"), inner_2ms=dict(n_sub=cfg.n_sub // 2)).get(name, {})
     cfg_v = dataclasses.replace(cfg, **changes).validate()
-    model_fn, sample_fn = ident, ident
-    if name == "noise_free":
-        def sample_fn(s):
-            return dataclasses.replace(s, noise=jnp.zeros_like(s.noise))
-    elif name == "plant_fade":
-        def model_fn(m):
-            return dataclasses.replace(m, soil=dataclasses.replace(m.soil, speed_eps=jnp.asarray(0.3)))
-    elif name == "no_soil_ff":
-        def model_fn(m):
-            return dataclasses.replace(m, ctrl=dataclasses.replace(m.ctrl, kc_nom=jnp.zeros(())))
+    model_fn = dict(plant_fade=_plant_fade, no_soil_ff=_no_soil_ff).get(name, _same)
+    sample_fn = _zero_noise if name == "noise_free" else _same
     return cfg_v, model_fn, sample_fn
 
 
@@ -152,7 +163,7 @@ def pick_samples(args, cfg):
     """(seed, indices, source) from --run (of the same configuration) or --indices."""
     import numpy as np
 
-    from exjax.config import comparable
+    from exjax.config import same_as_saved
     from studies import _store
 
     if args.run is None:
@@ -161,7 +172,7 @@ def pick_samples(args, cfg):
         s = json.loads((args.run / "summary.json").read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise CliError(f"--run {args.run}: no readable summary.json ({e})") from None
-    if comparable(s.get("config") or {}) != comparable(json.loads(json.dumps(dataclasses.asdict(cfg)))):
+    if not same_as_saved(s.get("config"), cfg):
         raise CliError(f"--run {args.run} was run with another configuration than this study's (--config)")
     if not _store.has_samples(args.run):
         raise CliError(f"--run {args.run}: no per-sample results")
