@@ -96,6 +96,14 @@ OBJECTIVES = {
     # the mismatch- and initial-error-driven parts may add to it, so > 1 is no violation)
     "observer": Objective("observer", "ratio", "max", lambda r: jnp.max(r["max_observer_ratio"], axis=-1),
                           lambda o: smooth_max(o.observer_ratio, 0.005)),
+    # the tightness profiles (issue 11): the ratios are medians over control steps of a bound
+    # over the worst found at that step, so one realisation that pushes |eta| toward its
+    # bound, or the true |e_dot| up, at every step at once lowers them most (a mean of logs:
+    # every step counts, none dominates)
+    "eta_profile": Objective("eta_profile", "mean log ratio", "max", lambda r: r["mean_log_eta_ratio"],
+                             lambda o: jnp.mean(jnp.log(o.eta_ratio + 1e-6))),
+    "edot_profile": Objective("edot_profile", "mean log rad/s", "max", lambda r: r["mean_log_edot"],
+                              lambda o: jnp.mean(jnp.log(jnp.abs(o.e_dot[1:]) + 1e-4))),
 }
 TRACKING = ("boom", "stick", "bucket", "digging")
 METHODS = ("gradient", "cmaes", "random")

@@ -67,6 +67,7 @@ def reduce_rollout(out):
     premise = premise & (jnp.cumprod(out.noise_in, axis=-1) > 0)
     cost_bad = out.cost > out.cost_bound * (1 + 1e-9) + 1e-15
     e = jnp.abs(out.e)
+    e_dot_abs = jnp.abs(out.e_dot)
     ratio = out.cost / out.cost_bound
     return dict(
         finite=finite,
@@ -115,6 +116,9 @@ def reduce_rollout(out):
         max_tube_ratio_after=jnp.max(out.tube_ratio[..., 1:, :, :], axis=-3),  # from t = Ts on
         da_violations=jnp.sum(~out.da_in, axis=(-2, -1)),
         median_cost_ratio=jnp.nanmedian(ratio, axis=(-2, -1)),
+        # the tightness-profile objectives (exjax.falsify): every step and joint at once
+        mean_log_eta_ratio=jnp.mean(jnp.log(out.eta_ratio + 1e-6), axis=(-2, -1)),
+        mean_log_edot=jnp.mean(jnp.log(e_dot_abs[..., 1:, :] + 1e-4), axis=(-2, -1)),
         # per control step (n, 3), float32: what the tightness ratios compare across samples
         step_eta=out.eta_peak.astype(jnp.float32),  # the period's largest |eta|
         step_edot=jnp.abs(out.e_dot).astype(jnp.float32),  # true |e_dot| at the step

@@ -12,18 +12,51 @@ import numpy as np
 from studies.summary import assumption_masks, broken_assumptions, describe_broken, intersample_counts, tightness
 
 
+def search_objectives(model, cfg, spec, seed_key, arrays, k, objectives, budget):
+    """K realisations searched for each objective (each from the K worst random samples of
+    that objective, within ``budget``), pooled: (reductions, realisations, facts), the facts
+    summed over the objectives with each one's own under ``per_objective``."""
+    import jax
+
+    from exjax import search
+
+    reds, bests, per = [], [], {}
+    for o in objectives:
+        t0 = time.perf_counter()
+        red, best, f = search.adversarial_from(model, cfg, spec, seed_key, arrays, k, o, budget)
+        f["wall_s"] = time.perf_counter() - t0
+        reds.append(red), bests.append(best)
+        per[o] = f
+        print(f"[worst_case] adversarial {o}: {f['k']} realisations, {f['sims_used']:.0f} simulation-equivalents "
+              f"({f['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    red = {key: np.concatenate([r[key] for r in reds]) for key in reds[0]}
+    best = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *bests)
+    first = per[objectives[0]]
+    facts = dict(objective=", ".join(objectives), objectives=list(objectives), k=sum(f["k"] for f in per.values()),
+                 k_per_objective=k, budget=budget, sims_used=sum(f["sims_used"] for f in per.values()),
+                 grad_cost_sims=max(f["grad_cost_sims"] for f in per.values()),
+                 start_indices=[i for f in per.values() for i in f["start_indices"]],
+                 steps=min(f["steps"] for f in per.values()), starts_searched=first["starts_searched"],
+                 per_objective=per)
+    warn = [f"{o}: {f['warning']}" for o, f in per.items() if "warning" in f]
+    if warn:
+        facts["warning"] = "; ".join(warn)
+    return red, best, facts
+
+
 def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, out_dir):
-    """Run the search and update ``summary`` in place (its verdict included)."""
+    """Run the search (``args.adversarial_objective``: one or several) and update ``summary``
+    in place (its verdict included)."""
     from exjax import falsify as fz
     from exjax import montecarlo as mc
-    from exjax import search
     from studies.worst_case import fmt
 
     t_adv = time.perf_counter()
-    print(f"[worst_case] adversarial search: {args.adversarial} starts on {args.adversarial_objective}, "
-          f"{args.adversarial_budget} simulation-equivalents", file=sys.stderr, flush=True)
-    red, best, facts = search.adversarial_from(model, cfg, spec, seed_key, arrays, args.adversarial,
-                                               args.adversarial_objective, args.adversarial_budget)
+    objectives = list(args.adversarial_objective)
+    print(f"[worst_case] adversarial search: {args.adversarial} starts on each of {', '.join(objectives)}, "
+          f"{args.adversarial_budget} simulation-equivalents each", file=sys.stderr, flush=True)
+    red, best, facts = search_objectives(model, cfg, spec, seed_key, arrays, args.adversarial, objectives,
+                                         args.adversarial_budget)
     np.savez(out_dir / "adversarial.npz", **red)
     np.savez(out_dir / "adversarial_realisations.npz", **{f: np.asarray(getattr(best, f)) for f in fz.FIELDS})
     facts.update(
@@ -46,12 +79,13 @@ def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, 
         facts["assumptions"], broken, bad = searched_masks(red, best, cfg)
         facts["violating_with_premises_held"] = int((bad & ~broken).sum())
         facts["violating_with_a_premise_broken"] = int((bad & broken).sum())
-        adversarial_verdict(summary, facts, broken, bad, args.adversarial)
+        adversarial_verdict(summary, facts, broken, bad, facts["k"])
     if "warning" in facts:
         print(f"[worst_case] warning: {facts['warning']}", file=sys.stderr, flush=True)
-    o = args.adversarial_objective
-    print(f"[worst_case] adversarial worst {o}: {fmt(facts['worst'][o])} against the random "
-          f"{fmt(summary['objectives_random'][o])} ({facts['wall_s']:.0f} s)", file=sys.stderr, flush=True)
+    for o in objectives:
+        print(f"[worst_case] adversarial worst {o}: {fmt(facts['worst'][o])} against the random "
+              f"{fmt(summary['objectives_random'][o])}", file=sys.stderr, flush=True)
+    print(f"[worst_case] adversarial search done ({facts['wall_s']:.0f} s)", file=sys.stderr, flush=True)
 
 
 def searched_masks(red, best, cfg):

@@ -37,7 +37,8 @@ def objectives_table(s):
     if adv is not None:
         head += [f"worst of {adv['k']} adversarial", "adversarial / random"]
         text += (f"<p>The {adv['k']} adversarial realisations were searched by gradient ascent on "
-                 f"<b>{adv['objective']}</b> from the {adv['k']} worst random samples ({adv['sims_used']:.0f} "
+                 f"<b>{adv['objective']}</b> from the {adv.get('k_per_objective', adv['k'])} worst random samples "
+                 f"of {'each' if len(adv.get('objectives', [0])) > 1 else 'it'} ({adv['sims_used']:.0f} "
                  f"simulation-equivalents, a gradient counting {adv['grad_cost_sims']:.1f}). They are not "
                  f"independent draws: the scenario epsilon below covers the random samples only. Among them: "
                  f"{adv['containment_violations']} containment, {adv['cost_violations']} cost and "

@@ -261,7 +261,9 @@ OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", 
                       cost="largest realised cost over its bound (above 1: violated)",
                       tube="largest |e| or |e_dot| over the a-priori tube after 0.1 s (above 1: violated)",
                       premise="largest realised value over its stated premise (above 1: premise broken)",
-                      observer="inner observer's |Kp eps0 + Kv eps1| over its noise-only bound (1-1.3 s)")
+                      observer="inner observer's |Kp eps0 + Kv eps1| over its noise-only bound (1-1.3 s)",
+                      eta_profile="mean over steps and joints of log(|eta| over its bound)",
+                      edot_profile="mean over steps and joints of log(true |e_dot| [rad/s])")
 
 
 def objective_na(k, s):
@@ -273,7 +275,7 @@ def objective_na(k, s):
         return "n/a (no inner observer)"
     if k == "premise" and (cfg["eta_method"] not in ("derived", "structured") or cfg["controller"] == "pd"):
         return f"n/a (the {cfg['eta_method']} Omega_eta states no such premises)"
-    if k in ("containment", "eta", "cost") and cfg["controller"] == "pd":
+    if k in ("containment", "eta", "cost", "eta_profile") and cfg["controller"] == "pd":
         return "n/a (pd: no sets)"
     return None
 

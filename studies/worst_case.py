@@ -66,11 +66,12 @@ def parse(argv):
     ap.add_argument("--adversarial", type=nonneg_int, default=0, metavar="K",
                     help="append K realisations searched by gradient ascent from the K worst random samples "
                          "(exjax.falsify), reported apart from the random ones")
-    ap.add_argument("--adversarial-objective", default="bucket",
-                    choices=OBJ_NAMES,
-                    help="what the adversarial search maximises (containment: minimises the margin)")
+    ap.add_argument("--adversarial-objective", nargs="+", default=["bucket"], choices=OBJ_NAMES, metavar="OBJ",
+                    help="what the adversarial search maximises (containment: minimises the margin); several: K "
+                         "searched realisations for each, pooled (eta_profile and edot_profile push every control "
+                         f"step at once, for the tightness ratios); one of {', '.join(OBJ_NAMES)}")
     ap.add_argument("--adversarial-budget", type=positive_int, default=2000,
-                    help="simulation-equivalents for the whole adversarial search")
+                    help="simulation-equivalents for the search of each objective")
     ap.add_argument("--shard", type=shard_spec, default=None, metavar="I/P",
                     help="run only shard I of P (the chunks ci with ci %% P == I) and stop; "
                          "python -m studies.merge makes the summary and report of all P")
@@ -152,8 +153,10 @@ def main(argv=None):
     from exjax import simulate as sim
 
     cfg = resolve_config(args)
-    if args.adversarial and cfg.controller == "pd" and args.adversarial_objective in ("containment", "cost"):
-        raise CliError("the pd controller has no information sets: no containment or cost objective to search")
+    if args.adversarial and cfg.controller == "pd" and {"containment", "cost", "eta_profile"} & set(
+            args.adversarial_objective):
+        raise CliError("the pd controller has no information sets: no containment, cost or eta_profile objective "
+                       "to search")
     out_dir = output_dir(args, "worst_case", run_tag(args, cfg))
     proc, n_proc = _dist.start(args)
     # every process has checked --out above; only then does process 0 clear it

@@ -85,8 +85,15 @@ def test_objective_gradients_match_finite_differences(short):
         assert np.isfinite(float(ad[i])), k
         np.testing.assert_allclose(float(ad[i]), float(fd[i]), rtol=2e-3, atol=1e-6 * (1 + abs(float(fd[i]))),
                                    err_msg=k)
-    assert np.all(np.abs(np.asarray(ad)[[names.index(k) for k in ("bucket", "containment", "eta", "observer")]])
+    assert np.all(np.abs(np.asarray(ad)[[names.index(k) for k in ("bucket", "containment", "eta", "observer",
+                                                                   "eta_profile", "edot_profile")]])
                   > 0), "the objectives must depend on the realisation"
+    # the profile objectives' surrogates are their exact values (a mean of logs is smooth)
+    out = jax.jit(lambda v: sim.rollout(model, fz.from_unit(mid, half, v), spec))(u)
+    red = mc.reduce_rollout(out)
+    for k in ("eta_profile", "edot_profile"):
+        np.testing.assert_allclose(float(fz.OBJECTIVES[k].exact(red)), float(fz.OBJECTIVES[k].smooth(out)),
+                                   rtol=1e-12, err_msg=k)
 
 
 class _Recording(fz.Evaluator):

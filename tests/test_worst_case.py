@@ -221,11 +221,17 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
     assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
     adv = tmp_path / "adv"
     assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--config", LITERAL, "--adversarial", 2,
-                "--adversarial-budget", 300]) == 0
+                "--adversarial-budget", 300, "--adversarial-objective", "bucket", "edot_profile"]) == 0
     sa = json.loads((adv / "summary.json").read_text())
-    assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
+    # two realisations searched for each objective, pooled
+    assert sa["adversarial"]["k"] == 4 and "random samples only" in sa["adversarial"]["note"]
+    assert sa["adversarial"]["objectives"] == ["bucket", "edot_profile"]
     assert sa["adversarial"]["steps"] >= 1 and "warning" not in sa["adversarial"]  # really searched
-    assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (2, 3)
+    assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (4, 3)
+    per = sa["adversarial"]["per_objective"]
+    assert sa["adversarial"]["sims_used"] == pytest.approx(sum(f["sims_used"] for f in per.values()))
+    # each search improved on (or kept) its own start: the worst found is at least the random worst
+    assert sa["adversarial"]["worst"]["edot_profile"] >= sa["objectives_random"]["edot_profile"] - 1e-12
     assert "adversarial" in (adv / "report.html").read_text()
 
 
