@@ -573,3 +573,26 @@ def test_adversarial_verdict_names_what_broke():
     assert s["verdict"].startswith("guarantee not claimed: random premises; adversarial search: 1 of 2")
     s = run([False, False], [False, False])
     assert s["verdict"] == "guarantee held: ..." and s["guarantee_held"]
+
+
+def test_premise_floor_reads_the_worst_premises_and_refuses_other_runs(four, tmp_path, capsys):
+    """The floor's premises are the largest realised values over random and searched
+    realisations, failed samples left out; a run of another method, or no run, is a one-line
+    error before any model is built."""
+    from studies import premise_floor
+
+    deg = np.pi / 180
+    a = dict(finite=np.array([1, 1, 0]), max_observer_err=np.array([[[1, 2, 3], [10, 20, 30]],
+                                                                     [[2, 1, 1], [5, 40, 10]],
+                                                                     [[9, 9, 9], [99, 99, 99]]]) * deg,
+             peak_accel=np.array([[1.0, 5, 3], [2, 1, 1], [50, 50, 50]]), max_payload_err=np.array([10.0, 30, 900]))
+    b = dict(finite=np.array([1]), max_observer_err=np.array([[[0.5, 0.5, 4], [1, 1, 1]]]) * deg,
+             peak_accel=np.array([[0.0, 0, 7]]), max_payload_err=np.array([40.0]))
+    w = premise_floor.realised_premises([a, b])
+    assert w["observer_angle_bound_deg"] == pytest.approx((2, 2, 4))
+    assert w["observer_rate_bound_deg"] == pytest.approx((10, 40, 30))
+    assert w["accel_bound"] == pytest.approx((2, 5, 7)) and w["payload_error"] == pytest.approx(40)
+    assert run_cli(premise_floor.main, [str(four)]) == 2  # the literal run: no structured Omega_eta
+    assert run_cli(premise_floor.main, [str(tmp_path)]) == 2  # no summary.json
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(e.startswith("error: ") for e in err)
