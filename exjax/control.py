@@ -197,8 +197,10 @@ def pd_torque(arm_nom: Arm, q_meas, e, e_dot, kp_t, kd_t, payload_nom):
 
 
 def correction_minmax(verts, gam, p, r, limit):
-    """The paper's delta_a (17) per joint and the guaranteed cost bound it attains."""
-    return jax.vmap(min_max_correction, (0, 0, 0, 0, None, None))(verts, gam, p, r, 24, limit)
+    """The paper's delta_a (17) per joint, inside +- limit (a scalar or per joint), and the
+    guaranteed cost bound it attains."""
+    limit = jnp.broadcast_to(limit, (verts.shape[0],))
+    return jax.vmap(min_max_correction, (0, 0, 0, 0, None, 0))(verts, gam, p, r, 24, limit)
 
 
 def correction_none(verts, gam, p, r, limit):

@@ -88,7 +88,10 @@ class SetController:
         feedback, c0 = _feedback(model, spec, post, k)
         h0 = est.predict(tmpl, post.h, model.est.phi, c0, model.est.w_support[k])
         verts = jax.vmap(sets.vertices, (None, 0))(tmpl, h0)
-        da, bound_x = self.correction(verts, model.est.gam, p, g.r, model.ctrl.da_limit)
+        # |delta_a| held inside the bound the a-priori tube rests on (inf where none), so that
+        # the tube needs no premise on it; the cost bound is the exact max at the applied da
+        limit = jnp.minimum(model.ctrl.da_limit, model.bounds.da_bound[k])
+        da, bound_x = self.correction(verts, model.est.gam, p, g.r, limit)
         acc = model.ref.qdd[i0] + feedback + da
         tau0 = _ctc(model, spec, i0, model.ref.q[i0] - post.x_hat[:, 0], model.ref.qd[i0] - post.x_hat[:, 1],
                     acc, model.ref.payload[i0])

@@ -80,7 +80,8 @@ def checked_premises(cfg, model, has_tube):
         a1 = ", ".join(f"{v:g}" for v in cfg.observer_rate_bound_deg)
         out.append(f"the inner observer's error within ({a0}) deg and ({a1}) deg/s (every 1 ms substep)")
     if has_tube:
-        out.append("|e| and |e_dot| inside the a-priori tube and |delta_a| inside its bound (every 1 ms substep)")
+        out.append("|e| and |e_dot| inside the a-priori tube (every 1 ms substep); |delta_a| inside the bound the tube "
+                   "rests on (held there by the controller since session 11: this check cannot fail)")
     if has_torque_limits(cfg):
         lim = ", ".join(f"{v / 1e3:g}" for v in cfg.torque_limit)
         exc = ", ".join(f"{v / 1e3:g}" for v in cfg.torque_excess_bound)

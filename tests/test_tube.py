@@ -54,6 +54,25 @@ def test_recursion_is_the_loops_and_tube_holds(two_rate_diag, batched_rollout):
     assert out["da_in"].all() and np.all(out["tube_ratio"] <= 1)
 
 
+def test_delta_a_is_held_inside_the_bound_the_tube_rests_on(two_rate_diag, batched_rollout):
+    """The controller clips delta_a at the tube's bound (so the tube needs no premise on it),
+    and the guaranteed cost stays an upper bound at the clipped value: with the bound made
+    small enough to bite, |delta_a| reaches it and never passes it, and no cost is above
+    its bound."""
+    from exjax.params import replace
+
+    cfg, model, spec = two_rate_diag
+    batch = make_batch(model, 1, seed=3, spec=spec)
+    free = sim.as_arrays(batched_rollout(model, batch, spec))
+    cap = 0.3 * float(np.abs(free["delta_a"]).max())
+    tight = replace(model, bounds=replace(model.bounds, da_bound=np.full_like(np.asarray(model.bounds.da_bound), cap)))
+    out = sim.as_arrays(batched_rollout(tight, batch, spec))
+    da = np.abs(out["delta_a"])
+    assert da.max() <= cap * (1 + 1e-12) and np.isclose(da.max(), cap, rtol=1e-6)  # the bisection: 2^-24
+    assert out["da_in"].all() and np.all(out["cost"] <= out["cost_bound"] * (1 + 1e-9) + 1e-15)
+    assert out["contained"].all()
+
+
 def test_l1_bound_attained_by_sign_matched_mismatch():
     """The tube's mismatch term at an instant is the l1 sum of its taps; a mismatch constant
     within each substep with the sign of the tap reaches it (to the two components' sign
