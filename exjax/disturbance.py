@@ -25,8 +25,7 @@ from exjax.params import Arm, Soil, replace
 def window_max(x, w: int):
     """Max over the +- w neighbours along axis 0 (booleans: any), as the input's array type."""
     xp = jnp if isinstance(x, jax.Array) else np
-    n = x.shape[0]
-    return xp.stack([x[max(0, k - w): k + w + 1].max(0) for k in range(n)])
+    return xp.stack([x[max(0, k - w): k + w + 1].max(0) for k in range(x.shape[0])])
 
 
 def controller_soil(soil: Soil, cfg: Config) -> Soil:
@@ -41,8 +40,7 @@ def eta_corner_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
     desired state with the parameter corners, the controller at the desired state with
     nominal parameters. Single-rate holds the period's first torque over the period
     (the variation of the loop within one sample); two-rate recomputes it each substep.
-    Returns (n_steps, n_sub, 4, 3).
-    """
+    Returns (n_steps, n_sub, 4, 3)."""
     q, qd, qdd, m_nom = model_parts
     two_rate = cfg.structure == "two_rate"
     kc_nom, rho_nom = jnp.mean(soil.kc_range), jnp.mean(soil.rho_range)
@@ -93,13 +91,18 @@ def eta_envelope_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
     return jax.vmap(env)(q[: n * ns], m_max[: n * ns]).reshape(n, ns, 3)
 
 
+def payload_grid(m_nom, cfg: Config):
+    """(5,) the payloads the |D^-1| bounds are maximised over: 0 to payload_factor x the
+    plan's heaviest at rho's maximum (the cap the loop checks)."""
+    return jnp.linspace(0.0, 1.0, 5) * (jnp.max(m_nom) * cfg.rho_range[1] / (0.5 * sum(cfg.rho_range))
+                                        * cfg.payload_factor)
+
+
 def dinv_bound(arm: Arm, q, m_nom, cfg: Config):
     """(n_steps, 3, 3) elementwise bound of |D^-1| per period along the plan: the max
     over the period and +- eta_window periods, and over payloads from 0 to
     payload_factor x the plan's (rho at its maximum)."""
-    n, ns = cfg.n_steps, cfg.n_sub
-    m_max = jnp.max(m_nom) * cfg.rho_range[1] / (0.5 * (cfg.rho_range[0] + cfg.rho_range[1])) * cfg.payload_factor
-    grid = jnp.linspace(0.0, 1.0, 5) * m_max
+    n, ns, grid = cfg.n_steps, cfg.n_sub, payload_grid(m_nom, cfg)
     vals = jax.vmap(lambda qi: jnp.max(jax.vmap(lambda mm: jnp.abs(jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm))))(grid),
                                        axis=0))(q[: n * ns])
     return window_max(vals.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window)
@@ -153,8 +156,7 @@ def eta_bounds(corner_vals, cfg: Config, envelope=None):
     v = np.asarray(corner_vals)
     lo, hi = v.min(axis=(1, 2)), v.max(axis=(1, 2))
     w = cfg.eta_window
-    lo_w, hi_w = -window_max(-lo, w), window_max(hi, w)
-    lo_w, hi_w = np.minimum(lo_w, 0.0), np.maximum(hi_w, 0.0)
+    lo_w, hi_w = np.minimum(-window_max(-lo, w), 0.0), np.maximum(window_max(hi, w), 0.0)
     if envelope is not None:
         e_w = window_max(np.asarray(envelope).max(axis=1), w)
         lo_w, hi_w = lo_w - e_w, hi_w + e_w
@@ -214,8 +216,7 @@ def premise_limits(arm: Arm, soil: Soil, q, m_nom, cfg: Config):
                                         np.asarray(soil.depth_smoothing)))
     out = dict(depth_bound=window_max(h.reshape(n, ns).max(axis=1), cfg.eta_window), payload_cap=inf["payload_cap"])
     if cfg.eta_method in ("derived", "structured"):
-        rho_nom = 0.5 * (cfg.rho_range[0] + cfg.rho_range[1])
-        out["payload_cap"] = np.asarray(float(np.max(m_nom)) * cfg.rho_range[1] / rho_nom * cfg.payload_factor)
+        out["payload_cap"] = np.asarray(float(payload_grid(np.asarray(m_nom), cfg)[-1]))
     return out
 
 
@@ -246,9 +247,7 @@ def soil_mismatch_bound(arm: Arm, soil: Soil, q, m_nom, depth_bound, cfg: Config
     velocity's direction is opposite the true one (a reversal; tested). The row norm is
     maximised over the payload grid of ``dinv_bound`` along the plan, then over the period
     and +- eta_window periods."""
-    n, ns = cfg.n_steps, cfg.n_sub
-    rho_nom = 0.5 * (cfg.rho_range[0] + cfg.rho_range[1])
-    grid = jnp.linspace(0.0, 1.0, 5) * (jnp.max(m_nom) * cfg.rho_range[1] / rho_nom * cfg.payload_factor)
+    n, ns, grid = cfg.n_steps, cfg.n_sub, payload_grid(m_nom, cfg)
     kc_nom = 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])
     unit = jax.vmap(lambda qi: soil_row_bound(arm, soil, qi, grid, cfg.kc_range[1], kc_nom, 1.0))(q[: n * ns])
     g = window_max(unit.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
@@ -257,30 +256,32 @@ def soil_mismatch_bound(arm: Arm, soil: Soil, q, m_nom, depth_bound, cfg: Config
 
 def state_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
     """(n_steps, 3) bound on the rigid-body part of a - qdd from the controller's state
-    error: |D^-1| |(D(q) - D(th)) a + CG(q, qd) - CG(th, thd)| (CG: Coriolis and gravity),
+    error, D^-1 ((D(q) - D(th)) a + CG(q, qd) - CG(th, thd)) (CG: Coriolis and gravity),
     with |th - q|, |thd - qd| inside the stated observer-error bounds (checked at every
-    substep) and |a| <= accel_bound: the maximum over the corners of those boxes (a grid,
-    not a proof; |a - qdd| <= M is checked), at every 10th substep of the plan, times 1.2,
-    then over the period and +- eta_window periods."""
+    substep) and |a| <= accel_bound: the largest |row_j| of that vector over the corners of
+    those boxes and over ``payload_grid`` for D^-1 (a grid, not a proof; |a - qdd| <= M is
+    checked), at every 10th substep of the plan, times 1.2, then over the period and
+    +- eta_window periods (A53)."""
     n, ns = cfg.n_steps, cfg.n_sub
     e0 = np.deg2rad(np.asarray(cfg.observer_angle_bound_deg))
     e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg))
     signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T  # (8, 3)
     a_c = jnp.asarray(signs * np.asarray(cfg.accel_bound))
-    stride = max(ns // 10, 1)
-    idx = np.arange(0, n * ns, stride)
+    idx, grid = np.arange(0, n * ns, max(ns // 10, 1)), payload_grid(m_nom, cfg)
 
     def at(qi, qdi, mi):
         def diff(s0, s1, a):
             qh, qdh = qi + s0 * e0, qdi + s1 * e1
-            return jnp.abs(dyn.mass_matrix(arm, qi, mi) @ a - dyn.mass_matrix(arm, qh, mi) @ a
-                           + dyn.coriolis_gravity(arm, qi, qdi, mi) - dyn.coriolis_gravity(arm, qh, qdh, mi))
+            return (dyn.mass_matrix(arm, qi, mi) @ a - dyn.mass_matrix(arm, qh, mi) @ a
+                    + dyn.coriolis_gravity(arm, qi, qdi, mi) - dyn.coriolis_gravity(arm, qh, qdh, mi))
 
         f = jax.vmap(jax.vmap(jax.vmap(diff, (None, None, 0)), (None, 0, None)), (0, None, None))
-        return jnp.max(f(jnp.asarray(signs), jnp.asarray(signs), a_c), axis=(0, 1, 2))
+        tau = f(jnp.asarray(signs), jnp.asarray(signs), a_c).reshape(-1, 3)  # (512, 3) [N m]
+        d_inv = jax.vmap(lambda mm: jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm)))(grid)  # (5, 3, 3)
+        return jnp.max(jnp.abs(jnp.einsum("gjl,cl->gcj", d_inv, tau)), axis=(0, 1))
 
-    tau = jax.vmap(at)(q[idx], qd[idx], m_nom[idx]) * 1.2  # (len(idx), 3) [N m]
-    per = tau.reshape(n, -1, 3).max(axis=1)
+    acc = jax.vmap(at)(q[idx], qd[idx], m_nom[idx]) * 1.2  # (len(idx), 3) [rad/s^2]
+    per = acc.reshape(n, -1, 3).max(axis=1)
     return window_max(per, cfg.eta_window)
 
 
@@ -293,12 +294,11 @@ def structured_parts(arm: Arm, soil: Soil, parts, cfg: Config):
     lim = premise_limits(arm, soil, q, m_nom, cfg)
     dinv = np.asarray(jax.jit(dinv_bound, static_argnums=3)(arm, q, m_nom, cfg))
     e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg))
-    rb_tau = np.asarray(jax.jit(state_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
     out = dict(
         soil=np.asarray(jax.jit(soil_mismatch_bound, static_argnums=5)(arm, soil, q, m_nom, lim["depth_bound"], cfg)),
         payload=np.asarray(jax.jit(payload_mismatch_bound, static_argnums=(4, 5))(arm, q, qd, m_nom, cfg, True)),
         friction=np.einsum("kjl,l->kj", dinv, 2 * np.asarray(arm.coulomb) + np.asarray(arm.viscous) * e1),
-        state=np.einsum("kjl,kl->kj", dinv, rb_tau))
+        state=np.asarray(jax.jit(state_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg)))
     if any(v > 0 for v in cfg.torque_excess_bound):  # saturation: D^-1 (command - delivered), A49
         out["saturation"] = np.einsum("kjl,l->kj", dinv, np.asarray(cfg.torque_excess_bound, float))
     return out, dinv

@@ -138,3 +138,46 @@ def test_soil_bound_attained_by_a_reversal_and_never_exceeded(arm):
 
     r = jax.vmap(realised)(v1, v2, kc, pay)
     assert bool(jnp.all(r <= bound * (1 + 1e-9)))
+
+
+def test_state_bound_attained_at_a_corner_and_never_exceeded_inside(arm):
+    """The structured method's rigid-body part at one pose (A53): the largest |row_j| of
+    D(m)^-1 ((D(q) - D(th)) a + CG(q, qd) - CG(th, thd)) over the corners of the stated boxes
+    and the payload grid, times 1.2. A corner at a grid payload attains bound / 1.2; random
+    points inside the boxes, at random payloads up to the cap, stay below the bound; and it
+    is tighter than the earlier |D^-1| times the torque's componentwise maximum."""
+    import jax
+    import jax.numpy as jnp
+
+    from exjax import disturbance as dist
+    from exjax import dynamics as dyn
+
+    import types
+
+    # one pose, no window: the bound's per-pose value (a stand-in for Config: n_steps is derived)
+    cfg = types.SimpleNamespace(**{**dataclasses.asdict(two_rate_config()), "n_sub": 1, "eta_window": 0}, n_steps=1)
+    q, qd, m = np.array([0.35, -1.6, -1.4]), np.array([0.2, -0.4, 0.9]), 1200.0
+    bound = np.asarray(dist.state_mismatch_bound(arm, q[None], qd[None], np.array([m]), cfg))[0]
+    e0, e1 = np.deg2rad(cfg.observer_angle_bound_deg), np.deg2rad(cfg.observer_rate_bound_deg)
+    a_max, grid = np.asarray(cfg.accel_bound), np.asarray(dist.payload_grid(np.array([m]), cfg))
+
+    def value(s0, s1, sa, mm):
+        a = sa * a_max
+        qh, qdh = q + s0 * e0, qd + s1 * e1
+        tau = (dyn.mass_matrix(arm, q, m) @ a - dyn.mass_matrix(arm, qh, m) @ a
+               + dyn.coriolis_gravity(arm, q, qd, m) - dyn.coriolis_gravity(arm, qh, qdh, m))
+        return jnp.abs(jnp.linalg.solve(dyn.mass_matrix(arm, q, mm), tau)), tau
+
+    f = jax.jit(jax.vmap(value))
+    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T
+    i0, i1, ia = (x.ravel() for x in np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"))
+    s0, s1, sa = signs[i0], signs[i1], signs[ia]  # the 512 corners
+    corners = [f(s0, s1, sa, np.full(512, mm))[0] for mm in grid]
+    np.testing.assert_allclose(np.max(np.stack(corners), axis=(0, 1)), bound / 1.2, rtol=1e-9)
+    rng = np.random.default_rng(0)
+    u = [rng.uniform(-1, 1, (4000, 3)) for _ in range(3)]
+    inside, tau = f(*u, rng.uniform(0, grid[-1], 4000))
+    assert np.all(np.asarray(inside) <= bound), (np.asarray(inside).max(0), bound)
+    old = np.max(np.stack([np.abs(np.linalg.inv(dyn.mass_matrix(arm, q, mm))) for mm in grid]), axis=0) @ np.max(
+        np.abs(np.asarray(f(s0, s1, sa, np.full(512, m))[1])), axis=0)
+    assert np.all(bound / 1.2 <= old * (1 + 1e-12)) and np.any(bound / 1.2 < 0.9 * old)
