@@ -146,7 +146,9 @@ def write_report(out_dir: pathlib.Path):
                 if s["eta_bound"].get("method") in ("derived", "structured") else []),
               *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}" + (
                   " (cannot fail here: the sampler draws inside the assumed range)" if by_construction(k, s["config"])
-                  else ""), s["samples"], v]
+                  else " (cannot fail here: the controller clips delta_a at it, A51)"
+                  if k == "samples_delta_a_above_bound" and "cannot fail" in " ".join(s.get("checked", [])) else ""),
+                 s["samples"], v]
                 for k, v in s.get("assumptions", {}).items() if premise_applies(k, s["config"])
                 and not (k == "samples_delta_a_above_bound" and s.get("apriori_tube", "established") != "established")],
               ["containment while every earlier eta and all noise were in their bounds",
@@ -155,7 +157,8 @@ def write_report(out_dir: pathlib.Path):
     sec = [Section("Checks", table(checks, ["check", "checks", "violations"]) + (
         "<p>Every check here can fail, except the rows marked 'cannot fail here' (the sampler draws the soil, "
         "the arm and the noise inside what the controller assumes unless the configuration widens them on "
-        "purpose: sample_range_scale, mass_mismatch, noise_sample_scale): each compares a simulated quantity "
+        "purpose: sample_range_scale, mass_mismatch, noise_sample_scale; the controller holds delta_a inside "
+        "the tube's bound): each compares a simulated quantity "
         "with a bound computed before the sample ran. The last two rows test the set arithmetic itself: a violation there is a bug. Violations "
         "in the first rows with none in the last two mean a broken premise (eta outside Omega_eta, or noise "
         "beyond its bound), which voids the guarantee. Premises of other Omega_eta methods than this run's are not "
@@ -269,10 +272,15 @@ def write_report(out_dir: pathlib.Path):
                            integration_section(s["integration_check"], table)))
     tm = s["timing"]
     total = tm.get("analysis_s", tm.get("total_s")) or 0.0
-    sec.append(Section("Timing", table([[tm["device"], f'{tm["compile_s"]:.1f}', f'{tm["run_s"]:.1f}',
-                                         f'{tm["samples_per_s"]:.0f}', f"{total:.1f}"]],
-                                       ["device", "compile [s]", "run [s]", "samples/s",
-                                        "start to summary [s] (the console's 'analysis')"])))
+    kept = tm.get("samples_kept", 0)
+    note = (f"<p>Resumed: {kept} of the {s['samples']} samples were kept from an interrupted run, so these times "
+            f"are of the last segment only, its {tm.get('samples_run', s['samples'] - kept)} samples.</p>"
+            if kept else "")
+    sec.append(Section("Timing", note + table([[tm["device"], f'{tm["compile_s"]:.1f}', f'{tm["run_s"]:.1f}',
+                                                f'{tm.get("samples_run", s["samples"])}', f'{tm["samples_per_s"]:.0f}',
+                                                f"{total:.1f}"]],
+                                              ["device", "compile [s]", "run [s]", "samples run", "samples/s",
+                                               "start to summary [s] (the console's 'analysis')"])))
     prov = dict(s.get("provenance") or {"note": "not recorded: this run predates the provenance block"})
     prov["page_generated"] = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
     html_text = page("exjax worst-case analysis", sec, verdict=page_verdict(s), provenance=prov, config=s["config"])

@@ -67,12 +67,18 @@ def sensitivity():
 
 
 def run_batch(cfg, n, seed):
+    """(model, per-step arrays, per-sample reductions as ``paper_gap.run_row`` gives them)
+    of the first n samples of (cfg, seed)."""
     model = sim.build_model(cfg)
     spec = sim.spec_of(cfg)
     key = jax.random.key(seed)
     batch = jax.vmap(lambda i: mc.sample_one(model, cfg, key, i))(jnp.arange(n))
     out = jax.jit(jax.vmap(sim.rollout, (None, 0, None)), static_argnums=2)(model, batch, spec)
-    return model, sim.as_arrays(out)
+    red = {k: np.asarray(v) for k, v in mc.reduce_rollout(out).items()}
+    red.update(kc_min=np.asarray(batch.kc).min(-1), kc_max=np.asarray(batch.kc).max(-1),
+               rho_min=np.asarray(batch.rho).min(-1), rho_max=np.asarray(batch.rho).max(-1),
+               mass_scale=np.asarray(batch.mass_scale))
+    return model, sim.as_arrays(out), red
 
 
 def headline(cfg, out):
@@ -173,8 +179,10 @@ def main(argv=None):
     rows, results, figs = [], {}, []
     rows.append(["paper (Gurko et al. 2015)", PAPER["boom"], PAPER["stick"], PAPER["bucket"], PAPER["dig_cm"],
                  PAPER["dig_pct"], "-", "-", "-", "-"])
+    done = []  # (cfg, reductions) already run: the readings table reuses them
     for name, cfg in variants():
-        model, out = run_batch(cfg, args.samples, args.seed)
+        model, out, red = run_batch(cfg, args.samples, args.seed)
+        done.append((cfg, red))
         h = headline(cfg, out)
         rows.append(fmt_row(name, h))
         results[name] = h
@@ -186,7 +194,7 @@ def main(argv=None):
                 figs.append((f"Figure 7: paper controller, {cfg.structure}", fig7(model, out)))
     srows = []
     for name, cfg in sensitivity():
-        model, out = run_batch(cfg, args.samples, args.seed)
+        model, out, _ = run_batch(cfg, args.samples, args.seed)
         h = headline(cfg, out)
         srows.append(fmt_row(name, h))
         results["sensitivity: " + name] = h
@@ -194,7 +202,8 @@ def main(argv=None):
               file=sys.stderr, flush=True)
     named = []
     for name, cfg in readings_configs():
-        a, _ = run_row(cfg, args.samples, args.seed)
+        a = next((r for c, r in done if c == cfg), None)
+        a = run_row(cfg, args.samples, args.seed)[0] if a is None else a
         named.append((name, row_facts(cfg, a)))
         results["readings: " + name] = named[-1][1]
         print(f"[reproduce_paper] readings: {name}", file=sys.stderr, flush=True)

@@ -306,6 +306,7 @@ def main(argv=None):
 
     timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=ran / run_s if ran > 0 else float("nan"),
                   device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})", processes=n_proc,
+                  samples_run=int(ran), samples_kept=int(n - ran),  # kept: chunks of an interrupted run (--resume)
                   total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
     from studies.report import write_report
     from studies.summary import JOINTS, summarise

@@ -95,6 +95,10 @@ def test_resume_recomputes_only_missing_chunks(tmp_path):
     assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--resume", "--config", LITERAL]) == 0
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["tracking_error_deg"] == first["tracking_error_deg"]
+    # the timing is the last segment's, and says so
+    assert (again["timing"]["samples_run"], again["timing"]["samples_kept"]) == (2, 2)
+    assert first["timing"]["samples_kept"] == 0
+    assert "Resumed: 2 of the 4 samples were kept" in (tmp_path / "report.html").read_text()
     # resume refuses another configuration
     assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 4, "--resume", "--config", LITERAL]) == 2
 
