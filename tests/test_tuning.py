@@ -36,7 +36,9 @@ def test_gradient_matches_finite_differences(cfg, model, short):
     spec, batch = short
     p = tu.params_from_gains(model.ctrl.gains)
     loss = jax.jit(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"])
-    g = jax.grad(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"])(p)
+    # jitted, as the tuner runs it and as the loss below: the min-max's active lines can
+    # differ in the last bit between eager and compiled code, and its gradient with them
+    g = jax.jit(jax.grad(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"]))(p)
     rng = np.random.default_rng(0)
     leaves, tree = jax.tree_util.tree_flatten(p)
     for _ in range(2):

@@ -225,16 +225,13 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
     assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
     adv = tmp_path / "adv"
     assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--config", LITERAL, "--adversarial", 2,
-                "--adversarial-budget", 300, "--adversarial-objective", "bucket", "edot_profile"]) == 0
+                "--adversarial-budget", 300, "--adversarial-objective", "edot_profile"]) == 0
     sa = json.loads((adv / "summary.json").read_text())
-    # two realisations searched for each objective, pooled
-    assert sa["adversarial"]["k"] == 4 and "random samples only" in sa["adversarial"]["note"]
-    assert sa["adversarial"]["objectives"] == ["bucket", "edot_profile"]
+    assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
+    assert sa["adversarial"]["objectives"] == ["edot_profile"]
     assert sa["adversarial"]["steps"] >= 1 and "warning" not in sa["adversarial"]  # really searched
-    assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (4, 3)
-    per = sa["adversarial"]["per_objective"]
-    assert sa["adversarial"]["sims_used"] == pytest.approx(sum(f["sims_used"] for f in per.values()))
-    # each search improved on (or kept) its own start: the worst found is at least the random worst
+    assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (2, 3)
+    # the search keeps each start's best iterate: the worst found is at least the random worst
     assert sa["adversarial"]["worst"]["edot_profile"] >= sa["objectives_random"]["edot_profile"] - 1e-12
     assert "adversarial" in (adv / "report.html").read_text()
 
@@ -600,3 +597,32 @@ def test_premise_floor_reads_the_worst_premises_and_refuses_other_runs(four, tmp
     assert run_cli(premise_floor.main, [str(tmp_path)]) == 2  # no summary.json
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(e.startswith("error: ") for e in err)
+
+
+def test_searches_of_several_objectives_are_pooled(monkeypatch):
+    """worst_case --adversarial-objective A B: K realisations per objective, their reductions
+    and realisations concatenated in order, the simulation counts summed, each search's
+    facts and warnings kept (the searches themselves stubbed: test_falsify_and_adversarial_
+    command_lines runs a real one)."""
+    from exjax import search
+    from exjax.simulate import Sample
+    from studies import adversarial
+
+    def fake(model, cfg, spec, key, arrays, k, objective, budget):
+        v = float(len(objective))
+        red = dict(finite=np.ones(k, bool), peak_e_sub=np.full((k, 3), v))
+        best = Sample(kc=np.full((k, 2), v), rho=np.zeros((k, 2)), noise=np.zeros((k, 1, 1, 3)),
+                      x0=np.zeros((k, 3, 2)), mass_scale=np.ones((k, 3)))
+        facts = dict(objective=objective, k=k, budget=budget, sims_used=10.0 * v, grad_cost_sims=v, steps=int(v),
+                     start_indices=list(range(k)), starts_searched=k)
+        if objective == "boom":
+            facts["warning"] = "no gradient step fitted the budget"
+        return red, best, facts
+
+    monkeypatch.setattr(search, "adversarial_from", fake)
+    red, best, facts = adversarial.search_objectives(None, None, None, None, None, 2, ["bucket", "boom"], 50)
+    np.testing.assert_array_equal(red["peak_e_sub"][:, 0], [6, 6, 4, 4])
+    np.testing.assert_array_equal(np.asarray(best.kc)[:, 0], [6, 6, 4, 4])
+    assert facts["k"] == 4 and facts["k_per_objective"] == 2 and facts["objectives"] == ["bucket", "boom"]
+    assert facts["sims_used"] == 100.0 and facts["grad_cost_sims"] == 6 and facts["steps"] == 4
+    assert set(facts["per_objective"]) == {"bucket", "boom"} and facts["warning"].startswith("boom: ")
