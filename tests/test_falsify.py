@@ -67,6 +67,12 @@ def test_objective_gradients_match_finite_differences(short):
         out = sim.rollout(model, fz.from_unit(mid, half, u), spec)
         return jnp.stack([fz.OBJECTIVES[k].smooth(out) for k in names])
 
+    def scores_exact(u):  # the smooth scores and the exact values, from one rollout
+        out = sim.rollout(model, fz.from_unit(mid, half, u), spec)
+        red = mc.reduce_rollout(out)
+        return (jnp.stack([fz.OBJECTIVES[k].smooth(out) for k in names]),
+                jnp.stack([fz.OBJECTIVES[k].exact(red) for k in ("eta_profile", "edot_profile")]))
+
     key = jax.random.key(5)
     s = mc.sample_one(model, cfg, key, 0, spec)
     u = jax.tree_util.tree_map(lambda a: 0.8 * a, fz.to_unit(mid, half, s))  # strictly inside the box
@@ -76,10 +82,10 @@ def test_objective_gradients_match_finite_differences(short):
     jac = jax.jit(jax.jacrev(scores))(u)
     ad = sum(jnp.tensordot(j, x, axes=x.ndim) for j, x in zip(jax.tree_util.tree_leaves(jac),
                                                               jax.tree_util.tree_leaves(d)))
-    f = jax.jit(scores)
+    f = jax.jit(scores_exact)
     h = 1e-6
-    plus = f(jax.tree_util.tree_map(lambda a, b: a + h * b, u, d))
-    minus = f(jax.tree_util.tree_map(lambda a, b: a - h * b, u, d))
+    plus = f(jax.tree_util.tree_map(lambda a, b: a + h * b, u, d))[0]
+    minus = f(jax.tree_util.tree_map(lambda a, b: a - h * b, u, d))[0]
     fd = (plus - minus) / (2 * h)
     for i, k in enumerate(names):
         assert np.isfinite(float(ad[i])), k
@@ -89,11 +95,9 @@ def test_objective_gradients_match_finite_differences(short):
                                                                    "eta_profile", "edot_profile")]])
                   > 0), "the objectives must depend on the realisation"
     # the profile objectives' surrogates are their exact values (a mean of logs is smooth)
-    out = jax.jit(lambda v: sim.rollout(model, fz.from_unit(mid, half, v), spec))(u)
-    red = mc.reduce_rollout(out)
-    for k in ("eta_profile", "edot_profile"):
-        np.testing.assert_allclose(float(fz.OBJECTIVES[k].exact(red)), float(fz.OBJECTIVES[k].smooth(out)),
-                                   rtol=1e-12, err_msg=k)
+    smooth, exact = f(u)
+    np.testing.assert_allclose(np.asarray(exact), np.asarray(smooth)[[names.index("eta_profile"),
+                                                                      names.index("edot_profile")]], rtol=1e-12)
 
 
 class _Recording(fz.Evaluator):

@@ -178,6 +178,17 @@ def test_state_bound_attained_at_a_corner_and_never_exceeded_inside(arm):
     u = [rng.uniform(-1, 1, (4000, 3)) for _ in range(3)]
     inside, tau = f(*u, rng.uniform(0, grid[-1], 4000))
     assert np.all(np.asarray(inside) <= bound), (np.asarray(inside).max(0), bound)
+    # and adversarially: projected gradient ascent inside the boxes from 16 starts per joint
+    for j in range(3):
+        def score(x, j=j):
+            return value(jnp.tanh(x[:3]), jnp.tanh(x[3:6]), jnp.tanh(x[6:9]), grid[-1] * jax.nn.sigmoid(x[9]))[0][j]
+
+        step = jax.jit(jax.vmap(lambda x: x + 0.3 * jnp.sign(jax.grad(score)(x))))
+        x = jnp.asarray(rng.normal(size=(16, 10)))
+        for _ in range(60):
+            x = step(x)
+        found = float(jnp.max(jax.vmap(score)(x)))
+        assert found <= bound[j], (j, found, bound[j])
     old = np.max(np.stack([np.abs(np.linalg.inv(dyn.mass_matrix(arm, q, mm))) for mm in grid]), axis=0) @ np.max(
         np.abs(np.asarray(f(s0, s1, sa, np.full(512, m))[1])), axis=0)
     assert np.all(bound / 1.2 <= old * (1 + 1e-12)) and np.any(bound / 1.2 < 0.9 * old)

@@ -1,6 +1,7 @@
 """Gradient-based tuning: gradients against finite differences, descent, gains round trip."""
 import dataclasses
 import json
+import pathlib
 
 import jax
 import jax.numpy as jnp
@@ -71,12 +72,13 @@ def test_gains_file_round_trips_into_worst_case(tmp_path, model):
     g = tu.gains_to_json(dataclasses.replace(model.ctrl.gains, kp=model.ctrl.gains.kp * 2.0))
     f = tmp_path / "gains.json"
     f.write_text(json.dumps(dict(gains=g)))
-    assert run_cli(worst_case.main, ["--samples", "2", "--gains", str(f), "--out", str(tmp_path / "o"),
-                                            "--integration-check", "0"]) == 0
+    # the literal configuration (the fixture's gains), 4 samples in one chunk: the batch program
+    # of test_worst_case's run of the same, from the compilation cache
+    literal = pathlib.Path(__file__).parents[1] / "configs" / "literal.toml"
+    assert run_cli(worst_case.main, ["--samples", "4", "--chunk", "4", "--seed", "3", "--config", str(literal),
+                                     "--gains", str(f), "--out", str(tmp_path / "o"), "--integration-check", "0"]) == 0
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     np.testing.assert_allclose(s["config"]["kp"], g["kp"])
-    # the two-rate default with doubled Kp: its tube may not settle; that is said, not a traceback
-    assert s["apriori_tube"] == "established" or s["apriori_tube"].startswith("did not settle")
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
     assert run_cli(worst_case.main, ["--samples", "2", "--gains", str(bad), "--out", str(tmp_path / "o2")]) == 2

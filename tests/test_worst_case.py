@@ -225,14 +225,15 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
     assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
     adv = tmp_path / "adv"
     assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--config", LITERAL, "--adversarial", 2,
-                "--adversarial-budget", 300, "--adversarial-objective", "edot_profile"]) == 0
+                "--adversarial-budget", 300]) == 0  # bucket: the falsify run's gradient program, cached
     sa = json.loads((adv / "summary.json").read_text())
     assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
-    assert sa["adversarial"]["objectives"] == ["edot_profile"]
+    assert sa["adversarial"]["objectives"] == ["bucket"]
     assert sa["adversarial"]["steps"] >= 1 and "warning" not in sa["adversarial"]  # really searched
     assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (2, 3)
-    # the search keeps each start's best iterate: the worst found is at least the random worst
-    assert sa["adversarial"]["worst"]["edot_profile"] >= sa["objectives_random"]["edot_profile"] - 1e-12
+    # the search keeps each start's best iterate: the worst found is at least the random worst (to the
+    # round-off the literal loop amplifies between a batch of 2 and one of 4)
+    assert sa["adversarial"]["worst"]["bucket"] >= sa["objectives_random"]["bucket"] * (1 - 1e-6)
     assert "adversarial" in (adv / "report.html").read_text()
 
 
