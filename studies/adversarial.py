@@ -52,7 +52,7 @@ def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, 
     from studies.worst_case import fmt
 
     t_adv = time.perf_counter()
-    objectives = list(args.adversarial_objective)
+    objectives = list(dict.fromkeys(args.adversarial_objective))  # each once, in the order given
     print(f"[worst_case] adversarial search: {args.adversarial} starts on each of {', '.join(objectives)}, "
           f"{args.adversarial_budget} simulation-equivalents each", file=sys.stderr, flush=True)
     red, best, facts = search_objectives(model, cfg, spec, seed_key, arrays, args.adversarial, objectives,

@@ -83,7 +83,13 @@ def main(argv=None):
     summary_file = args.run_dir / "summary.json"
     if not summary_file.is_file():
         raise CliError(f"{args.run_dir}: no summary.json (not a worst_case output folder)")
-    s = json.loads(summary_file.read_text())
+    try:
+        s = json.loads(summary_file.read_text())
+        s["config"], s["samples"], s["seed"]
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
+        raise CliError(f"{summary_file}: not a worst_case summary ({e})") from None
+    if not (args.run_dir / "bounds.npz").is_file():
+        raise CliError(f"{args.run_dir}: no bounds.npz (a worst_case run before the per-step maxima were saved)")
     if s["config"].get("eta_method") != "structured" or s["config"].get("controller") == "pd":
         raise CliError(f"{args.run_dir}: premise_floor needs a run of the structured Omega_eta with sets")
     import jax

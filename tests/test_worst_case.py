@@ -437,7 +437,9 @@ def test_falsify_runs_split_over_two_processes(tmp_path):
     """studies.falsify on 2 processes: process 0 takes the first run (random), process 1
     the second (gradient, its budget counted in process 0's measured gradient cost), and
     process 0 summarises both; the random run is the one a single process finds, bit for bit."""
-    base = ["--objective", "bucket", "--budget", 60, "--runs", 1, "--starts", 2, "--seed", 3, "--config", LITERAL]
+    # the budget leaves room for a gradient step of 2 starts even where the measured cost of a
+    # gradient is high (it is timed: 17-30 simulations here; at 60 a cost of 28 left none)
+    base = ["--objective", "bucket", "--budget", 150, "--runs", 1, "--starts", 2, "--seed", 3, "--config", LITERAL]
     logs = run_distributed("falsify", base + ["--method", "random", "gradient", "--out", tmp_path / "d"],
                            base + ["--method", "random", "--out", tmp_path / "one"], tmp_path)
     assert "process 0 writes the summary" in logs[1]
@@ -447,7 +449,7 @@ def test_falsify_runs_split_over_two_processes(tmp_path):
     for k in ("best", "best_per_run", "history", "sims_used_per_run", "best_all_objectives"):
         assert rd[k] == r1[k], k
     g = d["results"][1]
-    assert g["timing"]["grad_cost_sims"] > 1 and max(g["sims_used_per_run"]) <= 60 and g["npz_rerun_bitwise"]
+    assert g["timing"]["grad_cost_sims"] > 1 and max(g["sims_used_per_run"]) <= 150 and g["npz_rerun_bitwise"]
     assert len(g["history"][0]) >= 2  # the pool and a gradient step, run by process 1
     assert sorted(f.name for f in (tmp_path / "d" / "runs").iterdir()) == ["bucket_gradient_000.npz",
                                                                            "bucket_random_000.npz"]
@@ -596,8 +598,10 @@ def test_premise_floor_reads_the_worst_premises_and_refuses_other_runs(four, tmp
     assert w["accel_bound"] == pytest.approx((2, 5, 7)) and w["payload_error"] == pytest.approx(40)
     assert run_cli(premise_floor.main, [str(four)]) == 2  # the literal run: no structured Omega_eta
     assert run_cli(premise_floor.main, [str(tmp_path)]) == 2  # no summary.json
+    (tmp_path / "summary.json").write_text("{not json")
+    assert run_cli(premise_floor.main, [str(tmp_path)]) == 2  # a malformed one
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and all(e.startswith("error: ") for e in err)
+    assert len(err) == 3 and all(e.startswith("error: ") for e in err)
 
 
 def test_searches_of_several_objectives_are_pooled(monkeypatch):
