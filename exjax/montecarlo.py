@@ -121,7 +121,7 @@ def reduce_rollout(out):
         mean_log_edot=jnp.mean(jnp.log(e_dot_abs[..., 1:, :] + 1e-4), axis=(-2, -1)),
         # per control step (n, 3), float32: what the tightness ratios compare across samples
         step_eta=out.eta_peak.astype(jnp.float32),  # the period's largest |eta|
-        step_edot=jnp.abs(out.e_dot).astype(jnp.float32),  # true |e_dot| at the step
+        step_edot=e_dot_abs.astype(jnp.float32),  # true |e_dot| at the step
         step_edot_halfwidth=out.edot_halfwidth.astype(jnp.float32),  # Omega_r's e_dot half-width
     )
 

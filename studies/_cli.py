@@ -189,6 +189,17 @@ def enable_compile_cache():
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
+def check_writable(path):
+    """One-line CliError unless the file ``path`` can be written (checked before minutes of
+    work, not after: nothing computed is lost to a bad --out)."""
+    if path is not None:
+        try:
+            with open(path, "a"):
+                pass
+        except OSError as e:
+            raise CliError(f"--out {path}: cannot be written ({e.strerror})") from None
+
+
 def run_cli(main, argv=None):
     try:
         return main(argv)

@@ -21,7 +21,7 @@ import json
 import pathlib
 import sys
 
-from studies._cli import JOINTS, CliError, Parser, nonneg_int, run_cli
+from studies._cli import JOINTS, CliError, Parser, check_writable, nonneg_int, run_cli
 
 PREMISES = ("observer_angle_bound_deg", "observer_rate_bound_deg", "accel_bound", "payload_error")
 
@@ -39,23 +39,22 @@ def realised_premises(parts) -> dict:
                 accel_bound=tuple(map(float, worst("peak_accel"))), payload_error=float(worst("max_payload_err")))
 
 
-def ratios(cfg, parts, stepmax):
-    """(tightness, the a-priori bound per joint [deg]) of ``cfg`` against the realised parts."""
+def ratios(model, parts, stepmax):
+    """(tightness, the a-priori bound per joint [deg], the largest half-width) of a model
+    against the realised parts."""
     import numpy as np
 
-    from exjax import simulate as sim
     from studies.summary import tightness
 
-    model = sim.build_model(cfg)
     t = tightness(parts, model, sources="floor", stepmax=stepmax)
     tube = np.rad2deg(np.asarray(model.bounds.tube_e).max(axis=0))
     hw = np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi)).max(axis=0)
     return t, dict(zip(JOINTS, map(float, tube))), dict(zip(JOINTS, map(float, hw)))
 
 
-def rerun(cfg, seed, n, chunk=250):
-    """The first n random samples of the run (seed) re-run with the model of ``cfg``: their
-    reductions, for the ratios that depend on the sets (e_dot half-width, cost)."""
+def rerun(cfg, model, seed, n, chunk=250):
+    """The first n random samples of the run (seed) re-run with ``model`` (built from cfg):
+    their reductions, for the ratios that depend on the sets (e_dot half-width, cost)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -63,13 +62,13 @@ def rerun(cfg, seed, n, chunk=250):
     from exjax import montecarlo as mc
     from exjax import simulate as sim
 
-    model, spec, key = sim.build_model(cfg), sim.spec_of(cfg), jax.random.key(seed)
+    spec, key = sim.spec_of(cfg), jax.random.key(seed)
     f = jax.jit(jax.vmap(lambda i: mc.reduce_rollout(sim.rollout(model, mc.sample_one(model, cfg, key, i, spec), spec))))
     reds = []
     for s0 in range(0, n, chunk):
         reds.append({k: np.asarray(v) for k, v in f(jnp.arange(s0, min(s0 + chunk, n))).items()})
         print(f"[premise_floor] re-run {min(s0 + chunk, n)}/{n}", file=sys.stderr, flush=True)
-    return model, {k: np.concatenate([r[k] for r in reds]) for k in reds[0]}
+    return {k: np.concatenate([r[k] for r in reds]) for k in reds[0]}
 
 
 def main(argv=None):
@@ -80,6 +79,7 @@ def main(argv=None):
                          "for the ratios that depend on the sets (e_dot half-width, cost); 0: skip")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="write the table as JSON here")
     args = ap.parse_args(argv)
+    check_writable(args.out)  # before minutes of model builds, not after
     summary_file = args.run_dir / "summary.json"
     if not summary_file.is_file():
         raise CliError(f"{args.run_dir}: no summary.json (not a worst_case output folder)")
@@ -114,17 +114,22 @@ def main(argv=None):
     rows = {}
     variants = [("as stated", {})] + [(f"{p} at the worst realised", {p: worst[p]}) for p in PREMISES] + [
         ("all four at the worst realised", dict(worst))]
+    from exjax import simulate as sim
+
+    built = {}  # name -> (cfg, model), for the re-run
     for name, change in variants:
         print(f"[premise_floor] {name}", file=sys.stderr, flush=True)
-        t, tube, hw = ratios(dataclasses.replace(cfg, **change).validate(), parts, stepmax)
+        c = dataclasses.replace(cfg, **change).validate()
+        built[name] = (c, sim.build_model(c))
+        t, tube, hw = ratios(built[name][1], parts, stepmax)
         rows[name] = dict(change=change, tightness=t, tracking_bound_apriori_deg=tube, eta_halfwidth_max=hw)
     if args.rerun:
         from studies.summary import tightness
 
         n = min(args.rerun, int(s["samples"]))
-        model_s, red_s = rerun(cfg, s["seed"], n)
-        model_f, red_f = rerun(dataclasses.replace(cfg, **worst).validate(), s["seed"], n)
-        for name, m, red in (("as stated", model_s, red_s), ("all four at the worst realised", model_f, red_f)):
+        for name in ("as stated", "all four at the worst realised"):
+            c, m = built[name]
+            red = rerun(c, m, s["seed"], n)
             ok = red["finite"].astype(bool)
             rows[name]["rerun"] = dict(samples=n, tightness=tightness(red, m, sources=f"first {n} random, re-run"),
                                        median_realised_over_bound=float(np.nanmedian(red["median_cost_ratio"][ok])),

@@ -213,6 +213,7 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
                           max_e_over_tube_after_first_period={
                               j: float(a["max_tube_ratio_after"][sel][:, 0, i].max()) for i, j in enumerate(JOINTS)},
                           samples_outside_tube=tube_v, delta_a_bound_violations=da_v,
+                          delta_a_clipped_at_bound=True,  # A51: the controller holds it there
                           meaning="a-priori bounds on |e| and |e_dot| at every 1 ms instant, from the initial set, "
                                   "the mismatch bound M and the noise bound (exjax.tube); a ratio above 1 is a "
                                   "sample outside its tube; in the first period the tube is the initial set, which the sampler fills")

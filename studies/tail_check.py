@@ -22,7 +22,7 @@ import json
 import pathlib
 import sys
 
-from studies._cli import JOINTS, CliError, Parser, positive_int, run_cli
+from studies._cli import JOINTS, CliError, Parser, check_writable, positive_int, run_cli
 
 
 def compare(peaks_deg, n_fit: int, n_boot: int = 100) -> dict:
@@ -84,12 +84,7 @@ def main(argv=None):
 
     if not _store.has_samples(args.run_dir):
         raise CliError(f"{args.run_dir} holds no samples/ (or samples.npz): not a worst_case output folder")
-    if args.out is not None:  # before minutes of fitting, not after
-        try:
-            with open(args.out, "a"):
-                pass
-        except OSError as e:
-            raise CliError(f"--out {args.out}: cannot be written ({e.strerror})") from None
+    check_writable(args.out)  # before minutes of fitting, not after
     a = _store.load_samples(args.run_dir)
     missing = {"finite", "peak_e_sub"} - set(a)
     if missing:
