@@ -3,6 +3,7 @@ import html.parser
 import json
 import pathlib
 
+import jax
 import numpy as np
 import pytest
 
@@ -359,9 +360,11 @@ def test_every_study_has_help_with_defaults(study, capsys):
         assert "minute" in text
 
 
-def run_distributed(study, args, single_args, tmp_path, timeout=300):
-    """``python -m studies.STUDY args`` as 2 processes on a localhost coordinator, one CPU
-    device each, beside one process of ``single_args`` on one device; their logs."""
+def run_distributed(study, args, tmp_path, timeout=300):
+    """``python -m studies.STUDY args`` as 2 processes on a localhost coordinator; their logs.
+    Each process has the host devices of this one (the XLA_FLAGS the studies set on import),
+    so it runs the programs an in-process run compiles, to the bit, and finds them in the
+    persistent compilation cache that run filled."""
     import os
     import socket
     import subprocess
@@ -370,14 +373,12 @@ def run_distributed(study, args, single_args, tmp_path, timeout=300):
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={len(jax.local_devices())}")
     cmd = [sys.executable, "-m", f"studies.{study}", *map(str, args), "--coordinator", f"127.0.0.1:{port}",
            "--num-processes", "2"]
-    cmds = [cmd + ["--process-id", str(i)] for i in (0, 1)] + [[sys.executable, "-m", f"studies.{study}",
-                                                               *map(str, single_args)]]
-    outs = [open(tmp_path / f"{study}_p{i}.log", "w") for i in range(3)]  # files, not pipes: none blocks
-    procs = [subprocess.Popen(c, env=env, stdout=outs[i], stderr=subprocess.STDOUT,
-                              cwd=pathlib.Path(__file__).parents[1]) for i, c in enumerate(cmds)]
+    outs = [open(tmp_path / f"{study}_p{i}.log", "w") for i in range(2)]  # files, not pipes: none blocks
+    procs = [subprocess.Popen(cmd + ["--process-id", str(i)], env=env, stdout=outs[i], stderr=subprocess.STDOUT,
+                              cwd=pathlib.Path(__file__).parents[1]) for i in range(2)]
     try:
         for p in procs:
             p.wait(timeout=timeout)
@@ -386,8 +387,8 @@ def run_distributed(study, args, single_args, tmp_path, timeout=300):
             if p.poll() is None:
                 p.kill()
             f.close()
-    logs = [(tmp_path / f"{study}_p{i}.log").read_text() for i in range(3)]
-    assert [p.returncode for p in procs] == [0, 0, 0], logs
+    logs = [(tmp_path / f"{study}_p{i}.log").read_text() for i in range(2)]
+    assert [p.returncode for p in procs] == [0, 0], logs
     return logs
 
 
@@ -415,42 +416,42 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
     assert all(isinstance(v, np.memmap) for v in a.values())  # mapped, not read
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
-    # the same run as 2 processes on JAX's distributed runtime, one CPU device each
-    base = base + ["--integration-check", 0]  # as run() adds
-    # the one-process reference on one device too: a device's batch of 2 samples compiles to
-    # other vector code than a batch of 1, and the literal loop amplifies the round-off
-    logs = run_distributed("worst_case", base + ["--out", tmp_path / "d"], base + ["--out", tmp_path / "one1"],
-                           tmp_path)
+    # the same run as 2 processes on JAX's distributed runtime, each with this process's
+    # devices: the per-device batch, and so the compiled program, is the single run's
+    logs = run_distributed("worst_case", base + ["--integration-check", 0, "--out", tmp_path / "d"], tmp_path)
     assert "process 0 writes the summary" in logs[1]
-    dist, one1 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("d", "one1"))
+    dist = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert dist["timing"]["processes"] == 2 and dist["provenance"]["processes"] == 2
     for key in ("timing", "provenance"):
-        dist.pop(key), one1.pop(key)
-    assert dist == one1
-    c, d = load_samples(tmp_path / "d"), load_samples(tmp_path / "one1")
+        dist.pop(key)
+    assert dist == one
+    c = load_samples(tmp_path / "d")
     for k in a:
-        np.testing.assert_array_equal(d[k], c[k])
+        np.testing.assert_array_equal(a[k], c[k])
 
 
 @pytest.mark.slow
 def test_falsify_runs_split_over_two_processes(tmp_path):
-    """studies.falsify on 2 processes: process 0 takes the first run (random), process 1
-    the second (gradient, its budget counted in process 0's measured gradient cost), and
-    process 0 summarises both; the random run is the one a single process finds, bit for bit."""
-    # the budget leaves room for a gradient step of 2 starts even where the measured cost of a
-    # gradient is high (it is timed: 17-30 simulations here; at 60 a cost of 28 left none)
-    base = ["--objective", "bucket", "--budget", 150, "--runs", 1, "--starts", 2, "--seed", 3, "--config", LITERAL]
-    logs = run_distributed("falsify", base + ["--method", "random", "gradient", "--out", tmp_path / "d"],
-                           base + ["--method", "random", "--out", tmp_path / "one"], tmp_path)
-    assert "process 0 writes the summary" in logs[1]
+    """studies.falsify on 2 processes: process 0 takes the first run (gradient, its budget
+    counted in its measured gradient cost, which every process receives), process 1 the
+    second (random), and process 0 summarises both; the random run is the one this process
+    finds alone, bit for bit. (Process 0 runs the gradient: its devices are this process's,
+    so it finds the gradient program in the compilation cache; process 1's are others.)"""
+    from studies import falsify
+
+    # the budget leaves room for one gradient step of 2 starts after the pool (10) for a measured
+    # cost of a gradient up to 45 simulations (it is timed: 17-30 here; at 60 a cost of 28 left none)
+    base = ["--objective", "bucket", "--budget", 100, "--runs", 1, "--starts", 2, "--seed", 3, "--config", LITERAL]
+    assert run_cli(falsify.main, [*map(str, base), "--method", "random", "--out", str(tmp_path / "one")]) == 0
+    logs = run_distributed("falsify", base + ["--method", "gradient", "random", "--out", tmp_path / "d"], tmp_path)
+    assert "process 0 writes the summary" in logs[1] and "waiting for process 0's measurement" in logs[1]
     d, one = (json.loads((tmp_path / k / "summary.json").read_text()) for k in ("d", "one"))
-    assert d["processes"] == 2 and [e["method"] for e in d["results"]] == ["random", "gradient"]
-    rd, r1 = d["results"][0], one["results"][0]
+    assert d["processes"] == 2 and [e["method"] for e in d["results"]] == ["gradient", "random"]
+    g, rd, r1 = d["results"][0], d["results"][1], one["results"][0]
     for k in ("best", "best_per_run", "history", "sims_used_per_run", "best_all_objectives"):
         assert rd[k] == r1[k], k
-    g = d["results"][1]
-    assert g["timing"]["grad_cost_sims"] > 1 and max(g["sims_used_per_run"]) <= 150 and g["npz_rerun_bitwise"]
-    assert len(g["history"][0]) >= 2  # the pool and a gradient step, run by process 1
+    assert g["timing"]["grad_cost_sims"] > 1 and max(g["sims_used_per_run"]) <= 100 and g["npz_rerun_bitwise"]
+    assert len(g["history"][0]) >= 2  # the pool and a gradient step
     assert sorted(f.name for f in (tmp_path / "d" / "runs").iterdir()) == ["bucket_gradient_000.npz",
                                                                            "bucket_random_000.npz"]
 
@@ -488,7 +489,8 @@ def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "studies.worst_case", "--samples", "400", "--chunk", "4", "--config", str(LITERAL),
            "--integration-check", "0", "--out", str(out)]
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    # this process's devices: the batch program is the ``four`` fixture's, found in the cache
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={len(jax.local_devices())}")
     p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          cwd=pathlib.Path(__file__).parents[1])
     try:
