@@ -107,6 +107,7 @@ class Config:
     eta_depth_margin: float = 0.05  # envelope: cut depth allowed beyond the planned one [m]
     payload_factor: float = 1.0  # derived: |D^-1| bounded over payloads up to this x the plan's
     payload_error: float = 0.0  # derived: assumed bound on |true - estimated payload| [kg]
+    payload_speed_bound: float = 0.0  # > 0: the payload error also <= rho_max b this int h_env dt per period [m/s] (A54)
     accel_bound: tuple = (math.inf, math.inf, math.inf)  # derived: assumed bound on |a| [rad/s^2]
     observer_angle_bound_deg: tuple = (1.5, 1.5, 5.0)  # structured: stated bound on |th - q| of the inner observer [deg]
     observer_rate_bound_deg: tuple = (60.0, 75.0, 300.0)  # structured: the same for |thd - qd| [deg/s]
@@ -190,10 +191,12 @@ class Config:
                              "(stability of the alpha-beta filter)")
         if not (math.isfinite(self.payload_error) and self.payload_error >= 0):
             raise ValueError("payload_error must be finite and >= 0")
+        if not (math.isfinite(self.payload_speed_bound) and self.payload_speed_bound >= 0):
+            raise ValueError("payload_speed_bound must be finite and >= 0")
         if len(self.accel_bound) != 3 or not all(v > 0 for v in self.accel_bound):
             raise ValueError("accel_bound must be three positive numbers")
-        if self.eta_method in ("derived", "structured") and self.payload_error > 0 and not all(
-                math.isfinite(v) for v in self.accel_bound):
+        if self.eta_method in ("derived", "structured") and self.payload_error > 0 \
+                and not all(math.isfinite(v) for v in self.accel_bound):
             raise ValueError("eta_method = 'derived' with a payload_error needs a finite accel_bound")
         if not (math.isfinite(self.payload_factor) and self.payload_factor >= 1):
             raise ValueError("payload_factor must be finite and >= 1")
@@ -258,6 +261,7 @@ FIELD_INFO = dict(
     eta_depth_margin=(ETA, "m", "cut depth allowed beyond the plan's (envelope)"),
     payload_factor=(ETA, "", "|D^-1| bounded over payloads up to this times the plan's"),
     payload_error=(PREM, "kg", "|true - estimated payload|"),
+    payload_speed_bound=(PREM, "m/s", "and |true - estimated payload| <= rho_max b this x the envelope depth's integral so far"),
     accel_bound=(PREM, "rad/s^2", "|a| per joint"),
     observer_angle_bound_deg=(PREM, "deg", "inner observer's |theta - q|"),
     observer_rate_bound_deg=(PREM, "deg/s", "inner observer's |theta_dot - q_dot|"),
@@ -272,7 +276,7 @@ FIELD_INFO = dict(
 
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
                 eta_margin=0.1, eta_depth_margin=0.2, payload_estimate="estimated", payload_error=5000.0,
-                payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
+                payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
                 observer_rate_bound_deg=(60.0, 75.0, 300.0))
 """The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
 on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
@@ -297,7 +301,8 @@ observer velocity-error bound; insufficient (README, docs/estimator.md), kept to
 # Keys added after runs were saved, with the value those runs had: a saved configuration
 # without the key, or with it at this value, is the same configuration (resume, merge,
 # baselines and hashes compare ``comparable`` dicts).
-LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_excess_bound": [0.0, 0.0, 0.0]}
+LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_excess_bound": [0.0, 0.0, 0.0],
+              "payload_speed_bound": 0.0}
 
 
 def comparable(d: dict) -> dict:

@@ -7,88 +7,20 @@ error, |D^-1|) at build time, and ``pad`` (the inner observer's part, from the g
 """
 from __future__ import annotations
 
+import functools
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from exjax import control as ctl
 from exjax import dynamics as dyn
 from exjax import kinematics as kin
 from exjax import observer as obs_mod
 from exjax import soil as soil_mod
 from exjax.config import Config
-from exjax.params import Arm, Soil, replace
-
-
-def window_max(x, w: int):
-    """Max over the +- w neighbours along axis 0 (booleans: any), as the input's array type."""
-    xp = jnp if isinstance(x, jax.Array) else np
-    return xp.stack([x[max(0, k - w): k + w + 1].max(0) for k in range(x.shape[0])])
-
-
-def controller_soil(soil: Soil, cfg: Config) -> Soil:
-    """The controller's soil model: the plant's, with its own force-fade speed."""
-    return replace(soil, speed_eps=jnp.asarray(cfg.comp_speed_eps))
-
-
-def eta_corner_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
-    """eta = a - qdd along the desired path at the corners of the (k_c, rho_s) box.
-
-    The first step of the Omega_eta method (docs/estimator.md): the plant at the
-    desired state with the parameter corners, the controller at the desired state with
-    nominal parameters. Single-rate holds the period's first torque over the period
-    (the variation of the loop within one sample); two-rate recomputes it each substep.
-    Returns (n_steps, n_sub, 4, 3)."""
-    q, qd, qdd, m_nom = model_parts
-    two_rate = cfg.structure == "two_rate"
-    kc_nom, rho_nom = jnp.mean(soil.kc_range), jnp.mean(soil.rho_range)
-    n, ns = cfg.n_steps, cfg.n_sub
-
-    def torque(i):
-        return ctl.computed_torque(arm, controller_soil(soil, cfg), kc_nom, q[i], qd[i], qdd[i], m_nom[i])
-
-    def eta_at(i_sub, i_ctrl, kc, rho):
-        i_u = i_sub if two_rate else i_ctrl
-        u = torque(i_u)
-        ms = m_nom[i_sub] * rho / rho_nom
-        tl = soil_mod.load_torque(arm, soil, q[i_sub], qd[i_sub], kc)
-        acc = dyn.forward_dynamics(arm, q[i_sub], qd[i_sub], u, tl, ms)
-        return qdd[i_u] - acc
-
-    i_sub = jnp.arange(n * ns).reshape(n, ns)
-    i_ctrl = jnp.broadcast_to(jnp.arange(n)[:, None] * ns, (n, ns))
-    corners = jnp.array([[k, r] for k in cfg.kc_range for r in cfg.rho_range])
-    f = jax.vmap(eta_at, (0, 0, None, None))
-    vals = jax.vmap(lambda c: f(i_sub.ravel(), i_ctrl.ravel(), c[0], c[1]))(corners)  # (4, n*ns, 3)
-    return jnp.moveaxis(vals.reshape(4, n, ns, 3), 0, 2)
-
-
-def eta_envelope_values(arm: Arm, soil: Soil, model_parts, cfg: Config):
-    """(n_steps, n_sub, 3) worst-case soil-torque mismatch through D^-1 along the path.
-
-    The controller's soil estimate is made at the *estimated* state, so its force
-    direction can be wrong (near-zero tip speed, observer error): the mismatch
-    tau_L - tau_L^ is bounded per joint by |r_i| |F| + |r_i| |F^|, r_i the lever from
-    joint i to the teeth and |F| = k_c b h sqrt(1 + psi^2) (k_c at its maximum for the
-    plant, nominal for the controller), with the cut depth of the plan deepened by
-    eta_depth_margin. Mapped to accelerations by |D^-1| (heaviest payload).
-    """
-    q, _, _, m_nom = model_parts
-    kc_hi, kc_nom = cfg.kc_range[1], 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])
-    m_max = m_nom * cfg.rho_range[1] / (0.5 * (cfg.rho_range[0] + cfg.rho_range[1]))
-
-    def env(qi, mi):
-        p = kin.joint_positions(arm, qi)
-        lever = jnp.linalg.norm(p[-1] - p[:3], axis=-1)
-        h = soil_mod.smooth_relu(soil.ground_z - p[-1, 1] + cfg.eta_depth_margin, soil.depth_smoothing)
-        force = (kc_hi + kc_nom) * soil.width * h * jnp.sqrt(1 + soil.psi**2)
-        d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi))
-        return jnp.abs(d_inv) @ (lever * force)
-
-    n, ns = cfg.n_steps, cfg.n_sub
-    return jax.vmap(env)(q[: n * ns], m_max[: n * ns]).reshape(n, ns, 3)
+from exjax.corners import controller_soil, eta_bounds, eta_corner_values, eta_envelope_values, window_max  # noqa: F401
+from exjax.params import Arm, Soil
 
 
 def payload_grid(m_nom, cfg: Config):
@@ -108,28 +40,57 @@ def dinv_bound(arm: Arm, q, m_nom, cfg: Config):
     return window_max(vals.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window)
 
 
-def payload_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config, structured: bool = False):
+def payload_error_bound(depth_bound, width, cfg: Config):
+    """(n_steps,) the payload-error premise per period [kg] (A54): payload_error, and with
+    payload_speed_bound V > 0 at most rho_max b V Ts (h_0 + ... + h_k), h the envelope's
+    depth per period: what tip speeds up to V at depths inside the envelope can sweep into
+    the bucket, or into the estimate, by the end of period k. The loop checks the payload
+    error itself against it at every substep, so the premise can fail whatever V is."""
+    pe = np.full(cfg.n_steps, float(cfg.payload_error))
+    if cfg.payload_speed_bound > 0:
+        swept = cfg.rho_range[1] * float(width) * cfg.payload_speed_bound * cfg.ts * np.cumsum(np.asarray(depth_bound))
+        pe = np.minimum(pe, swept)
+    return pe
+
+
+def payload_mismatch_bound(arm: Arm, q, qd, m_nom, pe, cfg: Config, structured: bool = False, n_grid: int = 17):
     """(n_steps, 3) what a payload error does to a - qdd, along the plan.
 
     With the true payload m = m^ + dm, D = D^ + dm P and N = N^ + dm n_1 (P, n_1 the
     payload's inertia and bias per kg at the bucket COM): a - qdd = dm D(m)^-1 (P a + n_1),
-    bounded by |dm| |D(m)^-1| (|P| accel_bound + |n_1|), maximised over dm on a grid of
-    [-m^, payload_error] (the effect saturates: a large payload error moves the arm
-    little more than the payload itself), inflated by 10 % for the grid, and maximised
-    over the period and +- eta_window periods. Zero while the plan has no payload yet
-    within the window (nothing can be in the bucket before the teeth reach the ground).
-    ``structured``: the exact maximum over the |a| box of the linear map,
-    |dm| (|D(m)^-1 P| accel_bound + |D(m)^-1 n_1|) per joint, instead of |D^-1| (|P| a + |n_1|).
-    """
+    bounded by |dm| |D(m)^-1| (|P| accel_bound + |n_1|) (``structured``: the exact maximum
+    over the |a| box of the linear map, |dm| (|D(m)^-1 P| accel_bound + |D(m)^-1 n_1|) per
+    joint). Maximised over dm on grids of [-m^, 0] (9 points, relative) and of [0, the
+    largest premise] (n_grid points, in kg) at every pose of the period and +- eta_window
+    periods, then, per period, over the grid points up to the first at or above that
+    period's premise pe (n_steps,) (``payload_error_bound``): the effect grows with |dm| and
+    saturates, so the next grid point covers the premise's interval; inflated by 10 % for
+    the grids.
+    Zero while the plan has no payload yet within the window (nothing can be in the
+    bucket before the teeth reach the ground)."""
     n, ns = cfg.n_steps, cfg.n_sub
-    a_max = jnp.asarray(cfg.accel_bound)
+    pe = np.asarray(pe, float)
+    pos = np.linspace(0.0, 1.0, n_grid) * pe.max()
+    neg, up = (np.asarray(x) for x in _payload_values(arm, q[: n * ns], qd[: n * ns], m_nom[: n * ns], pos,
+                                                       jnp.asarray(cfg.accel_bound), structured))
+    neg = window_max(neg.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
+    up = np.maximum.accumulate(window_max(up.reshape(n, ns, n_grid, 3).max(axis=1), cfg.eta_window), axis=1)
+    top = np.clip(np.ceil(pe / max(pos[-1], 1e-300) * (n_grid - 1) - 1e-9).astype(int), 0, n_grid - 1)
+    v = np.maximum(neg, up[np.arange(n), top]) * 1.1
+    has = window_max(np.asarray(m_nom)[: n * ns].reshape(n, ns).max(axis=1) > 1.0, cfg.eta_window)  # softplus > 0
+    return np.where(has[:, None], v, 0.0)
+
+
+@functools.partial(jax.jit, static_argnums=6)
+def _payload_values(arm: Arm, q, qd, m_nom, pos, a_max, structured: bool):
+    """At every pose of the plan, the payload error's effect maximised over dm in [-m^, 0]
+    (9 points), (S, 3), and at each dm of ``pos``, (S, len(pos), 3)."""
     frac = jnp.linspace(0.0, 1.0, 9)
 
     def at(qi, qdi, mi):
         p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
         b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
         v = jnp.abs(p) @ a_max + jnp.abs(b)
-        dms = jnp.concatenate([-mi * frac, cfg.payload_error * frac])
 
         def one(dm):
             d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi + dm))
@@ -137,31 +98,10 @@ def payload_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config, structured: bool
                 return jnp.abs(dm) * (jnp.abs(d_inv @ p) @ a_max + jnp.abs(d_inv @ b))
             return jnp.abs(dm) * jnp.abs(d_inv) @ v
 
-        return jnp.max(jax.vmap(one)(dms), axis=0)
+        vals = jax.vmap(one)(jnp.concatenate([-mi * frac, pos]))  # one batch: two made XLA's CPU code crawl
+        return jnp.max(vals[:9], axis=0), vals[9:]
 
-    v = jax.vmap(at)(q[: n * ns], qd[: n * ns], m_nom[: n * ns]).reshape(n, ns, 3).max(axis=1) * 1.1
-    has = m_nom[: n * ns].reshape(n, ns).max(axis=1) > 1.0  # [kg]: the softplus depth is never exactly 0
-    v, has = window_max(v, cfg.eta_window), window_max(has, cfg.eta_window)
-    return jnp.where(has[:, None], v, 0.0)
-
-
-def eta_bounds(corner_vals, cfg: Config, envelope=None):
-    """Omega_eta per period and joint, (n_steps, 3) lo and hi [rad/s^2] (docs/estimator.md).
-
-    [min, max] of the corner values over the period and +- eta_window periods around it
-    (so a lag of the real dig behind the plan stays covered), widened to contain 0,
-    then inflated by eta_margin * max(|lo|, |hi|) + eta_floor. The gain-dependent part
-    (two-rate) is added by ``with_gains``.
-    """
-    v = np.asarray(corner_vals)
-    lo, hi = v.min(axis=(1, 2)), v.max(axis=(1, 2))
-    w = cfg.eta_window
-    lo_w, hi_w = np.minimum(-window_max(-lo, w), 0.0), np.maximum(window_max(hi, w), 0.0)
-    if envelope is not None:
-        e_w = window_max(np.asarray(envelope).max(axis=1), w)
-        lo_w, hi_w = lo_w - e_w, hi_w + e_w
-    pad = cfg.eta_margin * np.maximum(-lo_w, hi_w) + cfg.eta_floor
-    return lo_w - pad, hi_w + pad
+    return jax.vmap(at)(q, qd, m_nom)
 
 
 def derived_eta_parts(model, cfg: Config, kp, kv):
@@ -296,7 +236,8 @@ def structured_parts(arm: Arm, soil: Soil, parts, cfg: Config):
     e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg))
     out = dict(
         soil=np.asarray(jax.jit(soil_mismatch_bound, static_argnums=5)(arm, soil, q, m_nom, lim["depth_bound"], cfg)),
-        payload=np.asarray(jax.jit(payload_mismatch_bound, static_argnums=(4, 5))(arm, q, qd, m_nom, cfg, True)),
+        payload=payload_mismatch_bound(arm, q, qd, m_nom, payload_error_bound(lim["depth_bound"], soil.width, cfg), cfg,
+                                       True),
         friction=np.einsum("kjl,l->kj", dinv, 2 * np.asarray(arm.coulomb) + np.asarray(arm.viscous) * e1),
         state=np.asarray(jax.jit(state_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg)))
     if any(v > 0 for v in cfg.torque_excess_bound):  # saturation: D^-1 (command - delivered), A49
@@ -342,7 +283,8 @@ def _base_derived(arm, soil, parts, cfg):
     q, qd, _, m_nom = parts
     lo, hi, _ = _base_envelope(arm, soil, parts, cfg)
     dinv = jax.jit(dinv_bound, static_argnums=3)(arm, q, m_nom, cfg)
-    pay = np.asarray(jax.jit(payload_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
+    pe = payload_error_bound(premise_limits(arm, soil, q, m_nom, cfg)["depth_bound"], soil.width, cfg)
+    pay = payload_mismatch_bound(arm, q, qd, m_nom, pe, cfg)
     return lo - pay, hi + pay, dinv
 
 
@@ -390,7 +332,8 @@ def ingredients(model, cfg: Config):
         parts, _ = structured_parts(arm, soil, (q, qd, None, m_nom), cfg)
         parts["margin"] = mis - sum(parts.values())
     elif cfg.eta_method == "derived":
-        pay = np.asarray(jax.jit(payload_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg))
+        pe = np.asarray(model.bounds.payload_error)
+        pay = payload_mismatch_bound(arm, q, qd, m_nom, pe, cfg)
         base = np.maximum(-np.asarray(model.bounds.eta_lo_base), np.asarray(model.bounds.eta_hi_base))
         parts = dict(corner_envelope_margin=base - pay, payload=pay, friction=mis - base)
     else:

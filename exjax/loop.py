@@ -242,12 +242,13 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
         tip_err_sub=s.tip_err, tip_err_peak=jnp.max(s.tip_err),
         e_peak=jnp.maximum(jnp.max(jnp.abs(s.e), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
         eta_ratio=eta_ratio, tube_ratio=jnp.max(s.tube, axis=0), eps_peak=prem_peak[:2],
-        payload_err_peak=prem_peak[2, 0], depth_peak=prem_peak[3, 0],
+        payload_err_peak=prem_peak[2, 0], payload_err_ratio=prem_peak[2, 0] / b.payload_error[k],
+        depth_peak=prem_peak[3, 0],
         depth_in=~(prem_peak[3, 0] > b.depth_bound[k]),
         payload_in=~(y1.payload > b.payload_cap),  # NaN (a failed sample) is counted as failed, not here
         # the largest realised value over its stated premise (above 1: the premise broke)
         premise_ratio=jnp.max(jnp.stack([
-            jnp.max(prem_peak[:2] / b.premise_scale), prem_peak[2, 0] / b.payload_error,
+            jnp.max(prem_peak[:2] / b.premise_scale), prem_peak[2, 0] / b.payload_error[k],
             prem_peak[3, 0] / b.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound),
             jnp.max(mis_peak / b.mismatch_bound[k]), y1.payload / b.payload_cap])),
         da_in=~(jnp.abs(da) > b.da_bound[k] * (1 + 1e-9)),

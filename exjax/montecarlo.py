@@ -89,6 +89,8 @@ def reduce_rollout(out):
         max_depth=jnp.max(out.depth_peak, axis=-1),  # [m]
         max_premise_ratio=jnp.max(out.premise_ratio, axis=-1),  # above 1: a stated premise broke
         payload_cap_violations=jnp.sum(~out.payload_in, axis=-1),
+        payload_error_violations=jnp.sum(out.payload_err_ratio > 1, axis=-1),  # periods past the premise (A54)
+        max_payload_err_ratio=jnp.max(out.payload_err_ratio, axis=-1),
         max_observer_err=jnp.max(out.eps_peak, axis=-3),  # (2, 3) inner observer's |th - q|, |thd - qd|
         peak_accel=jnp.max(out.accel_peak, axis=-2),
         noise_violations=jnp.sum(~out.noise_in, axis=-1),  # periods with a noise sample beyond its bound

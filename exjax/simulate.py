@@ -113,7 +113,7 @@ class Bounds:
     depth_bound: jnp.ndarray  # (n_steps,) cut depth the envelope assumes per period [m] (inf: none)
     payload_cap: jnp.ndarray  # () heaviest payload the |D^-1| bound covers [kg] (inf: none)
     premise_scale: jnp.ndarray  # (2, 3) stated observer-error bounds (structured) [rad, rad/s] (inf: none)
-    payload_error: jnp.ndarray  # () stated payload-error bound [kg] (inf: none)
+    payload_error: jnp.ndarray  # (n_steps,) stated payload-error bound per period [kg] (inf: none; A54)
     accel_bound: jnp.ndarray  # (3,) stated |a| bound [rad/s^2] (inf: none)
 
 
@@ -287,6 +287,7 @@ def build_model(cfg: Config) -> Model:
         d_v = qdk[1:] - qdk[:-1] - ts * qddk[:-1]
         d_shift = np.stack([d_e, d_v], axis=-1)
     lo, hi, dinv = dist.METHODS[cfg.eta_method].base(arm, soil, (q, qd, qdd, m_nom), cfg)
+    lim = dist.premise_limits(arm, soil, q, m_nom, cfg)
     resp = obs_mod.responses(cfg.observer_alpha, cfg.observer_beta, ts / ns)
     dt_sub = ts / ns
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
@@ -314,10 +315,12 @@ def build_model(cfg: Config) -> Model:
             obs_resp=obs_mod.Responses(*(np.asarray(r) for r in resp)), eps0=eps0,
             observer_noise_bound=np.zeros(3), free_space=free_space_mask(np.asarray(ref_tip), cfg),
             tube_e=np.zeros((n * ns + 1, 3)), tube_edot=np.zeros((n * ns + 1, 3)), da_bound=np.zeros((n, 3)),
-            **dist.premise_limits(arm, soil, q, m_nom, cfg),
+            **lim,
             premise_scale=np.deg2rad(np.stack([cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg]))
             if cfg.eta_method == "structured" else np.full((2, 3), np.inf),
-            payload_error=np.asarray(cfg.payload_error if cfg.eta_method in ("derived", "structured") else np.inf),
+            payload_error=np.asarray(dist.payload_error_bound(lim["depth_bound"], soil.width, cfg)
+                                     if cfg.eta_method in ("derived", "structured")
+                                     else np.full(n, np.inf)),
             accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3,
                                    float)),
     )

@@ -26,17 +26,24 @@ from studies._cli import JOINTS, CliError, Parser, check_writable, nonneg_int, r
 PREMISES = ("observer_angle_bound_deg", "observer_rate_bound_deg", "accel_bound", "payload_error")
 
 
-def realised_premises(parts) -> dict:
+def realised_premises(parts, cfg=None) -> dict:
     """{premise: largest realised value} over the finite samples of the reductions ``parts``,
-    in the config's units (deg, deg/s, rad/s^2, kg)."""
+    in the config's units (deg, deg/s, rad/s^2, kg). A payload-error premise per period
+    (``cfg.payload_speed_bound`` > 0, A54) is scaled, both its terms, by the largest
+    realised ratio to it (``payload_speed_bound`` then joins the dict)."""
     import numpy as np
 
     def worst(key):
         return np.max(np.concatenate([p[key][p["finite"].astype(bool)] for p in parts]), axis=0)
 
     eps = np.rad2deg(worst("max_observer_err"))  # (2, 3)
-    return dict(observer_angle_bound_deg=tuple(map(float, eps[0])), observer_rate_bound_deg=tuple(map(float, eps[1])),
-                accel_bound=tuple(map(float, worst("peak_accel"))), payload_error=float(worst("max_payload_err")))
+    if cfg is not None and cfg.payload_speed_bound > 0 and all("max_payload_err_ratio" in p for p in parts):
+        r = float(worst("max_payload_err_ratio"))
+        pay = dict(payload_error=cfg.payload_error * r, payload_speed_bound=cfg.payload_speed_bound * r)
+    else:
+        pay = dict(payload_error=float(worst("max_payload_err")))
+    return dict(**pay, observer_angle_bound_deg=tuple(map(float, eps[0])), observer_rate_bound_deg=tuple(map(float, eps[1])),
+                accel_bound=tuple(map(float, worst("peak_accel"))))
 
 
 def ratios(model, parts, stepmax):
@@ -110,9 +117,10 @@ def main(argv=None):
         with np.load(adv) as z:
             parts.append({k: z[k] for k in z.files})
         stepmax.append(step_maxima(parts[-1]))
-    worst = realised_premises(parts)
+    worst = realised_premises(parts, cfg)
     rows = {}
-    variants = [("as stated", {})] + [(f"{p} at the worst realised", {p: worst[p]}) for p in PREMISES] + [
+    variants = [("as stated", {})] + [(f"{p} at the worst realised", {k: v for k, v in worst.items() if k.startswith(p)})
+                                      for p in PREMISES] + [
         ("all four at the worst realised", dict(worst))]
     from exjax import simulate as sim
 
@@ -137,7 +145,7 @@ def main(argv=None):
                                        eta_violations=int(red["eta_violations"].sum()),
                                        containment_violations=int(red["containment_violations"].sum()))
     res = dict(run_dir=str(args.run_dir), samples=s["samples"], searched=len(parts) > 1,
-               stated={p: getattr(cfg, p) for p in PREMISES}, worst_realised=worst, variants=rows,
+               stated={p: getattr(cfg, p) for p in worst}, worst_realised=worst, variants=rows,
                meaning="ratios of bounds rebuilt with premises read off these samples: not guarantees, the "
                        "floor this method reaches with exact premises")
     print(f"{'variant':48s} " + " ".join(f"{k[:14]:>22s}" for k in ("eta_halfwidth_ratio", "edot_halfwidth_ratio",

@@ -35,7 +35,8 @@ def assumption_masks(a, cfg):
                                              | (a["rho_max"] > r_hi)) if "kc_max" in a else zero,
         samples_with_arm_mismatch=lambda: np.any(np.abs(a["mass_scale"] - 1.0) > 1e-12, axis=-1),
         samples_noise_above_bound=lambda: a["noise_violations"] > 0 if "noise_violations" in a else zero,
-        samples_payload_error_above_stated=lambda: a["max_payload_err"] > cfg.payload_error,
+        samples_payload_error_above_stated=lambda: (a["payload_error_violations"] > 0 if "payload_error_violations" in a
+                                                    else a["max_payload_err"] > cfg.payload_error),
         samples_accel_above_stated=lambda: np.any(a["peak_accel"] > np.asarray(cfg.accel_bound), axis=-1),
         samples_mismatch_premise_failed=lambda: a["mismatch_violations"] > 0,
         samples_deeper_than_envelope=lambda: a["depth_violations"] > 0,
@@ -69,7 +70,9 @@ def checked_premises(cfg, model, has_tube):
                    f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)")
     if cfg.eta_method in ("derived", "structured") and cfg.controller != "pd":
         acc = ", ".join(f"{v:g}" for v in cfg.accel_bound)
-        out.append(f"|a - qdd| <= M, payload error <= {cfg.payload_error:g} kg, |a| <= ({acc}) rad/s^2 "
+        pe = f"{cfg.payload_error:g} kg" + (f" and <= rho_max b {cfg.payload_speed_bound:g} m/s x the envelope depth's "
+                                            "integral so far" if cfg.payload_speed_bound else "")
+        out.append(f"|a - qdd| <= M, payload error <= {pe}, |a| <= ({acc}) rad/s^2 "
                    f"(every 1 ms substep)")
         out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step)")
     if cfg.eta_method == "derived" and cfg.controller != "pd":

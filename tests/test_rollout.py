@@ -85,10 +85,19 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     assert np.all(out["observer_peak"] <= obs_pad) and np.all(obs_pad > 0)
     assert out["observer_peak"].max() > 0.1 * obs_pad.min()  # a bound of the right order, not vacuous
     # the guarantee check must catch a deliberately too-small Omega_eta
-    small = replace(model, est=replace(model.est, w_support=model.est.w_support * 0.01))
+    # the payload-error premise per period (A54): the ratio the monitor reports is the
+    # realised error over that period's premise, below 1 here
+    pe = np.asarray(model.bounds.payload_error)
+    np.testing.assert_allclose(out["payload_err_ratio"], out["payload_err_peak"] / pe, rtol=1e-12)
+    assert np.all(out["payload_err_ratio"] <= 1) and out["payload_err_ratio"].max() > 0
+    # the guarantee check must catch a deliberately too-small Omega_eta, and the monitor a
+    # too-small payload-error premise
+    small = replace(model, est=replace(model.est, w_support=model.est.w_support * 0.01),
+                    bounds=replace(model.bounds, payload_error=model.bounds.payload_error * 1e-3))
     bad = as_np(batched_rollout(small, batch, spec))
     assert (~bad["w_in"]).sum() > 0
     assert (~bad["contained"]).sum() > 0
+    assert bad["payload_err_ratio"].max() > 1
 
 
 @pytest.mark.slow

@@ -140,6 +140,51 @@ def test_soil_bound_attained_by_a_reversal_and_never_exceeded(arm):
     assert bool(jnp.all(r <= bound * (1 + 1e-9)))
 
 
+def test_payload_bound_follows_its_premise_per_period_and_is_nearly_attained(arm):
+    """The structured payload part with a premise per period (A54): per period k,
+    |dm| (|D(m + dm)^-1 P| a_max + |D(m + dm)^-1 n_1|) over dm in [-m_k, pe_k] (a fine grid,
+    at that period's pose) never exceeds the bound, and reaches it to within its 10 % and
+    the coarse grid's step; a light period's bound is below the one a constant premise at
+    the heaviest period's value gives (what the per-period premise buys). The premise is
+    rho_max b V Ts (h_0 + ... + h_k), capped by payload_error."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+
+    from exjax import disturbance as dist
+    from exjax import dynamics as dyn
+
+    base = dict(dataclasses.asdict(two_rate_config()), n_sub=1, eta_window=0)
+    cfg = types.SimpleNamespace(**base, n_steps=3)
+    pe = dist.payload_error_bound(np.array([0.3, 0.5, 0.5]), 1.2, cfg)
+    rho = cfg.rho_range[1]
+    np.testing.assert_allclose(pe, np.minimum(cfg.payload_error, rho * 1.2 * cfg.payload_speed_bound * cfg.ts
+                                              * np.array([0.3, 0.8, 1.3])))
+    pe = np.array([250.0, 700.0, 1500.0])  # the bound's own argument: any per-period premise
+    q = np.array([[0.35, -1.6, -1.4], [0.3, -1.5, -1.2], [0.25, -1.4, -0.9]])
+    qd = np.array([[0.2, -0.4, 0.9], [0.1, -0.3, 1.2], [0.0, -0.2, 1.5]])
+    m = np.array([100.0, 300.0, 600.0])
+    bound = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m, pe, cfg, True))
+    a_max = np.asarray(cfg.accel_bound)
+
+    def value(qi, qdi, mi, dm):
+        p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
+        b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
+        d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi + dm))
+        return jnp.abs(dm) * (jnp.abs(d_inv @ p) @ a_max + jnp.abs(d_inv @ b))
+
+    f = jax.jit(jax.vmap(value, (None, None, None, 0)))
+    step = pe.max() / 16  # the coarse grid's spacing in kg
+    for k in range(3):
+        brute = np.asarray(f(q[k], qd[k], m[k], np.linspace(-m[k], pe[k], 4001))).max(axis=0)
+        assert np.all(brute <= bound[k] * (1 + 1e-12)), (k, brute, bound[k])
+        assert np.all(bound[k] <= 1.1 * brute * (1 + step / pe[k])), (k, brute, bound[k])
+    const = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m, np.full(3, pe.max()), cfg, True))
+    np.testing.assert_allclose(const[2], bound[2], rtol=1e-12)  # the same premise at the heaviest period
+    assert np.all(bound[0] < 0.7 * const[0])
+
+
 def test_state_bound_attained_at_a_corner_and_never_exceeded_inside(arm):
     """The structured method's rigid-body part at one pose (A53): the largest |row_j| of
     D(m)^-1 ((D(q) - D(th)) a + CG(q, qd) - CG(th, thd)) over the corners of the stated boxes

@@ -157,12 +157,12 @@ def test_broken_assumptions_are_counted_per_sample():
              rho_min=np.full(n, 1700.0), rho_max=np.full(n, 1800.0), mass_scale=np.ones((n, 3)),
              max_payload_err=np.zeros(n), peak_accel=np.zeros((n, 3)), mismatch_violations=np.zeros(n, int),
              noise_violations=np.zeros(n, int), depth_violations=np.zeros(n, int),
-             payload_cap_violations=np.zeros(n, int), max_observer_err=np.zeros((n, 2, 3)),
+             payload_cap_violations=np.zeros(n, int), payload_error_violations=np.zeros(n, int), max_observer_err=np.zeros((n, 2, 3)),
              da_violations=np.zeros(n, int), max_tube_ratio=np.zeros((n, 2, 3)))
     a["noise_violations"][4] = 2  # noise beyond its bound in two periods
     a["kc_max"][1] = 300e3  # soil above the assumed k_c range
     a["mass_scale"][2, 0] = 1.1  # heavier boom than the controller's model
-    a["max_payload_err"][3] = cfg.payload_error + 1
+    a["payload_error_violations"][3] = 1  # one period past its payload-error premise
     a["peak_accel"][3, 2] = cfg.accel_bound[2] + 1  # the same sample breaks two
     x = broken_assumptions(a, cfg)
     assert (x["samples_outside_soil_ranges"], x["samples_with_arm_mismatch"]) == (1, 1)
@@ -333,7 +333,7 @@ def test_config_hash_keeps_older_runs_resumable():
     from exjax.config import LATER_KEYS, comparable, two_rate_config
 
     args = types.SimpleNamespace(seed=0, dtype="float64", chunk=250)
-    cfg = two_rate_config()
+    cfg = dataclasses.replace(two_rate_config(), payload_speed_bound=0.0)  # the default before A54
     old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in LATER_KEYS}
     assert comparable(dataclasses.asdict(cfg)) == old
     assert worst_case.config_hash(cfg, args) == worst_case.config_hash(cfg, args)
