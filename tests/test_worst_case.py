@@ -598,6 +598,12 @@ def test_premise_floor_reads_the_worst_premises_and_refuses_other_runs(four, tmp
     assert w["observer_angle_bound_deg"] == pytest.approx((2, 2, 4))
     assert w["observer_rate_bound_deg"] == pytest.approx((10, 40, 30))
     assert w["accel_bound"] == pytest.approx((2, 5, 7)) and w["payload_error"] == pytest.approx(40)
+    # a per-period payload premise (A54) is scaled, both its terms, by the worst realised ratio to it
+    from exjax.config import two_rate_config
+
+    a["max_payload_err_ratio"], b["max_payload_err_ratio"] = np.array([0.2, 0.5, 9.0]), np.array([0.4])
+    w = premise_floor.realised_premises([a, b], two_rate_config())
+    assert w["payload_error"] == pytest.approx(0.5 * 5000) and w["payload_speed_bound"] == pytest.approx(0.5)
     assert run_cli(premise_floor.main, [str(four)]) == 2  # the literal run: no structured Omega_eta
     assert run_cli(premise_floor.main, [str(tmp_path)]) == 2  # no summary.json
     (tmp_path / "summary.json").write_text("{not json")
