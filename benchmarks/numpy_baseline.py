@@ -28,6 +28,7 @@ class Plant:
         self.bv, self.bc, self.bs, self.grav = g(arm.viscous), g(arm.coulomb), float(arm.coulomb_speed), float(arm.gravity)
         self.zg, self.b, self.psi = float(soil.ground_z), float(soil.width), float(soil.psi)
         self.hw, self.veps = float(soil.depth_smoothing), float(soil.speed_eps)
+        self.vol = float(soil.bucket_volume)
         self.kx = g(knots_x)
 
     def geometry(self, q):
@@ -41,7 +42,15 @@ class Plant:
         jtip = np.stack([perp(joints[3] - joints[k]) for k in range(3)], axis=1)
         return a, joints, com, jv, jtip
 
-    def derivative(self, q, qd, ms, tau, kc_k, rho_k):
+    def intake(self, tip, v, h, rho, front, ms):
+        """Soil entering the bucket and the cut front's speed: the teeth's advance toward the
+        machine (-x) past the front, a logistic step of the depth's smoothing width, and the
+        fill stopping linearly over the bucket's last 5 %."""
+        adv = max(-v[0], 0.0) * 0.5 * (1.0 + np.tanh(0.5 * (front - tip[0]) / self.hw))
+        fill = min(max((1.0 - ms / (rho * self.vol)) / 0.05, 0.0), 1.0)
+        return rho * self.b * h * adv * fill, -adv
+
+    def derivative(self, q, qd, ms, tau, kc_k, rho_k, front=0.0):
         a, joints, com, jv, jtip = self.geometry(q)
         m = self.m.copy()
         m[2] += ms
@@ -65,8 +74,8 @@ class Plant:
         f_soil = ft * dvec + self.psi * ft * np.array([-dvec[1], dvec[0]])
         tl = -jtip.T @ f_soil
         qdd = np.linalg.solve(dmat, tau - tl - cor - grav - fric)
-        ms_dot = rho * self.b * x * (np.sqrt(v @ v + self.veps**2) - self.veps)
-        return qdd, ms_dot, tl, dmat, cor + grav + fric, x
+        ms_dot, front_dot = self.intake(tip, v, x, rho, front, ms)
+        return qdd, ms_dot, tl, dmat, cor + grav + fric, x, front_dot
 
     def soil_torque(self, q, qd, kc):
         _, joints, _, _, jtip = self.geometry(q)
@@ -150,10 +159,12 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     n_steps = n_steps or d_shift.shape[0]
     noise = noise if two_rate else noise[:, None, :]
     q, qd, ms = ref_q[0] - x0[:, 0], ref_qd[0] - x0[:, 1], 0.0
+    front = true.geometry(q)[1][3][0]  # the cut front starts at the teeth
     h_pred = [g(model.est.init_support[j]) for j in range(3)]
     dt = ts / n_sub
     # the inner observer starts on the plan, one substep before t = 0
     th, thd, a_prev, m_hat = ref_q[0] - dt * ref_qd[0], ref_qd[0] - dt * ref_qdd[0], ref_qdd[0], 0.0
+    front_hat = nom.geometry(th)[1][3][0]
     qs, das, bounds, sups = [], [], [], []
     for k in range(n_steps):
         i0 = k * n_sub
@@ -198,22 +209,23 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 v_h = jtip @ thd
                 h_h = true.hw * np.logaddexp(0.0, (true.zg - joints[3][1]) / true.hw)
                 tau = np.clip(ctc(nom, th, thd, a_prev, m_hat, kc_nom, kc_k, rho_k), -lim, lim)
-                m_hat += dt * rho_nom * true.b * h_h * (np.sqrt(v_h @ v_h + true.veps**2) - true.veps)
+                dm_h, df_h = true.intake(joints[3], v_h, h_h, rho_nom, front_hat, m_hat)
+                m_hat, front_hat = m_hat + dt * dm_h, front_hat + dt * df_h
 
-            def f(qq, vv, mm):
-                qdd, mdot, *_ = true.derivative(qq, vv, mm, tau, kc_k, rho_k)
-                return vv, qdd, mdot
-            k1 = f(q, qd, ms)
-            k2 = f(q + dt / 2 * k1[0], qd + dt / 2 * k1[1], ms + dt / 2 * k1[2])
-            k3 = f(q + dt / 2 * k2[0], qd + dt / 2 * k2[1], ms + dt / 2 * k2[2])
-            k4 = f(q + dt * k3[0], qd + dt * k3[1], ms + dt * k3[2])
-            q = q + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-            qd = qd + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-            ms = ms + dt / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+            def f(yy):
+                qq, vv, mm, ff = yy
+                qdd, mdot, *_, fdot = true.derivative(qq, vv, mm, tau, kc_k, rho_k, ff)
+                return [vv, qdd, mdot, fdot]
+            y = [q, qd, ms, front]
+            k1 = f(y)
+            k2 = f([u + dt / 2 * w for u, w in zip(y, k1)])
+            k3 = f([u + dt / 2 * w for u, w in zip(y, k2)])
+            k4 = f([u + dt * w for u, w in zip(y, k3)])
+            q, qd, ms, front = (u + dt / 6 * (a + 2 * b + 2 * c + d) for u, a, b, c, d in zip(y, k1, k2, k3, k4))
     return dict(q=np.array(qs), delta_a=np.array(das), cost_bound=np.array(bounds), set_support=np.array(sups))
 
 
 def ctc(nom, q_hat, qd_hat, acc, payload, kc_nom, kc_k, rho_k):
     """Computed torque (7) on the nominal model: D(q^) a + N(q^, qd^) + tau_L^(q^, qd^)."""
-    _, _, _, dmat, bias, _ = nom.derivative(q_hat, qd_hat, payload, np.zeros(3), kc_k, rho_k)
+    _, _, _, dmat, bias, *_ = nom.derivative(q_hat, qd_hat, payload, np.zeros(3), kc_k, rho_k)
     return dmat @ acc + bias + nom.soil_torque(q_hat, qd_hat, kc_nom)

@@ -31,6 +31,12 @@ class SoilFeedforward(enum.Enum):
     PLAN = "plan"  # the planned joint rates at the estimated pose: no feedback through the direction
 
 
+class PayloadModel(enum.Enum):
+    """How soil enters the bucket (``exjax.soil.payload_rates``, ``LoopSpec.payload_model``)."""
+    FRONT = "front"  # only what the teeth cut fresh, past the cut front (A55)
+    SPEED = "speed"  # rho b h |v_tip| in any direction (MODEL.md; before session 13)
+
+
 class Integrator(enum.Enum):
     """The plant's integrator over one substep (``exjax.plant.INTEGRATORS``)."""
     RK4 = "rk4"
@@ -92,6 +98,8 @@ class Config:
     friction_scale: float = 1.0
     width: float = 1.0
     psi: float = 0.25
+    bucket_volume: float = 1.0  # capacity [m^3] (A55); 0: none
+    payload_model: str = "front"  # front | speed: how soil enters the bucket (A55)
     ground_z: float = -1.8
     kc_range: tuple = (117600.0, 245000.0)
     rho_range: tuple = (1600.0, 1900.0)
@@ -176,6 +184,10 @@ class Config:
             raise ValueError("torque_excess_bound > 0 needs finite torque limits and the structured Omega_eta (A49)")
         if self.payload_estimate not in ("plan", "estimated"):
             raise ValueError(f"unknown payload_estimate {self.payload_estimate!r}; choose from plan, estimated")
+        if self.payload_model not in tuple(m.value for m in PayloadModel):
+            raise ValueError(f"unknown payload_model {self.payload_model!r}; choose from front, speed")
+        if not (math.isfinite(self.bucket_volume) and self.bucket_volume >= 0):
+            raise ValueError("bucket_volume must be finite and >= 0 (0: no capacity)")
         if self.soil_ff not in ("estimated", "plan"):
             raise ValueError(f"unknown soil_ff {self.soil_ff!r}; choose from estimated, plan")
         if self.payload_estimate == "estimated" and self.structure != "two_rate":
@@ -247,6 +259,8 @@ FIELD_INFO = dict(
     friction_scale=(ARM, "", "viscous joint friction, times the default"),
     width=(ARM, "m", "bucket width b"),
     psi=(ARM, "", "ratio of normal to tangential cutting force"),
+    bucket_volume=(ARM, "m^3", "bucket capacity: the payload stops at rho_s x this (0: none)"),
+    payload_model=(ARM, "", "front: soil enters as the teeth cut past the cut front; speed: rho b h |v_tip| (A55)"),
     ground_z=(ARM, "m", "ground height"),
     knots_x=(ARM, "m", "soil profile knots along x"),
     kc_range=(UNC, "N/m^2", "specific cutting resistance k_c"),
@@ -282,7 +296,8 @@ TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3
 on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
 along the observer's path, and the structured Omega_eta (docs/estimator.md): the soil torque's
 mismatch in any direction at the envelope's depth (plan + 20 cm), the payload error
-(5000 kg; |D^-1| over payloads up to 6x the plan's) under |a| <= accel_bound, the rigid-body and friction terms at the stated
+(at most 5000 kg and the bucket's capacity, A55; |D^-1| over payloads up to the smaller of the
+capacity and 6x the plan's) under |a| <= accel_bound, the rigid-body and friction terms at the stated
 observer error, margin 0.1, plus the observer's part; every premise checked at every
 1 ms substep. The plant: RK4 at 1 ms (A21, A47: not converged on a few samples,
 and no cheaper integrator measured was better at the tail)."""
@@ -302,7 +317,7 @@ observer velocity-error bound; insufficient (README, docs/estimator.md), kept to
 # without the key, or with it at this value, is the same configuration (resume, merge,
 # baselines and hashes compare ``comparable`` dicts).
 LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_excess_bound": [0.0, 0.0, 0.0],
-              "payload_speed_bound": 0.0}
+              "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0}
 
 
 def comparable(d: dict) -> dict:

@@ -8,6 +8,7 @@ error, |D^-1|) at build time, and ``pad`` (the inner observer's part, from the g
 from __future__ import annotations
 
 import functools
+import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -23,11 +24,19 @@ from exjax.corners import controller_soil, eta_bounds, eta_corner_values, eta_en
 from exjax.params import Arm, Soil
 
 
+def bucket_cap(cfg: Config) -> float:
+    """The heaviest payload the bucket holds [kg]: rho_max x bucket_volume (A55; inf without
+    a capacity). The plant's payload and the estimate both stop there, so neither, nor their
+    difference, can exceed it while rho_s stays in its range (the loop checks the payload)."""
+    return cfg.rho_range[1] * cfg.bucket_volume * (1 + 1e-9) if cfg.bucket_volume > 0 else math.inf
+
+
 def payload_grid(m_nom, cfg: Config):
-    """(5,) the payloads the |D^-1| bounds are maximised over: 0 to payload_factor x the
-    plan's heaviest at rho's maximum (the cap the loop checks)."""
-    return jnp.linspace(0.0, 1.0, 5) * (jnp.max(m_nom) * cfg.rho_range[1] / (0.5 * sum(cfg.rho_range))
-                                        * cfg.payload_factor)
+    """(5,) the payloads the |D^-1| bounds are maximised over: 0 to the smaller of
+    payload_factor x the plan's heaviest at rho's maximum and the bucket's capacity (the cap
+    the loop checks)."""
+    top = jnp.max(m_nom) * cfg.rho_range[1] / (0.5 * sum(cfg.rho_range)) * cfg.payload_factor
+    return jnp.linspace(0.0, 1.0, 5) * jnp.minimum(top, bucket_cap(cfg))
 
 
 def dinv_bound(arm: Arm, q, m_nom, cfg: Config):
@@ -44,9 +53,10 @@ def payload_error_bound(depth_bound, width, cfg: Config):
     """(n_steps,) the payload-error premise per period [kg] (A54): payload_error, and with
     payload_speed_bound V > 0 at most rho_max b V Ts (h_0 + ... + h_k), h the envelope's
     depth per period: what tip speeds up to V at depths inside the envelope can sweep into
-    the bucket, or into the estimate, by the end of period k. The loop checks the payload
+    the bucket, or into the estimate, by the end of period k; and at most the bucket's
+    capacity (``bucket_cap``: both payloads lie in [0, cap]). The loop checks the payload
     error itself against it at every substep, so the premise can fail whatever V is."""
-    pe = np.full(cfg.n_steps, float(cfg.payload_error))
+    pe = np.full(cfg.n_steps, min(float(cfg.payload_error), bucket_cap(cfg)))
     if cfg.payload_speed_bound > 0:
         swept = cfg.rho_range[1] * float(width) * cfg.payload_speed_bound * cfg.ts * np.cumsum(np.asarray(depth_bound))
         pe = np.minimum(pe, swept)

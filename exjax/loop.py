@@ -143,7 +143,7 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
         y, obs = sc
         i = i0 + j
         if inner:
-            th, thd, a_prev, m_hat = obs
+            th, thd, a_prev, m_hat, front_hat = obs
             th, thd = obs_mod.correct(*obs_mod.predict(th, thd, a_prev, dt), y.q + noise[j],
                                       model.ctrl.obs_alpha, model.ctrl.obs_beta, dt)
             a = model.ref.qdd[i] + g.kp * (model.ref.q[i] - th) + g.kv * (model.ref.qd[i] - thd) + cmd.da
@@ -152,17 +152,19 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
                 tip_h = kin.tip_position(model.arm_nom, th)
                 v_h = kin.tip_jacobian(model.arm_nom, th) @ thd
                 m_use = m_hat
-                m_hat = m_hat + dt * soil_mod.payload_rate(soil, tip_h, v_h, model.ctrl.rho_nom)
+                dm, dfront = soil_mod.payload_rates(soil, tip_h, v_h, model.ctrl.rho_nom, front_hat, m_hat,
+                                                    spec.payload_model)
+                m_hat, front_hat = m_hat + dt * dm, front_hat + dt * dfront
             else:
                 m_use = model.ref.payload[i]
             tau_cmd = _ctc(model, spec, i, th, thd, a, m_use)
             tau = saturate(model, tau_cmd)
-            obs = (th, thd, a, m_hat)
+            obs = (th, thd, a, m_hat, front_hat)
         else:
             a, tau, tau_cmd = cmd.acc, cmd.tau0, cmd.tau0_cmd
             m_use = model.ref.payload[i]
         y_next, (qdd, tl, tip_i) = plant.step(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau, dt,
-                                                 spec.integrator, spec.plant_steps)
+                                                 spec.integrator, spec.plant_steps, spec.payload_model)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
         rec = _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
         return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i])  # the tip error vector: contour in record
@@ -303,12 +305,13 @@ def rollout(model, sample, spec):
         return (y1, cmd.h_next, meas.q_meas, obs1), out
 
     q0 = model.ref.q[0] - sample.x0[:, 0]
-    y0 = plant.PlantState(q0, model.ref.qd[0] - sample.x0[:, 1], jnp.zeros((), q0.dtype))
+    y0 = plant.initial_state(arm, q0, model.ref.qd[0] - sample.x0[:, 1])
     # the inner observer starts from the plan (it does not know the initial error),
     # one substep before t = 0 so that its first prediction lands on t = 0
     dt = spec.ts / spec.n_sub
-    obs0 = (model.ref.q[0] - dt * model.ref.qd[0], model.ref.qd[0] - dt * model.ref.qdd[0], model.ref.qdd[0],
-            jnp.zeros((), q0.dtype))
+    th0 = model.ref.q[0] - dt * model.ref.qd[0]
+    obs0 = (th0, model.ref.qd[0] - dt * model.ref.qdd[0], model.ref.qdd[0], jnp.zeros((), q0.dtype),
+            kin.tip_position(model.arm_nom, th0)[0])
     body = jax.checkpoint(period) if spec.remat else period
     _, out = jax.lax.scan(body, (y0, model.est.init_support, q0, obs0),
                           (jnp.arange(spec.n_steps), sample.noise[: spec.n_steps]))

@@ -107,6 +107,7 @@ class Soil:
         speed_eps: () speed below which the cutting force fades out smoothly [m/s].
         kc_range: (2,) specific cutting force range [N/m^2] (loam, paper section 5).
         rho_range: (2,) soil density range [kg/m^3].
+        bucket_volume: () the bucket's capacity [m^3] (inf: none, docs/assumptions.md A55).
     """
 
     ground_z: Array
@@ -116,9 +117,10 @@ class Soil:
     speed_eps: Array
     kc_range: Array
     rho_range: Array
+    bucket_volume: Array
 
 
-def default_soil(width: float = 1.0, psi: float = 0.25) -> Soil:
+def default_soil(width: float = 1.0, psi: float = 0.25, bucket_volume: float = 1.0) -> Soil:
     """Loam of the paper's section 5 with the MODEL.md defaults (flat ground at -1.8 m)."""
     return Soil(
         ground_z=jnp.asarray(-1.8),
@@ -128,6 +130,7 @@ def default_soil(width: float = 1.0, psi: float = 0.25) -> Soil:
         speed_eps=jnp.asarray(0.01),
         kc_range=jnp.array([117600.0, 245000.0]),
         rho_range=jnp.array([1600.0, 1900.0]),
+        bucket_volume=jnp.asarray(bucket_volume if bucket_volume > 0 else np.inf),
     )
 
 

@@ -1,7 +1,7 @@
 """The plant: the true arm cutting the true soil, integrated at the substep rate (RK4 unless
 the spec names another integrator, ``INTEGRATORS``).
 
-The state is (q, qd, payload); torques are held over a substep; the soil's k_c and rho_s
+The state is (q, qd, payload, cut front); torques are held over a substep; the soil's k_c and rho_s
 are read along the cut at the tip's x (``soil.soil_profile_value``).
 """
 from __future__ import annotations
@@ -14,17 +14,19 @@ import jax.numpy as jnp
 from exjax import dynamics as dyn
 from exjax import kinematics as kin
 from exjax import soil as soil_mod
-from exjax.config import Integrator
+from exjax.config import Integrator, PayloadModel
 from exjax.params import Arm, Soil
 
 
 class PlantState(NamedTuple):
     q: jnp.ndarray
     qd: jnp.ndarray
-    payload: jnp.ndarray
+    payload: jnp.ndarray  # () soil in the bucket [kg]
+    front: jnp.ndarray  # () the cut front: the smallest x the teeth have cut to [m] (A55)
 
 
-def plant_derivative(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, tau):
+def plant_derivative(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, tau,
+                     payload_model: PayloadModel = PayloadModel.FRONT):
     """(d/dt of the plant state, qdd, tau_L) with soil properties read at the tip's x."""
     tip = kin.tip_position(arm, y.q)
     jac = kin.tip_jacobian(arm, y.q)
@@ -32,7 +34,8 @@ def plant_derivative(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, 
     kc, rho = soil_mod.soil_profile_value(knots_x, jnp.stack([kc_k, rho_k], axis=-1), tip[0])
     tl = -jac.T @ soil_mod.soil_force(soil, tip, v, kc)
     qdd = dyn.forward_dynamics(arm, y.q, y.qd, tau, tl, y.payload)
-    return PlantState(y.qd, qdd, soil_mod.payload_rate(soil, tip, v, rho)), qdd, tl, tip
+    dm, dfront = soil_mod.payload_rates(soil, tip, v, rho, y.front, y.payload, payload_model)
+    return PlantState(y.qd, qdd, dm, dfront), qdd, tl, tip
 
 
 def rk4_step(fun, y, dt):
@@ -68,7 +71,7 @@ def symplectic_euler_step(fun, y: PlantState, dt):
     """Semi-implicit Euler: qd from qdd at the start, q from the new qd (one derivative)."""
     k1, aux = fun(y)
     qd1 = y.qd + dt * k1.qd
-    return PlantState(y.q + dt * qd1, qd1, y.payload + dt * k1.payload), aux
+    return PlantState(y.q + dt * qd1, qd1, y.payload + dt * k1.payload, y.front + dt * k1.front), aux
 
 
 INTEGRATORS = {Integrator.RK4: rk4_step, Integrator.HEUN: heun_step, Integrator.MIDPOINT: midpoint_step,
@@ -77,11 +80,12 @@ INTEGRATORS = {Integrator.RK4: rk4_step, Integrator.HEUN: heun_step, Integrator.
 
 
 def step(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, tau, dt,
-         integrator: Integrator = Integrator.RK4, n_inner: int = 1):
+         integrator: Integrator = Integrator.RK4, n_inner: int = 1,
+         payload_model: PayloadModel = PayloadModel.FRONT):
     """One substep under the torque tau held over dt, as ``n_inner`` steps of ``integrator``:
     (y_next, (qdd, tau_L, tip) at the substep's start)."""
     def deriv(yy):
-        d, qdd, tl, tip = plant_derivative(arm, soil, knots_x, kc_k, rho_k, yy, tau)
+        d, qdd, tl, tip = plant_derivative(arm, soil, knots_x, kc_k, rho_k, yy, tau, payload_model)
         return d, (qdd, tl, tip)
 
     one = INTEGRATORS[integrator]
@@ -89,3 +93,8 @@ def step(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, tau, dt,
     if n_inner > 1:  # the finer steps of a reference run; their aux is not needed
         y1 = jax.lax.fori_loop(1, n_inner, lambda _, yy: one(deriv, yy, dt / n_inner)[0], y1)
     return y1, aux
+
+
+def initial_state(arm: Arm, q, qd) -> PlantState:
+    """At rest in an empty bucket, the cut front at the teeth."""
+    return PlantState(q, qd, jnp.zeros((), q.dtype), kin.tip_position(arm, q)[0])

@@ -24,7 +24,7 @@ from exjax import sets
 from exjax import soil as soil_mod
 from exjax import trajectory as traj
 from exjax import tube as tube_mod
-from exjax.config import Config, Controller, Integrator, PayloadEstimate, SoilFeedforward
+from exjax.config import Config, Controller, Integrator, PayloadEstimate, PayloadModel, SoilFeedforward
 from exjax.params import (DEFAULT_COULOMB, DEFAULT_VISCOUS, Arm, Soil, default_arm, default_soil, pytree_dataclass,
                           replace)
 
@@ -47,6 +47,7 @@ class LoopSpec:
     integrator: Integrator = Integrator.RK4  # the plant's, over one substep
     plant_steps: int = 1  # integrator steps per substep (> 1: a fine-step reference)
     soil_ff: SoilFeedforward = SoilFeedforward.ESTIMATED  # direction of the CTC's soil-force estimate
+    payload_model: PayloadModel = PayloadModel.FRONT  # how soil enters the bucket (plant and estimate, A55)
 
 
 @pytree_dataclass
@@ -155,7 +156,8 @@ def spec_of(cfg: Config) -> LoopSpec:
     return LoopSpec(controller=Controller(cfg.controller), two_rate=cfg.structure == "two_rate",
                     n_steps=cfg.n_steps, n_sub=cfg.n_sub, ts=cfg.ts,
                     payload_estimate=PayloadEstimate(cfg.payload_estimate), integrator=Integrator(cfg.integrator),
-                    plant_steps=cfg.plant_steps, soil_ff=SoilFeedforward(cfg.soil_ff))
+                    plant_steps=cfg.plant_steps, soil_ff=SoilFeedforward(cfg.soil_ff),
+                    payload_model=PayloadModel(cfg.payload_model))
 
 
 def arms_of(cfg: Config):
@@ -165,7 +167,7 @@ def arms_of(cfg: Config):
 
 
 def soil_of(cfg: Config) -> Soil:
-    s = default_soil(width=cfg.width, psi=cfg.psi)
+    s = default_soil(width=cfg.width, psi=cfg.psi, bucket_volume=cfg.bucket_volume)
     return replace(s, ground_z=jnp.asarray(cfg.ground_z), kc_range=jnp.asarray(cfg.kc_range),
                    rho_range=jnp.asarray(cfg.rho_range))
 
@@ -187,14 +189,24 @@ def reference(cfg: Config, arm: Arm):
     return ref, idx, gamma
 
 
-def nominal_payload(arm: Arm, soil: Soil, rho, q, qd, dt):
-    """Payload the controller expects along the desired path (nominal rho, trapezoid rule)."""
-    def rate(q, qd):
-        tip = kin.tip_position(arm, q)
-        return soil_mod.payload_rate(soil, tip, kin.tip_jacobian(arm, q) @ qd, rho)
+def nominal_payload(arm: Arm, soil: Soil, rho, q, qd, dt, model: PayloadModel = PayloadModel.FRONT):
+    """Payload the controller expects along the desired path (nominal rho; Heun's rule on
+    the plan's grid, the cut front integrated with it)."""
+    tip = jax.vmap(kin.tip_position, (None, 0))(arm, q)
+    vel = jax.vmap(lambda qq, vv: kin.tip_jacobian(arm, qq) @ vv)(q, qd)
 
-    r = jax.vmap(rate)(q, qd)
-    return jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (r[1:] + r[:-1]) * dt)])
+    def rates(i, m, f):
+        return soil_mod.payload_rates(soil, tip[i], vel[i], rho, f, m, model)
+
+    def heun(carry, i):
+        m, f = carry
+        dm0, df0 = rates(i, m, f)
+        dm1, df1 = rates(i + 1, m + dt * dm0, f + dt * df0)
+        m1, f1 = m + 0.5 * dt * (dm0 + dm1), f + 0.5 * dt * (df0 + df1)
+        return (m1, f1), m1
+
+    _, m = jax.lax.scan(heun, (jnp.zeros((), tip.dtype), tip[0, 0]), jnp.arange(q.shape[0] - 1))
+    return jnp.concatenate([jnp.zeros(1, m.dtype), m])
 
 
 def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
@@ -273,7 +285,8 @@ def build_model(cfg: Config) -> Model:
     ref, idx, _ = reference(cfg, arm)
     q, qd, qdd = (np.asarray(a)[idx] for a in (ref.q, ref.qd, ref.qdd))
     kc_nom, rho_nom = np.asarray(np.mean(cfg.kc_range)), np.asarray(np.mean(cfg.rho_range))
-    m_nom = np.asarray(jax.jit(nominal_payload)(arm, soil, rho_nom, ref.q, ref.qd, 1e-3))[idx]
+    m_nom = np.asarray(jax.jit(nominal_payload, static_argnums=6)(arm, soil, rho_nom, ref.q, ref.qd, 1e-3,
+                                                                PayloadModel(cfg.payload_model)))[idx]
     gains = ctl.Gains(*(np.asarray(getattr(cfg, k), float) for k in ("kp", "kv", "p11", "p12", "p22", "r")))
     noise = np.full(3, np.deg2rad(cfg.noise_deg))
     template = _template(cfg)

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from exjax import kinematics as kin
+from exjax.config import PayloadModel
 from exjax.params import Arm, Soil
 
 
@@ -64,11 +65,32 @@ def load_torque(arm: Arm, soil: Soil, q, qd, kc):
     return -jac.T @ soil_force(soil, tip, jac @ qd, kc)
 
 
-def payload_rate(soil: Soil, tip, tip_vel, rho):
-    """() dm_s/dt = rho_s b h |v_tip| [kg/s]: the swept soil entering the bucket."""
+def forward_speed(x):
+    """() max(x, 0): the teeth's advance speed. The kink at 0 is a plain ReLU's (its slope
+    there is taken as 0); a smooth softplus would let soil enter at rest."""
+    return jnp.where(x > 0, x, 0.0)
+
+
+def payload_rates(soil: Soil, tip, tip_vel, rho, front, payload, model: PayloadModel):
+    """(dm_s/dt [kg/s], d front/dt [m/s]): the soil entering the bucket, and the cut front.
+
+    FRONT (the default, docs/assumptions.md A55): the bucket takes in the soil its teeth cut
+    fresh. The drag is toward the machine (-x); ``front`` is the smallest x the teeth have
+    reached, and soil enters at rho b h (the cut's cross-section times the advance) only
+    while the teeth advance past it, so a back-and-forth of the bucket re-cuts nothing. The
+    front's step is a logistic of width ``depth_smoothing`` (gradients flow; the front trails
+    the teeth by a few widths while they advance). SPEED (MODEL.md, before session 13):
+    rho b h |v_tip| whatever the direction, and ``front`` does not move.
+    Both stop filling as the payload reaches rho x ``bucket_volume`` (a linear fade over its
+    last 5 %; inf: no capacity), rho the density at the teeth.
+    """
     h = cut_depth(soil, tip)
-    speed = jnp.sqrt(tip_vel @ tip_vel + soil.speed_eps**2) - soil.speed_eps
-    return rho * soil.width * h * speed
+    fill = jnp.clip((1.0 - payload / (rho * soil.bucket_volume)) / 0.05, 0.0, 1.0)
+    if model is PayloadModel.SPEED:
+        speed = jnp.sqrt(tip_vel @ tip_vel + soil.speed_eps**2) - soil.speed_eps
+        return rho * soil.width * h * speed * fill, jnp.zeros_like(front)
+    adv = forward_speed(-tip_vel[0]) * jax.nn.sigmoid((front - tip[0]) / soil.depth_smoothing)
+    return rho * soil.width * h * adv * fill, -adv
 
 
 def paper_load_torque(arm: Arm, q, ft, fn, theta_b):

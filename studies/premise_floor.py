@@ -29,7 +29,7 @@ PREMISES = ("observer_angle_bound_deg", "observer_rate_bound_deg", "accel_bound"
 def realised_premises(parts, cfg=None) -> dict:
     """{premise: largest realised value} over the finite samples of the reductions ``parts``,
     in the config's units (deg, deg/s, rad/s^2, kg). A payload-error premise per period
-    (``cfg.payload_speed_bound`` > 0, A54) is scaled, both its terms, by the largest
+    (``cfg.payload_speed_bound`` > 0, A54) is scaled, all its terms, by the largest
     realised ratio to it (``payload_speed_bound`` then joins the dict)."""
     import numpy as np
 
@@ -39,7 +39,8 @@ def realised_premises(parts, cfg=None) -> dict:
     eps = np.rad2deg(worst("max_observer_err"))  # (2, 3)
     if cfg is not None and cfg.payload_speed_bound > 0 and all("max_payload_err_ratio" in p for p in parts):
         r = float(worst("max_payload_err_ratio"))
-        pay = dict(payload_error=cfg.payload_error * r, payload_speed_bound=cfg.payload_speed_bound * r)
+        from exjax.disturbance import bucket_cap  # every term of the premise: the stated, the capacity's, the swept
+        pay = dict(payload_error=min(cfg.payload_error, bucket_cap(cfg)) * r, payload_speed_bound=cfg.payload_speed_bound * r)
     else:
         pay = dict(payload_error=float(worst("max_payload_err")))
     return dict(**pay, observer_angle_bound_deg=tuple(map(float, eps[0])), observer_rate_bound_deg=tuple(map(float, eps[1])),

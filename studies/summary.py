@@ -70,11 +70,14 @@ def checked_premises(cfg, model, has_tube):
                    f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)")
     if cfg.eta_method in ("derived", "structured") and cfg.controller != "pd":
         acc = ", ".join(f"{v:g}" for v in cfg.accel_bound)
-        pe = f"{cfg.payload_error:g} kg" + (f" and <= rho_max b {cfg.payload_speed_bound:g} m/s x the envelope depth's "
-                                            "integral so far" if cfg.payload_speed_bound else "")
+        cap = dist.bucket_cap(cfg)
+        pe = f"{min(cfg.payload_error, cap):g} kg" + (" (rho_max x the bucket's volume)" if cap < cfg.payload_error else "")
+        pe += (f" and <= rho_max b {cfg.payload_speed_bound:g} m/s x the envelope depth's integral so far"
+               if cfg.payload_speed_bound else "")
         out.append(f"|a - qdd| <= M, payload error <= {pe}, |a| <= ({acc}) rad/s^2 "
                    f"(every 1 ms substep)")
-        out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step)")
+        out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step; "
+                   "the payload never decreases, so this covers the substeps)")
     if cfg.eta_method == "derived" and cfg.controller != "pd":
         rho = float(dist.contraction_factor(model, cfg))
         out.append(f"the friction fixed point contracts (rho = {rho:.3f} < 1, at build)")

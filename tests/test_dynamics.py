@@ -105,7 +105,7 @@ def test_energy_conserved_free_motion(arm):
 
     def deriv(y):
         qdd = exjax.forward_dynamics(free, y.q, y.qd, jnp.zeros(3), jnp.zeros(3))
-        return plant.PlantState(y.qd, qdd, jnp.zeros(())), None
+        return plant.PlantState(y.qd, qdd, jnp.zeros(()), jnp.zeros(())), None
 
     def energy(y):
         return dyn.kinetic_energy(free, y.q, y.qd) + dyn.potential_energy(free, y.q)
@@ -118,7 +118,7 @@ def test_energy_conserved_free_motion(arm):
 
         return jax.lax.scan(body, y0, None, length=10000)[1]
 
-    y0 = plant.PlantState(jnp.array([0.4, -1.0, -1.0]), jnp.array([0.1, -0.3, 0.5]), jnp.zeros(()))
+    y0 = plant.initial_state(free, jnp.array([0.4, -1.0, -1.0]), jnp.array([0.1, -0.3, 0.5]))
     e, ke = run(y0)
     e0 = energy(y0)
     drift = float(jnp.abs(e - e0).max() / ke.max())
@@ -136,7 +136,7 @@ def test_integrators_reach_their_order(arm):
     soil = default_soil()
     knots = jnp.array([3.5, 7.25])
     kc, rho = jnp.full(2, 1.5e5), jnp.full(2, 1800.0)
-    y0 = plant.PlantState(jnp.array([0.6, -1.0, -1.0]), jnp.array([0.2, -0.4, 0.6]), jnp.zeros(()))
+    y0 = plant.initial_state(arm, jnp.array([0.6, -1.0, -1.0]), jnp.array([0.2, -0.4, 0.6]))
     tau = jnp.array([2.0e5, 5.0e4, 1.0e4])
     assert float(kin.tip_position(arm, y0.q)[1]) > float(soil.ground_z) + 0.5  # no soil contact
 
@@ -217,3 +217,40 @@ def test_soil_feedforward_direction_from_the_plan(arm):
     np.testing.assert_allclose(soil_part(-qd_plan, None), -tl_plan, rtol=1e-9)  # the relay: it turns round
     with pytest.raises(ValueError, match="soil_ff"):
         two_rate_config(soil_ff="measured")
+
+
+def _intake_along(soil, xs, vx, depth, rho, model, m0=0.0):
+    """Payload taken in along a prescribed tip path at a constant depth (explicit Euler at
+    the path's 1 ms grid): the soil model alone, no arm."""
+    from exjax import soil as soil_mod
+
+    def body(c, k):
+        m, f = c
+        tip = jnp.array([xs[k], soil.ground_z - depth])
+        dm, df = soil_mod.payload_rates(soil, tip, jnp.array([vx[k], 0.0]), rho, f, m, model)
+        return (m + 1e-3 * dm, f + 1e-3 * df), None
+
+    return jax.jit(lambda: jax.lax.scan(body, (jnp.asarray(m0), xs[0]), jnp.arange(xs.shape[0]))[0][0])()
+
+
+def test_bucket_takes_in_only_freshly_cut_soil_up_to_its_capacity():
+    """A55 against geometry: on flat ground the soil cut out is the depth times the cut
+    front's advance, rho b h (x_0 - min x), whatever back-and-forth the teeth make on the
+    way; the rule before session 13 (rho b h |v|) counts every stroke. The capacity stops
+    the payload at rho V and it gets there."""
+    from exjax.config import PayloadModel
+    soil = replace(default_soil(), bucket_volume=jnp.asarray(np.inf))
+    t = np.arange(6000) * 1e-3
+    xs = 6.0 - 0.3 * t + 0.15 * np.sin(2 * np.pi * 1.5 * t)  # a drag toward the machine with a zigzag
+    vx = -0.3 + 0.15 * 2 * np.pi * 1.5 * np.cos(2 * np.pi * 1.5 * t)
+    assert vx.max() > 0.5  # the zigzag really goes back
+    h, rho = 0.3, 1800.0
+    exact = rho * soil.width * h * (xs[0] - xs.min())
+    m = float(_intake_along(soil, jnp.asarray(xs), jnp.asarray(vx), h, rho, PayloadModel.FRONT))
+    # the front trails the advancing teeth by a few depth_smoothing widths (5 mm): 3 cm of cut
+    assert exact - float(rho * soil.width * h * 0.03) < m <= exact * (1 + 1e-6), (m, exact)
+    old = float(_intake_along(soil, jnp.asarray(xs), jnp.asarray(vx), h, rho, PayloadModel.SPEED))
+    assert old > 1.5 * exact  # the old rule fills on the strokes back and again forward
+    full = replace(soil, bucket_volume=jnp.asarray(0.4))  # less than the 0.45 m^3 cut
+    m_cap = float(_intake_along(full, jnp.asarray(xs), jnp.asarray(vx), h, rho, PayloadModel.FRONT))
+    assert 0.99 * rho * 0.4 < m_cap <= rho * 0.4, m_cap

@@ -333,9 +333,11 @@ def test_config_hash_keeps_older_runs_resumable():
     from exjax.config import LATER_KEYS, comparable, two_rate_config
 
     args = types.SimpleNamespace(seed=0, dtype="float64", chunk=250)
-    cfg = dataclasses.replace(two_rate_config(), payload_speed_bound=0.0)  # the default before A54
+    # the default before A54 and A55
+    cfg = dataclasses.replace(two_rate_config(), payload_speed_bound=0.0, payload_model="speed", bucket_volume=0.0)
     old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in LATER_KEYS}
     assert comparable(dataclasses.asdict(cfg)) == old
+    assert comparable(dataclasses.asdict(two_rate_config())) != old  # today's plant is another configuration
     assert worst_case.config_hash(cfg, args) == worst_case.config_hash(cfg, args)
     assert worst_case.config_hash(dataclasses.replace(cfg, soil_ff="plan"), args) != worst_case.config_hash(cfg, args)
 
@@ -598,12 +600,13 @@ def test_premise_floor_reads_the_worst_premises_and_refuses_other_runs(four, tmp
     assert w["observer_angle_bound_deg"] == pytest.approx((2, 2, 4))
     assert w["observer_rate_bound_deg"] == pytest.approx((10, 40, 30))
     assert w["accel_bound"] == pytest.approx((2, 5, 7)) and w["payload_error"] == pytest.approx(40)
-    # a per-period payload premise (A54) is scaled, both its terms, by the worst realised ratio to it
+    # a per-period payload premise (A54) is scaled, all its terms, by the worst realised ratio
+    # to it: the stated 5000 kg, the bucket's capacity (1900 kg, A55) and the swept term
     from exjax.config import two_rate_config
 
     a["max_payload_err_ratio"], b["max_payload_err_ratio"] = np.array([0.2, 0.5, 9.0]), np.array([0.4])
     w = premise_floor.realised_premises([a, b], two_rate_config())
-    assert w["payload_error"] == pytest.approx(0.5 * 5000) and w["payload_speed_bound"] == pytest.approx(0.5)
+    assert w["payload_error"] == pytest.approx(0.5 * 1900, rel=1e-6) and w["payload_speed_bound"] == pytest.approx(0.5)
     assert run_cli(premise_floor.main, [str(four)]) == 2  # the literal run: no structured Omega_eta
     assert run_cli(premise_floor.main, [str(tmp_path)]) == 2  # no summary.json
     (tmp_path / "summary.json").write_text("{not json")
