@@ -92,6 +92,11 @@ OBJECTIVES = {
     "premise": Objective("premise", "ratio", "max", lambda r: r["max_premise_ratio"],
                          lambda o: smooth_max(o.premise_ratio, 0.005),
                          lambda r: r["max_premise_ratio"] > 1.0 + 1e-9),
+    # the payload-error premise alone (A54, A55): |true - estimated payload| over its premise
+    # per period, at every substep; above 1 it broke ("premise" attacks it only among the others)
+    "payload": Objective("payload", "ratio", "max", lambda r: r["max_payload_err_ratio"],
+                         lambda o: smooth_max(o.payload_err_ratio, 0.005),
+                         lambda r: r["max_payload_err_ratio"] > 1.0 + 1e-9),
     # the inner observer's |Kp eps0 + Kv eps1| over its noise-only l1 bound (diagnostic:
     # the mismatch- and initial-error-driven parts may add to it, so > 1 is no violation)
     "observer": Objective("observer", "ratio", "max", lambda r: jnp.max(r["max_observer_ratio"], axis=-1),

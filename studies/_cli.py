@@ -19,7 +19,7 @@ JOINTS = ("boom", "stick", "bucket")  # the order of every per-joint array
 
 # the adversarial objectives (exjax.falsify.OBJECTIVES, tested equal), named here so that
 # --help needs no JAX
-OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "observer",
+OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "payload", "observer",
              "eta_profile", "edot_profile")
 
 

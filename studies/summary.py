@@ -281,7 +281,7 @@ def objective_na(k, s):
         return "n/a (no a-priori tube)"
     if k == "observer" and cfg["structure"] != "two_rate":
         return "n/a (no inner observer)"
-    if k == "premise" and (cfg["eta_method"] not in ("derived", "structured") or cfg["controller"] == "pd"):
+    if k in ("premise", "payload") and (cfg["eta_method"] not in ("derived", "structured") or cfg["controller"] == "pd"):
         return f"n/a (the {cfg['eta_method']} Omega_eta states no such premises)"
     if k in ("containment", "eta", "cost", "eta_profile") and cfg["controller"] == "pd":
         return "n/a (pd: no sets)"

@@ -601,12 +601,14 @@ def test_premise_floor_reads_the_worst_premises_and_refuses_other_runs(four, tmp
     assert w["observer_rate_bound_deg"] == pytest.approx((10, 40, 30))
     assert w["accel_bound"] == pytest.approx((2, 5, 7)) and w["payload_error"] == pytest.approx(40)
     # a per-period payload premise (A54) is scaled, all its terms, by the worst realised ratio
-    # to it: the stated 5000 kg, the bucket's capacity (1900 kg, A55) and the swept term
+    # to it: the stated 1200 kg (A56), the bucket's capacity (1900 kg, A55) and the swept term
     from exjax.config import two_rate_config
 
     a["max_payload_err_ratio"], b["max_payload_err_ratio"] = np.array([0.2, 0.5, 9.0]), np.array([0.4])
     w = premise_floor.realised_premises([a, b], two_rate_config())
-    assert w["payload_error"] == pytest.approx(0.5 * 1900, rel=1e-6) and w["payload_speed_bound"] == pytest.approx(0.5)
+    assert w["payload_error"] == pytest.approx(0.5 * 1200) and w["payload_speed_bound"] == pytest.approx(0.5)
+    w = premise_floor.realised_premises([a, b], two_rate_config(payload_error=5000.0))  # the capacity binds
+    assert w["payload_error"] == pytest.approx(0.5 * 1900, rel=1e-6)
     assert run_cli(premise_floor.main, [str(four)]) == 2  # the literal run: no structured Omega_eta
     assert run_cli(premise_floor.main, [str(tmp_path)]) == 2  # no summary.json
     (tmp_path / "summary.json").write_text("{not json")
