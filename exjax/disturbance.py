@@ -63,55 +63,53 @@ def payload_error_bound(depth_bound, width, cfg: Config):
     return pe
 
 
-def payload_mismatch_bound(arm: Arm, q, qd, m_nom, pe, cfg: Config, structured: bool = False, n_grid: int = 17):
+def payload_mismatch_bound(arm: Arm, q, qd, m_nom, pe, cfg: Config, structured: bool = False, n_mass: int = 9):
     """(n_steps, 3) what a payload error does to a - qdd, along the plan.
 
-    With the true payload m = m^ + dm, D = D^ + dm P and N = N^ + dm n_1 (P, n_1 the
-    payload's inertia and bias per kg at the bucket COM): a - qdd = dm D(m)^-1 (P a + n_1),
-    bounded by |dm| |D(m)^-1| (|P| accel_bound + |n_1|) (``structured``: the exact maximum
-    over the |a| box of the linear map, |dm| (|D(m)^-1 P| accel_bound + |D(m)^-1 n_1|) per
-    joint). Maximised over dm on grids of [-m^, 0] (9 points, relative) and of [0, the
-    largest premise] (n_grid points, in kg) at every pose of the period and +- eta_window
-    periods, then, per period, over the grid points up to the first at or above that
-    period's premise pe (n_steps,) (``payload_error_bound``): the effect grows with |dm| and
-    saturates, so the next grid point covers the premise's interval; inflated by 10 % for
-    the grids.
-    Zero while the plan has no payload yet within the window (nothing can be in the
-    bucket before the teeth reach the ground)."""
+    With the estimate m^ and the true payload m = m^ + dm, D(m) = D(m^) + dm P and
+    N(m) = N(m^) + dm n_1 (P, n_1 the payload's inertia and bias per kg at the bucket COM):
+    a - qdd = dm D(m)^-1 (P a + n_1), D at the TRUE payload. For a given true payload it is
+    linear in dm, so over |dm| <= pe_k (the period's premise, ``payload_error_bound``) and
+    |a| <= accel_bound it is at most pe_k g(m), g(m) = |D(m)^-1 P| accel_bound + |D(m)^-1 n_1|
+    (``structured``: the exact maximum of the linear map over the |a| box, per joint; else
+    |D(m)^-1| (|P| accel_bound + |n_1|)). g is maximised over the true payload m in [0, the
+    |D^-1| grid's cap] (n_mass points; the cap is checked) at every pose of the period and
+    +- eta_window periods, and inflated by 10 % for the grids. Until session 13 the grid
+    paired dm with the plan's payload as the estimate, which misses an estimate heavier than
+    the plan over a light true payload.
+    Without a swept-soil premise (payload_speed_bound = 0) it is zero while the plan has no
+    payload within the window, as before."""
     n, ns = cfg.n_steps, cfg.n_sub
-    pe = np.asarray(pe, float)
-    pos = np.linspace(0.0, 1.0, n_grid) * pe.max()
-    neg, up = (np.asarray(x) for x in _payload_values(arm, q[: n * ns], qd[: n * ns], m_nom[: n * ns], pos,
-                                                       jnp.asarray(cfg.accel_bound), structured))
-    neg = window_max(neg.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
-    up = np.maximum.accumulate(window_max(up.reshape(n, ns, n_grid, 3).max(axis=1), cfg.eta_window), axis=1)
-    top = np.clip(np.ceil(pe / max(pos[-1], 1e-300) * (n_grid - 1) - 1e-9).astype(int), 0, n_grid - 1)
-    v = np.maximum(neg, up[np.arange(n), top]) * 1.1
+    masses = np.asarray(payload_grid(np.asarray(m_nom), cfg))
+    masses = np.linspace(0.0, masses[-1], n_mass)
+    g = np.asarray(_payload_gain(arm, q[: n * ns], qd[: n * ns], jnp.asarray(masses), jnp.asarray(cfg.accel_bound),
+                                 structured))
+    g = window_max(g.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
+    v = 1.1 * np.asarray(pe, float)[:, None] * g
+    if cfg.payload_speed_bound > 0:
+        return v
     has = window_max(np.asarray(m_nom)[: n * ns].reshape(n, ns).max(axis=1) > 1.0, cfg.eta_window)  # softplus > 0
     return np.where(has[:, None], v, 0.0)
 
 
-@functools.partial(jax.jit, static_argnums=6)
-def _payload_values(arm: Arm, q, qd, m_nom, pos, a_max, structured: bool):
-    """At every pose of the plan, the payload error's effect maximised over dm in [-m^, 0]
-    (9 points), (S, 3), and at each dm of ``pos``, (S, len(pos), 3)."""
-    frac = jnp.linspace(0.0, 1.0, 9)
-
-    def at(qi, qdi, mi):
+@functools.partial(jax.jit, static_argnums=5)
+def _payload_gain(arm: Arm, q, qd, masses, a_max, structured: bool):
+    """(S, 3) at every pose of the plan, the payload error's effect per kg, maximised over the
+    true payloads ``masses``."""
+    def at(qi, qdi):
         p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
         b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
         v = jnp.abs(p) @ a_max + jnp.abs(b)
 
-        def one(dm):
-            d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi + dm))
+        def one(m):
+            d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, m))
             if structured:
-                return jnp.abs(dm) * (jnp.abs(d_inv @ p) @ a_max + jnp.abs(d_inv @ b))
-            return jnp.abs(dm) * jnp.abs(d_inv) @ v
+                return jnp.abs(d_inv @ p) @ a_max + jnp.abs(d_inv @ b)
+            return jnp.abs(d_inv) @ v
 
-        vals = jax.vmap(one)(jnp.concatenate([-mi * frac, pos]))  # one batch: two made XLA's CPU code crawl
-        return jnp.max(vals[:9], axis=0), vals[9:]
+        return jnp.max(jax.vmap(one)(masses), axis=0)
 
-    return jax.vmap(at)(q, qd, m_nom)
+    return jax.vmap(at)(q, qd)
 
 
 def derived_eta_parts(model, cfg: Config, kp, kv):

@@ -141,12 +141,14 @@ def test_soil_bound_attained_by_a_reversal_and_never_exceeded(arm):
 
 
 def test_payload_bound_follows_its_premise_per_period_and_is_nearly_attained(arm):
-    """The structured payload part with a premise per period (A54): per period k,
-    |dm| (|D(m + dm)^-1 P| a_max + |D(m + dm)^-1 n_1|) over dm in [-m_k, pe_k] (a fine grid,
-    at that period's pose) never exceeds the bound, and reaches it to within its 10 % and
-    the coarse grid's step; a light period's bound is below the one a constant premise at
-    the heaviest period's value gives (what the per-period premise buys). The premise is
-    rho_max b V Ts (h_0 + ... + h_k), capped by payload_error."""
+    """The structured payload part with a premise per period (A54): per period k, the
+    effect |dm| (|D(m)^-1 P| a_max + |D(m)^-1 n_1|), D at the true payload m, over every
+    true payload in [0, the cap] and every |dm| <= pe_k (a fine grid at that period's pose;
+    the effect is linear in |dm| at a given m) never exceeds the bound and reaches it to
+    within its 10 % and the mass grid's. That includes an estimate heavier than the plan over
+    a light true payload, which the construction before session 13 missed. A light period's
+    bound is below the one a constant premise at the heaviest period's value gives. The
+    premise is rho_max b V Ts (h_0 + ... + h_k), capped by payload_error."""
     import types
 
     import jax
@@ -164,22 +166,26 @@ def test_payload_bound_follows_its_premise_per_period_and_is_nearly_attained(arm
     pe = np.array([250.0, 700.0, 1500.0])  # the bound's own argument: any per-period premise
     q = np.array([[0.35, -1.6, -1.4], [0.3, -1.5, -1.2], [0.25, -1.4, -0.9]])
     qd = np.array([[0.2, -0.4, 0.9], [0.1, -0.3, 1.2], [0.0, -0.2, 1.5]])
-    m = np.array([100.0, 300.0, 600.0])
+    m = np.array([100.0, 300.0, 600.0])  # the plan's payload
     bound = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m, pe, cfg, True))
     a_max = np.asarray(cfg.accel_bound)
+    cap = float(dist.payload_grid(m, cfg)[-1])
 
-    def value(qi, qdi, mi, dm):
+    def value(qi, qdi, m_true, dm):
         p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
         b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
-        d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, mi + dm))
+        d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, m_true))
         return jnp.abs(dm) * (jnp.abs(d_inv @ p) @ a_max + jnp.abs(d_inv @ b))
 
-    f = jax.jit(jax.vmap(value, (None, None, None, 0)))
-    step = pe.max() / 16  # the coarse grid's spacing in kg
+    f = jax.jit(jax.vmap(jax.vmap(value, (None, None, None, 0)), (None, None, 0, None)))
     for k in range(3):
-        brute = np.asarray(f(q[k], qd[k], m[k], np.linspace(-m[k], pe[k], 4001))).max(axis=0)
+        brute = np.asarray(f(q[k], qd[k], np.linspace(0.0, cap, 801), np.linspace(-pe[k], pe[k], 41)))
+        brute = brute.max(axis=(0, 1))
         assert np.all(brute <= bound[k] * (1 + 1e-12)), (k, brute, bound[k])
-        assert np.all(bound[k] <= 1.1 * brute * (1 + step / pe[k])), (k, brute, bound[k])
+        assert np.all(bound[k] <= 1.1 * brute * 1.01), (k, brute, bound[k])
+        # the case the old grid missed: the estimate 300 kg above the plan, the bucket empty
+        missed = np.asarray(value(q[k], qd[k], 0.0, min(m[k] + 300.0, pe[k])))
+        assert np.all(missed <= bound[k])
     const = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m, np.full(3, pe.max()), cfg, True))
     np.testing.assert_allclose(const[2], bound[2], rtol=1e-12)  # the same premise at the heaviest period
     assert np.all(bound[0] < 0.7 * const[0])
