@@ -80,8 +80,7 @@ def payload_mismatch_bound(arm: Arm, q, qd, m_nom, pe, cfg: Config, structured: 
     Without a swept-soil premise (payload_speed_bound = 0) it is zero while the plan has no
     payload within the window, as before."""
     n, ns = cfg.n_steps, cfg.n_sub
-    masses = np.asarray(payload_grid(np.asarray(m_nom), cfg))
-    masses = np.linspace(0.0, masses[-1], n_mass)
+    masses = np.linspace(0.0, float(payload_grid(np.asarray(m_nom), cfg)[-1]), n_mass)
     g = np.asarray(_payload_gain(arm, q[: n * ns], qd[: n * ns], jnp.asarray(masses), jnp.asarray(cfg.accel_bound),
                                  structured))
     g = window_max(g.reshape(n, ns, 3).max(axis=1), cfg.eta_window)

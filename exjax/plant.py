@@ -96,5 +96,5 @@ def step(arm: Arm, soil: Soil, knots_x, kc_k, rho_k, y: PlantState, tau, dt,
 
 
 def initial_state(arm: Arm, q, qd) -> PlantState:
-    """At rest in an empty bucket, the cut front at the teeth."""
+    """The state at t = 0: an empty bucket, the cut front at the teeth."""
     return PlantState(q, qd, jnp.zeros((), q.dtype), kin.tip_position(arm, q)[0])

@@ -65,12 +65,6 @@ def load_torque(arm: Arm, soil: Soil, q, qd, kc):
     return -jac.T @ soil_force(soil, tip, jac @ qd, kc)
 
 
-def forward_speed(x):
-    """() max(x, 0): the teeth's advance speed. The kink at 0 is a plain ReLU's (its slope
-    there is taken as 0); a smooth softplus would let soil enter at rest."""
-    return jnp.where(x > 0, x, 0.0)
-
-
 def payload_rates(soil: Soil, tip, tip_vel, rho, front, payload, model: PayloadModel):
     """(dm_s/dt [kg/s], d front/dt [m/s]): the soil entering the bucket, and the cut front.
 
@@ -89,7 +83,8 @@ def payload_rates(soil: Soil, tip, tip_vel, rho, front, payload, model: PayloadM
     if model is PayloadModel.SPEED:
         speed = jnp.sqrt(tip_vel @ tip_vel + soil.speed_eps**2) - soil.speed_eps
         return rho * soil.width * h * speed * fill, jnp.zeros_like(front)
-    adv = forward_speed(-tip_vel[0]) * jax.nn.sigmoid((front - tip[0]) / soil.depth_smoothing)
+    # the advance speed max(-v_x, 0); a smooth ramp would let soil enter at rest
+    adv = jax.nn.relu(-tip_vel[0]) * jax.nn.sigmoid((front - tip[0]) / soil.depth_smoothing)
     return rho * soil.width * h * adv * fill, -adv
 
 
