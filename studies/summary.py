@@ -269,6 +269,7 @@ OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", 
                       cost="largest realised cost over its bound (above 1: violated)",
                       tube="largest |e| or |e_dot| over the a-priori tube after 0.1 s (above 1: violated)",
                       premise="largest realised value over its stated premise (above 1: premise broken)",
+                      payload="largest payload error over its premise per period (above 1: premise broken)",
                       observer="inner observer's |Kp eps0 + Kv eps1| over its noise-only bound (1-1.3 s)",
                       eta_profile="mean over steps and joints of log(|eta| over its bound)",
                       edot_profile="mean over steps and joints of log(true |e_dot| [rad/s])")

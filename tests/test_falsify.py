@@ -197,3 +197,6 @@ def test_cli_lists_every_objective():
     from studies import falsify as cli
 
     assert set(cli.OBJ_NAMES) == set(fz.OBJECTIVES)
+    from studies.summary import OBJECTIVE_TEXT  # and every one has its line in the reports' tables
+
+    assert set(OBJECTIVE_TEXT) == set(fz.OBJECTIVES)
