@@ -43,6 +43,8 @@ class Integrator(enum.Enum):
     HEUN = "heun"  # RK2, explicit trapezoid
     MIDPOINT = "midpoint"  # RK2, explicit midpoint
     SYMPLECTIC_EULER = "symplectic_euler"
+    ROS2 = "ros2"  # L-stable Rosenbrock-W, the cutting force's stiffness in its matrix (plant.ros2_step)
+    RK4_SPLIT = "rk4_split"  # the cutting force implicit, Strang-split from RK4 (plant.rk4_split_step)
 
 
 CONTROLLERS = tuple(c.value for c in Controller)
@@ -100,6 +102,7 @@ class Config:
     psi: float = 0.25
     bucket_volume: float = 1.0  # capacity [m^3] (A55); 0: none
     payload_model: str = "front"  # front | speed: how soil enters the bucket (A55)
+    speed_eps: float = 0.01  # tip speed over which the plant's cutting force fades in [m/s] (A58)
     ground_z: float = -1.8
     kc_range: tuple = (117600.0, 245000.0)
     rho_range: tuple = (1600.0, 1900.0)
@@ -140,7 +143,7 @@ class Config:
             raise ValueError(f"unknown structure {self.structure!r}; choose from {', '.join(STRUCTURES)}")
         if self.mode not in MODES:
             raise ValueError(f"unknown digging mode {self.mode!r}; choose from {', '.join(MODES)}")
-        for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn", "comp_speed_eps"):
+        for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn", "comp_speed_eps", "speed_eps"):
             finite_pos(name, getattr(self, name))
         if not isinstance(self.n_sub, int) or self.n_sub < 1:
             raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
@@ -261,6 +264,7 @@ FIELD_INFO = dict(
     psi=(ARM, "", "ratio of normal to tangential cutting force"),
     bucket_volume=(ARM, "m^3", "bucket capacity: the payload stops at rho_s x this (0: none)"),
     payload_model=(ARM, "", "front: soil enters as the teeth cut past the cut front; speed: rho b h |v_tip| (A55)"),
+    speed_eps=(ARM, "m/s", "tip speed over which the plant's cutting force fades in (A58)"),
     ground_z=(ARM, "m", "ground height"),
     knots_x=(ARM, "m", "soil profile knots along x"),
     kc_range=(UNC, "N/m^2", "specific cutting resistance k_c"),

@@ -169,7 +169,7 @@ def arms_of(cfg: Config):
 def soil_of(cfg: Config) -> Soil:
     s = default_soil(width=cfg.width, psi=cfg.psi, bucket_volume=cfg.bucket_volume)
     return replace(s, ground_z=jnp.asarray(cfg.ground_z), kc_range=jnp.asarray(cfg.kc_range),
-                   rho_range=jnp.asarray(cfg.rho_range))
+                   rho_range=jnp.asarray(cfg.rho_range), speed_eps=jnp.asarray(cfg.speed_eps))
 
 
 def _template(cfg: Config):
