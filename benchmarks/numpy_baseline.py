@@ -28,7 +28,7 @@ class Plant:
         self.bv, self.bc, self.bs, self.grav = g(arm.viscous), g(arm.coulomb), float(arm.coulomb_speed), float(arm.gravity)
         self.zg, self.b, self.psi = float(soil.ground_z), float(soil.width), float(soil.psi)
         self.hw, self.veps = float(soil.depth_smoothing), float(soil.speed_eps)
-        self.vol = float(soil.bucket_volume)
+        self.vol, self.delta = float(soil.bucket_volume), float(soil.contact_length)
         self.kx = g(knots_x)
 
     def geometry(self, q):
@@ -50,7 +50,9 @@ class Plant:
         fill = min(max((1.0 - ms / (rho * self.vol)) / 0.05, 0.0), 1.0)
         return rho * self.b * h * adv * fill, -adv
 
-    def derivative(self, q, qd, ms, tau, kc_k, rho_k, front=0.0):
+    def derivative(self, q, qd, ms, tau, kc_k, rho_k, front=0.0, shear=None):
+        """(qdd, dm/dt, tau_L, D, N, h, dfront/dt, dshear/dt); shear None: the fading
+        quasi-static force, else the elastic contact's state (its rate is 0 for None)."""
         a, joints, com, jv, jtip = self.geometry(q)
         m = self.m.copy()
         m[2] += ms
@@ -69,13 +71,16 @@ class Plant:
         x = self.hw * np.logaddexp(0.0, (self.zg - tip[1]) / self.hw)  # cut depth h
         kc = np.interp(tip[0], self.kx, kc_k)
         rho = np.interp(tip[0], self.kx, rho_k)
-        dvec = -v / np.sqrt(v @ v + self.veps**2)
+        if shear is None:
+            dvec, shear_dot = -v / np.sqrt(v @ v + self.veps**2), np.zeros(2)
+        else:  # Dahl: the force's direction state, held at rest, |shear| <= 1
+            dvec, shear_dot = -shear, (v - np.sqrt(v @ v + 1e-8) * shear) / self.delta
         ft = kc * self.b * x
         f_soil = ft * dvec + self.psi * ft * np.array([-dvec[1], dvec[0]])
         tl = -jtip.T @ f_soil
         qdd = np.linalg.solve(dmat, tau - tl - cor - grav - fric)
         ms_dot, front_dot = self.intake(tip, v, x, rho, front, ms)
-        return qdd, ms_dot, tl, dmat, cor + grav + fric, x, front_dot
+        return qdd, ms_dot, tl, dmat, cor + grav + fric, x, front_dot, shear_dot
 
     def soil_torque(self, q, qd, kc):
         _, joints, _, _, jtip = self.geometry(q)
@@ -132,7 +137,7 @@ def min_max(verts, g, p, r):
     return da, a * da**2 + np.max(c - 2 * s * da)
 
 
-def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1, two_rate=False):
+def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1, two_rate=False, elastic=False):
     """The 'paper' controller, one sample, single-rate or two-rate.
 
     Single-rate: noise (n_steps, 3) [rad], the torque held over the period. Two-rate
@@ -141,6 +146,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     observer's path with the nominal density (explicit Euler), the estimator on the
     period's first sample and the design model (A_d, B_d) of the model. Two-rate here means
     the default's payload_estimate = "estimated" (the plan's payload is not implemented).
+    ``elastic``: the plant's elastic soil contact (A58), else the fading quasi-static force.
 
     Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
     """
@@ -160,6 +166,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     noise = noise if two_rate else noise[:, None, :]
     q, qd, ms = ref_q[0] - x0[:, 0], ref_qd[0] - x0[:, 1], 0.0
     front = true.geometry(q)[1][3][0]  # the cut front starts at the teeth
+    shear = np.zeros(2)  # the elastic contact starts unloaded
     h_pred = [g(model.est.init_support[j]) for j in range(3)]
     dt = ts / n_sub
     # the inner observer starts on the plan, one substep before t = 0
@@ -213,15 +220,15 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 m_hat, front_hat = m_hat + dt * dm_h, front_hat + dt * df_h
 
             def f(yy):
-                qq, vv, mm, ff = yy
-                qdd, mdot, *_, fdot = true.derivative(qq, vv, mm, tau, kc_k, rho_k, ff)
-                return [vv, qdd, mdot, fdot]
-            y = [q, qd, ms, front]
+                qq, vv, mm, ff, ss = yy
+                qdd, mdot, *_, fdot, sdot = true.derivative(qq, vv, mm, tau, kc_k, rho_k, ff, ss if elastic else None)
+                return [vv, qdd, mdot, fdot, sdot]
+            y = [q, qd, ms, front, shear]
             k1 = f(y)
             k2 = f([u + dt / 2 * w for u, w in zip(y, k1)])
             k3 = f([u + dt / 2 * w for u, w in zip(y, k2)])
             k4 = f([u + dt * w for u, w in zip(y, k3)])
-            q, qd, ms, front = (u + dt / 6 * (a + 2 * b + 2 * c + d) for u, a, b, c, d in zip(y, k1, k2, k3, k4))
+            q, qd, ms, front, shear = (u + dt / 6 * (a + 2 * b + 2 * c + d) for u, a, b, c, d in zip(y, k1, k2, k3, k4))
     return dict(q=np.array(qs), delta_a=np.array(das), cost_bound=np.array(bounds), set_support=np.array(sups))
 
 

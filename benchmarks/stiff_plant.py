@@ -8,7 +8,7 @@ import sys, dataclasses, time, numpy as np, jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
 from exjax import config as C, simulate as sim, montecarlo as mc
 from exjax.config import Integrator
-cfg = C.Config(**C.TWO_RATE).validate()
+cfg = C.Config(**{**C.TWO_RATE, **eval(__import__('os').environ.get('CFG', '{}'))}).validate()
 model = sim.build_model(cfg); spec = sim.spec_of(cfg)
 seed = int(sys.argv[2]) if len(sys.argv) > 2 else 0
 key = jax.random.key(seed)

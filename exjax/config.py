@@ -37,14 +37,18 @@ class PayloadModel(enum.Enum):
     SPEED = "speed"  # rho b h |v_tip| in any direction (MODEL.md; before session 13)
 
 
+class SoilContact(enum.Enum):
+    """How the plant's cutting force turns with the teeth's motion (``exjax.soil``, A58)."""
+    ELASTIC = "elastic"  # a Dahl contact: the force builds up over contact_length of travel, held at rest
+    FADE = "fade"  # the quasi-static force, its direction the velocity's, fading below speed_eps (before session 14)
+
+
 class Integrator(enum.Enum):
     """The plant's integrator over one substep (``exjax.plant.INTEGRATORS``)."""
     RK4 = "rk4"
     HEUN = "heun"  # RK2, explicit trapezoid
     MIDPOINT = "midpoint"  # RK2, explicit midpoint
     SYMPLECTIC_EULER = "symplectic_euler"
-    ROS2 = "ros2"  # L-stable Rosenbrock-W, the cutting force's stiffness in its matrix (plant.ros2_step)
-    RK4_SPLIT = "rk4_split"  # the cutting force implicit, Strang-split from RK4 (plant.rk4_split_step)
 
 
 CONTROLLERS = tuple(c.value for c in Controller)
@@ -102,7 +106,10 @@ class Config:
     psi: float = 0.25
     bucket_volume: float = 1.0  # capacity [m^3] (A55); 0: none
     payload_model: str = "front"  # front | speed: how soil enters the bucket (A55)
-    speed_eps: float = 0.01  # tip speed over which the plant's cutting force fades in [m/s] (A58)
+    soil_contact: str = "fade"  # fade | elastic: how the plant's cutting force follows the teeth (A58;
+    # elastic needs a plant step <= 1 ms: the two-rate family's)
+    contact_length: float = 0.01  # elastic: travel over which the force builds up to k_c b h [m] (A58)
+    speed_eps: float = 0.01  # fade: tip speed over which the plant's cutting force fades in [m/s]
     ground_z: float = -1.8
     kc_range: tuple = (117600.0, 245000.0)
     rho_range: tuple = (1600.0, 1900.0)
@@ -143,7 +150,8 @@ class Config:
             raise ValueError(f"unknown structure {self.structure!r}; choose from {', '.join(STRUCTURES)}")
         if self.mode not in MODES:
             raise ValueError(f"unknown digging mode {self.mode!r}; choose from {', '.join(MODES)}")
-        for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn", "comp_speed_eps", "speed_eps"):
+        for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn", "comp_speed_eps", "speed_eps",
+                     "contact_length"):
             finite_pos(name, getattr(self, name))
         if not isinstance(self.n_sub, int) or self.n_sub < 1:
             raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
@@ -189,6 +197,11 @@ class Config:
             raise ValueError(f"unknown payload_estimate {self.payload_estimate!r}; choose from plan, estimated")
         if self.payload_model not in tuple(m.value for m in PayloadModel):
             raise ValueError(f"unknown payload_model {self.payload_model!r}; choose from front, speed")
+        if self.soil_contact not in tuple(m.value for m in SoilContact):
+            raise ValueError(f"unknown soil_contact {self.soil_contact!r}; choose from elastic, fade")
+        if self.soil_contact == "elastic" and self.ts / self.n_sub / self.plant_steps > 1e-3 * (1 + 1e-9):
+            raise ValueError(f"soil_contact = 'elastic' needs a plant step <= 1 ms (its spring and relaxation, A58); "
+                             f"this one is {1e3 * self.ts / self.n_sub / self.plant_steps:g} ms: raise n_sub or plant_steps")
         if not (math.isfinite(self.bucket_volume) and self.bucket_volume >= 0):
             raise ValueError("bucket_volume must be finite and >= 0 (0: no capacity)")
         if self.soil_ff not in ("estimated", "plan"):
@@ -264,7 +277,9 @@ FIELD_INFO = dict(
     psi=(ARM, "", "ratio of normal to tangential cutting force"),
     bucket_volume=(ARM, "m^3", "bucket capacity: the payload stops at rho_s x this (0: none)"),
     payload_model=(ARM, "", "front: soil enters as the teeth cut past the cut front; speed: rho b h |v_tip| (A55)"),
-    speed_eps=(ARM, "m/s", "tip speed over which the plant's cutting force fades in (A58)"),
+    soil_contact=(ARM, "", "elastic: the cutting force builds up over contact_length of travel; fade: quasi-static (A58)"),
+    contact_length=(ARM, "m", "elastic contact: travel over which the cutting force builds up"),
+    speed_eps=(ARM, "m/s", "fade contact: tip speed over which the cutting force fades in"),
     ground_z=(ARM, "m", "ground height"),
     knots_x=(ARM, "m", "soil profile knots along x"),
     kc_range=(UNC, "N/m^2", "specific cutting resistance k_c"),
@@ -295,7 +310,7 @@ FIELD_INFO = dict(
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
                 eta_margin=0.1, eta_depth_margin=0.2, payload_estimate="estimated", payload_error=1200.0,
                 payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
-                observer_rate_bound_deg=(60.0, 75.0, 300.0))
+                observer_rate_bound_deg=(60.0, 75.0, 300.0), soil_contact="elastic")
 """The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
 on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
 along the observer's path, and the structured Omega_eta (docs/estimator.md): the soil torque's
@@ -303,8 +318,8 @@ mismatch in any direction at the envelope's depth (plan + 20 cm), the payload er
 (at most 1200 kg, A56, and the bucket's capacity, A55; |D^-1| over payloads up to the smaller of the
 capacity and 6x the plan's) under |a| <= accel_bound, the rigid-body and friction terms at the stated
 observer error, margin 0.1, plus the observer's part; every premise checked at every
-1 ms substep. The plant: RK4 at 1 ms (A21, A47: not converged on a few samples,
-and no cheaper integrator measured was better at the tail)."""
+1 ms substep. The plant: RK4 at 1 ms (A21, A47) with the elastic soil contact (A58), which RK4
+at 1 ms resolves (the fading force of the literal reading it did not)."""
 
 TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_depth_margin=0.05, payload_error=2500.0,
                         payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0))
@@ -312,7 +327,7 @@ TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_dept
 premises but 100-300 times the realised |eta| (docs/estimator.md); kept to compare."""
 
 TWO_RATE_CORNER = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_margin=3.0,
-                       observer_vel_bound=0.2)
+                       observer_vel_bound=0.2, soil_contact="elastic")
 """The earlier two-rate defaults (A17): the stated corner method with margin 3 and an assumed
 observer velocity-error bound; insufficient (README, docs/estimator.md), kept to show it."""
 
@@ -321,7 +336,8 @@ observer velocity-error bound; insufficient (README, docs/estimator.md), kept to
 # without the key, or with it at this value, is the same configuration (resume, merge,
 # baselines and hashes compare ``comparable`` dicts).
 LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_excess_bound": [0.0, 0.0, 0.0],
-              "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0}
+              "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0,
+              "soil_contact": "fade"}
 
 
 def comparable(d: dict) -> dict:

@@ -164,7 +164,8 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
             a, tau, tau_cmd = cmd.acc, cmd.tau0, cmd.tau0_cmd
             m_use = model.ref.payload[i]
         y_next, (qdd, tl, tip_i) = plant.step(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau, dt,
-                                                 spec.integrator, spec.plant_steps, spec.payload_model)
+                                                 spec.integrator, spec.plant_steps, spec.payload_model,
+                                                 spec.soil_contact)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
         rec = _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
         return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i])  # the tip error vector: contour in record

@@ -108,6 +108,8 @@ class Soil:
         kc_range: (2,) specific cutting force range [N/m^2] (loam, paper section 5).
         rho_range: (2,) soil density range [kg/m^3].
         bucket_volume: () the bucket's capacity [m^3] (inf: none, docs/assumptions.md A55).
+        contact_length: () tool travel over which the elastic contact's force builds up to
+            k_c b h [m] (``SoilContact.ELASTIC``, docs/assumptions.md A58).
     """
 
     ground_z: Array
@@ -118,9 +120,11 @@ class Soil:
     kc_range: Array
     rho_range: Array
     bucket_volume: Array
+    contact_length: Array
 
 
-def default_soil(width: float = 1.0, psi: float = 0.25, bucket_volume: float = 1.0) -> Soil:
+def default_soil(width: float = 1.0, psi: float = 0.25, bucket_volume: float = 1.0,
+                 contact_length: float = 0.01) -> Soil:
     """Loam of the paper's section 5 with the MODEL.md defaults (flat ground at -1.8 m)."""
     return Soil(
         ground_z=jnp.asarray(-1.8),
@@ -131,6 +135,7 @@ def default_soil(width: float = 1.0, psi: float = 0.25, bucket_volume: float = 1
         kc_range=jnp.array([117600.0, 245000.0]),
         rho_range=jnp.array([1600.0, 1900.0]),
         bucket_volume=jnp.asarray(bucket_volume if bucket_volume > 0 else np.inf),
+        contact_length=jnp.asarray(contact_length),
     )
 
 

@@ -24,7 +24,7 @@ from exjax import sets
 from exjax import soil as soil_mod
 from exjax import trajectory as traj
 from exjax import tube as tube_mod
-from exjax.config import Config, Controller, Integrator, PayloadEstimate, PayloadModel, SoilFeedforward
+from exjax.config import Config, Controller, Integrator, PayloadEstimate, PayloadModel, SoilContact, SoilFeedforward
 from exjax.params import (DEFAULT_COULOMB, DEFAULT_VISCOUS, Arm, Soil, default_arm, default_soil, pytree_dataclass,
                           replace)
 
@@ -48,6 +48,7 @@ class LoopSpec:
     plant_steps: int = 1  # integrator steps per substep (> 1: a fine-step reference)
     soil_ff: SoilFeedforward = SoilFeedforward.ESTIMATED  # direction of the CTC's soil-force estimate
     payload_model: PayloadModel = PayloadModel.FRONT  # how soil enters the bucket (plant and estimate, A55)
+    soil_contact: SoilContact = SoilContact.FADE  # how the plant's cutting force follows the teeth (A58)
 
 
 @pytree_dataclass
@@ -157,7 +158,7 @@ def spec_of(cfg: Config) -> LoopSpec:
                     n_steps=cfg.n_steps, n_sub=cfg.n_sub, ts=cfg.ts,
                     payload_estimate=PayloadEstimate(cfg.payload_estimate), integrator=Integrator(cfg.integrator),
                     plant_steps=cfg.plant_steps, soil_ff=SoilFeedforward(cfg.soil_ff),
-                    payload_model=PayloadModel(cfg.payload_model))
+                    payload_model=PayloadModel(cfg.payload_model), soil_contact=SoilContact(cfg.soil_contact))
 
 
 def arms_of(cfg: Config):
@@ -167,7 +168,7 @@ def arms_of(cfg: Config):
 
 
 def soil_of(cfg: Config) -> Soil:
-    s = default_soil(width=cfg.width, psi=cfg.psi, bucket_volume=cfg.bucket_volume)
+    s = default_soil(width=cfg.width, psi=cfg.psi, bucket_volume=cfg.bucket_volume, contact_length=cfg.contact_length)
     return replace(s, ground_z=jnp.asarray(cfg.ground_z), kc_range=jnp.asarray(cfg.kc_range),
                    rho_range=jnp.asarray(cfg.rho_range), speed_eps=jnp.asarray(cfg.speed_eps))
 

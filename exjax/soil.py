@@ -4,6 +4,12 @@ Signs (docs/assumptions.md A6): ``soil_force`` is the force the soil exerts on t
 teeth; F_t opposes the tip velocity, F_n is normal to it and points out of the soil
 for a drag toward the machine. The load torque tau_L of (1) is what the actuators
 must overcome, tau_L = J^T F_r with F_r = -F_soil, so it enters (1) as tau - tau_L.
+
+The plant's force has two forms (``config.SoilContact``, A58): ``soil_force``, quasi-static,
+its direction the velocity's, fading in over ``speed_eps`` (the literal reading, and the
+controller's estimate); and the elastic contact, ``elastic_force`` with the state of
+``shear_rate``, which builds the same force up over ``contact_length`` of travel and holds it
+at rest (the two-rate family's plant).
 """
 from __future__ import annotations
 
@@ -56,6 +62,31 @@ def soil_force(soil: Soil, tip, tip_vel, kc):
     d = -tip_vel / jnp.sqrt(speed2 + soil.speed_eps**2)
     n = jnp.stack([-d[1], d[0]])  # d turned by +90 deg: up for a drag toward the machine
     return ft * d + soil.psi * ft * n
+
+
+CONTACT_SPEED_FLOOR = 1e-4
+"""[m/s] under the elastic contact's |u|: smooth at rest, and a relaxation of a held force at
+1e-4 / contact_length per second (1 % per s at 1 cm), so that |shear| <= 1 holds exactly."""
+
+
+def shear_rate(soil: Soil, tip_vel, shear):
+    """(2,) d shear / dt of the elastic (Dahl) contact, docs/assumptions.md A58.
+
+    ``shear`` is the tangential cutting force over its failure value k_c b h, as a vector
+    along the motion it resists: (u - |u| shear) / contact_length, u the teeth's velocity.
+    At rest it is held (the soil's elastic reaction, no creep); in steady motion it turns to
+    u / |u| (the quasi-static force of (3)) over contact_length of travel; |shear| <= 1 is
+    invariant (on |shear| = 1 the rate points inward).
+    """
+    speed = jnp.sqrt(tip_vel @ tip_vel + CONTACT_SPEED_FLOOR**2)
+    return (tip_vel - speed * shear) / soil.contact_length
+
+
+def elastic_force(soil: Soil, tip, shear, kc):
+    """(2,) force of the soil on the teeth [N] of the elastic contact: F_t = -k_c b h shear,
+    F_n = psi |F_t| at +90 deg from F_t (as ``soil_force`` with shear for the velocity's unit)."""
+    ft = kc * soil.width * cut_depth(soil, tip)
+    return -ft * (shear + soil.psi * jnp.stack([-shear[1], shear[0]]))
 
 
 def load_torque(arm: Arm, soil: Soil, q, qd, kc):

@@ -43,7 +43,7 @@ def variants(base):
         ("bucket gains x 4", "bucket Kp 3600, Kv 120 (others 900, 60)", r(x0, kp=(900.0, 900.0, 3600.0),
                                                                           kv=(60.0, 60.0, 120.0))),
         ("gains / 2", "Kp 225, Kv 30 (omega_n halved)", r(x0, kp=(225.0,) * 3, kv=(30.0,) * 3)),
-        ("inner 2 ms", "inner loop at 2 ms (n_sub 50)", r(x0, n_sub=50)),
+        ("inner 2 ms", "inner loop at 2 ms (n_sub 50; the plant still at 1 ms)", r(x0, n_sub=50, plant_steps=2)),
         ("soil_ff plan", "soil estimate's direction from the plan (A48)", r(x0, soil_ff="plan")),
         ("fade 0.3 m/s", "the controller's soil estimate fades below 0.3 m/s (comp_speed_eps)", r(x0, comp_speed_eps=0.3)),
     ]

@@ -60,8 +60,8 @@ def sensitivity():
         ("friction x 3", r(base, friction_scale=3.0)),
         ("COM at 0.4 l", r(base, com_fraction=0.4)),
         ("COM at 0.6 l", r(base, com_fraction=0.6)),
-        ("inner loop 2 ms", r(base, n_sub=50)),
-        ("inner loop 5 ms", r(base, n_sub=20)),
+        ("inner loop 2 ms", r(base, n_sub=50, plant_steps=2)),  # the plant still at 1 ms (A58)
+        ("inner loop 5 ms", r(base, n_sub=20, plant_steps=5)),
         ("single-rate (literal)", Config()),
     ]
 

@@ -12,8 +12,8 @@ the default run, 10^4 samples on seed 0) with one mechanism changed at a time:
 - ``baseline``: the configuration as given;
 - ``noise_free``: every angle-noise value zero (the inner and the outer measurement);
 - ``no_delta_a``: the ctc controller (computed torque on the same sets, delta_a = 0);
-- ``plant_fade``: the plant's soil force fades below 0.3 m/s of tip speed instead of
-  0.01 (a force that does not flip as a relay at a reversal);
+- ``plant_fade``: the plant's soil force quasi-static (``soil_contact = "fade"``), fading
+  below 0.3 m/s of tip speed (a force that does not flip as a relay at a reversal);
 - ``comp_fade``: the controller's soil-force estimate fades below 0.3 m/s;
 - ``no_soil_ff``: no soil-force estimate in the computed torque (k_c^ = 0);
 - ``soil_ff_plan``: the estimate's direction from the planned tip velocity at the
@@ -40,11 +40,11 @@ VARIANTS = dict(
     baseline="the configuration as given",
     noise_free="every angle-noise value zero",
     no_delta_a="delta_a = 0 (the ctc controller)",
-    plant_fade="the plant's soil force fades below 0.3 m/s (not 0.01): no relay at a reversal",
+    plant_fade="the plant's soil force quasi-static, fading below 0.3 m/s: no relay at a reversal",
     comp_fade="the controller's soil-force estimate fades below 0.3 m/s (not 0.01)",
     no_soil_ff="no soil-force estimate in the computed torque",
     soil_ff_plan="the estimate's direction from the plan's tip velocity (soil_ff = plan)",
-    inner_2ms="the inner loop at 2 ms (n_sub = 50)",
+    inner_2ms="the inner loop at 2 ms (n_sub = 50; the plant still at 1 ms)",
 )
 DEFAULT_INDICES = (3969, 7694, 54)  # the default run's three worst bucket samples (seed 0, N = 10^4)
 CUT_M = 0.01  # "in the soil": the true tip deeper than 1 cm at the control step
@@ -61,12 +61,6 @@ def _zero_noise(s):
     return dataclasses.replace(s, noise=jnp.zeros_like(s.noise))
 
 
-def _plant_fade(m):
-    import jax.numpy as jnp
-
-    return dataclasses.replace(m, soil=dataclasses.replace(m.soil, speed_eps=jnp.asarray(0.3)))
-
-
 def _no_soil_ff(m):
     import jax.numpy as jnp
 
@@ -76,9 +70,10 @@ def _no_soil_ff(m):
 def variant_setup(name, cfg):
     """(config, model transform, sample transform) of one variant."""
     changes = dict(no_delta_a=dict(controller="ctc"), comp_fade=dict(comp_speed_eps=0.3),
-                   soil_ff_plan=dict(soil_ff="plan"), inner_2ms=dict(n_sub=cfg.n_sub // 2)).get(name, {})
+                   plant_fade=dict(soil_contact="fade", speed_eps=0.3), soil_ff_plan=dict(soil_ff="plan"),
+                   inner_2ms=dict(n_sub=cfg.n_sub // 2, plant_steps=2 * cfg.plant_steps)).get(name, {})
     cfg_v = dataclasses.replace(cfg, **changes).validate()
-    model_fn = dict(plant_fade=_plant_fade, no_soil_ff=_no_soil_ff).get(name, _same)
+    model_fn = dict(no_soil_ff=_no_soil_ff).get(name, _same)
     sample_fn = _zero_noise if name == "noise_free" else _same
     return cfg_v, model_fn, sample_fn
 

@@ -105,7 +105,7 @@ def test_energy_conserved_free_motion(arm):
 
     def deriv(y):
         qdd = exjax.forward_dynamics(free, y.q, y.qd, jnp.zeros(3), jnp.zeros(3))
-        return plant.PlantState(y.qd, qdd, jnp.zeros(()), jnp.zeros(())), None
+        return plant.PlantState(y.qd, qdd, jnp.zeros(()), jnp.zeros(()), jnp.zeros(2)), None
 
     def energy(y):
         return dyn.kinetic_energy(free, y.q, y.qd) + dyn.potential_energy(free, y.q)
@@ -254,3 +254,71 @@ def test_bucket_takes_in_only_freshly_cut_soil_up_to_its_capacity():
     full = replace(soil, bucket_volume=jnp.asarray(0.4))  # less than the 0.45 m^3 cut
     m_cap = float(_intake_along(full, jnp.asarray(xs), jnp.asarray(vx), h, rho, PayloadModel.FRONT))
     assert 0.99 * rho * 0.4 < m_cap <= rho * 0.4, m_cap
+
+
+def test_elastic_contact_builds_holds_and_reverses_as_the_dahl_solution():
+    """The elastic contact (A58) against the closed form of its ODE: moving at a constant
+    velocity from rest, |shear| = 1 - exp(-x / delta) after a travel x, along the motion; at
+    rest the force is held (1 % per s relaxation at most); after a reversal the force crosses
+    zero at a travel delta ln 2; under any velocities |shear| stays <= 1; in steady sliding the
+    force is the quasi-static force of (3)-(4) (``soil_force`` with no fade)."""
+    soil = default_soil()
+    delta = float(soil.contact_length)
+    tip = jnp.array([5.0, float(soil.ground_z) - 0.3])
+    u = jnp.array([-0.6, 0.1])
+    speed = float(jnp.linalg.norm(u))
+
+    def travel(shear, vel, t, n=2000):
+        f = lambda s: soil_mod.shear_rate(soil, vel, s)  # noqa: E731
+        step = lambda s, _: (plant.rk4_step(lambda y: (f(y), None), s, t / n)[0], None)  # noqa: E731
+        return jax.lax.scan(step, shear, None, length=n)[0]
+
+    x = 1.5 * delta
+    s1 = travel(jnp.zeros(2), u, x / speed)
+    np.testing.assert_allclose(jnp.linalg.norm(s1), 1 - np.exp(-x / delta), rtol=1e-6)
+    np.testing.assert_allclose(s1 / jnp.linalg.norm(s1), u / speed, atol=1e-12)
+    held = travel(s1, jnp.zeros(2), 1.0)
+    assert 0.99 < float(jnp.linalg.norm(held) / jnp.linalg.norm(s1)) <= 1.0
+    full = travel(jnp.zeros(2), u, 20 * delta / speed)
+    kc = 2.0e5
+    quasi_static = soil_mod.soil_force(replace(soil, speed_eps=jnp.asarray(1e-9)), tip, u, kc)
+    np.testing.assert_allclose(soil_mod.elastic_force(soil, tip, full, kc), quasi_static, rtol=1e-7)
+    # reversal: s(x) = -1 + 2 exp(-x / delta) along the new direction, zero at delta ln 2
+    back = travel(full, -u, delta * np.log(2) / speed)
+    assert float(jnp.linalg.norm(back)) < 1e-6
+    rng = np.random.default_rng(3)
+    s = full
+    for v in rng.normal(scale=0.5, size=(200, 2)):
+        s = travel(s, jnp.asarray(v), 0.02, n=20)
+        assert float(jnp.linalg.norm(s)) <= 1.0 + 1e-12
+
+
+def test_elastic_contact_is_integrable_at_the_plants_step(arm):
+    """Why the elastic contact (A58): the arm pushed into the soil under a torque that
+    alternates every 1 ms, its teeth nearly at rest. The fading force (speed_eps = 1 cm/s,
+    k_c b h / eps of damping: lambda dt ~ 30 at 1 ms) leaves RK4 at 1 ms far from RK4 at
+    0.05 ms (measured: by 11x the motion); the elastic contact's RK4 at 1 ms is within 1 % of
+    its own fine step (0.1 %)."""
+    from exjax.config import SoilContact
+    soil = default_soil()
+    knots = jnp.array([3.5, 7.25])
+    kc, rho = jnp.full(2, 2.4e5), jnp.full(2, 1800.0)
+    q0 = jnp.array([0.28, -1.5, -1.3])
+    soil = replace(soil, ground_z=kin.tip_position(arm, q0)[1] + 0.3)  # 0.3 m deep
+    hold = dyn.gravity(arm, q0)
+    taus = hold + jnp.array([2e4, 1.5e4, 8e3]) * jnp.where(jnp.arange(300) % 2 == 0, 1.0, -1.0)[:, None]
+
+    def run(contact, n_inner):
+        def sub(y, tau):
+            y1, _ = plant.step(arm, soil, knots, kc, rho, y, tau, 1e-3, n_inner=n_inner, contact=contact)
+            return y1, y1.q
+        y0 = plant.initial_state(arm, q0, jnp.zeros(3))
+        return jax.jit(lambda y: jax.lax.scan(sub, y, taus)[1])(y0)
+
+    errs = {}
+    for contact in SoilContact:
+        coarse, fine = run(contact, 1), run(contact, 20)
+        moved = float(jnp.max(jnp.abs(fine - q0)))
+        assert moved > 1e-4  # the teeth do move
+        errs[contact] = float(jnp.max(jnp.abs(coarse - fine))) / moved
+    assert errs[SoilContact.ELASTIC] < 0.01 and errs[SoilContact.FADE] > 1.0, errs

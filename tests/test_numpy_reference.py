@@ -37,14 +37,14 @@ def test_numpy_two_rate_loop_agrees_with_jax_rollout():
     from exjax.config import two_rate_config
 
     cfg = two_rate_config()
-    assert cfg.payload_estimate == "estimated"  # the mode the NumPy loop implements
+    assert cfg.payload_estimate == "estimated" and cfg.soil_contact == "elastic"  # the modes the NumPy loop runs
     model = sim.build_model(cfg)
     n = 25
     spec = dataclasses.replace(sim.spec_of(cfg), n_steps=n)
     s = jax.tree_util.tree_map(lambda a: a[0], make_batch(model, 1, seed=7, spec=spec))
     out = sim.as_arrays(jax.jit(sim.rollout, static_argnums=2)(model, s, spec))
     ref = numpy_rollout(model, np.asarray(s.kc), np.asarray(s.rho), np.asarray(s.noise), np.asarray(s.x0),
-                        n_steps=n, n_sub=cfg.n_sub, ts=cfg.ts, two_rate=True)
+                        n_steps=n, n_sub=cfg.n_sub, ts=cfg.ts, two_rate=True, elastic=True)
     assert np.abs(out["q"][-1] - out["q"][0]).max() > 1e-3  # the arm moved
     assert out["depth"].max() > 0.05 and out["payload"][-1] > 10  # it cut and filled the bucket
     np.testing.assert_allclose(ref["q"], out["q"], rtol=1e-7, atol=1e-9)

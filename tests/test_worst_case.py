@@ -136,7 +136,9 @@ def test_bad_output_path_one_line_exit_2(where, capsys, tmp_path):
                                   "structure = 'two_rate'\npayload_estimate = 'weighed'",
                                   "structure = 'two_rate'\nobserver_beta = 5.0",
                                   "structure = 'two_rate'\neta_method = 'derived'\npayload_error = 100.0",
-                                  "integrator = 'rk5'", "plant_steps = 0", "plant_steps = 1.5"])
+                                  "integrator = 'rk5'", "plant_steps = 0", "plant_steps = 1.5",
+                                  "soil_contact = 'sticky'", "soil_contact = 'elastic'",  # at 10 ms: too coarse (A58)
+                                  "soil_contact = 'elastic'\ncontact_length = -0.01"])
 def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
     f = tmp_path / "c.toml"
     f.write_text(body)
@@ -333,8 +335,9 @@ def test_config_hash_keeps_older_runs_resumable():
     from exjax.config import LATER_KEYS, comparable, two_rate_config
 
     args = types.SimpleNamespace(seed=0, dtype="float64", chunk=250)
-    # the default before A54 and A55
-    cfg = dataclasses.replace(two_rate_config(), payload_speed_bound=0.0, payload_model="speed", bucket_volume=0.0)
+    # the default before A54, A55 and A58
+    cfg = dataclasses.replace(two_rate_config(), payload_speed_bound=0.0, payload_model="speed", bucket_volume=0.0,
+                              soil_contact="fade")
     old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in LATER_KEYS}
     assert comparable(dataclasses.asdict(cfg)) == old
     assert comparable(dataclasses.asdict(two_rate_config())) != old  # today's plant is another configuration
@@ -545,7 +548,7 @@ def test_paper_gap_rows_change_one_thing_each():
     expected = {"no limits": {"torque_limit", "torque_excess_bound"}, "limits x 1.5": {"torque_limit"},
                 "noise 0.1": {"noise_deg"}, "noise 0.02": {"noise_deg"}, "soil known": {"sample_range_scale"},
                 "soil known, noise 0.02": {"sample_range_scale", "noise_deg"}, "bucket gains x 4": {"kp", "kv"},
-                "gains / 2": {"kp", "kv"}, "inner 2 ms": {"n_sub"}, "soil_ff plan": {"soil_ff"},
+                "gains / 2": {"kp", "kv"}, "inner 2 ms": {"n_sub", "plant_steps"}, "soil_ff plan": {"soil_ff"},
                 "fade 0.3 m/s": {"comp_speed_eps"}}
     for name, _, cfg in rows[2:]:
         cfg.validate()
