@@ -1,7 +1,8 @@
 """Probe (session 14): per-sample peak errors of plant integrators against RK4 at 0.1 ms.
 
-python benchmarks/stiff_plant.py N SEED "((name, plant_steps, integrator), ...)"; EPS=<m/s> sets
-the plant's speed_eps. Prints compile and run times and the per-sample differences to the first
+python benchmarks/stiff_plant.py N SEED "((name, plant_steps, integrator), ...)"; CFG="{...}" changes
+the two-rate configuration (e.g. CFG="{'soil_contact': 'fade'}" for the fading force, or its
+speed_eps, or the contact_length). Prints compile and run times and the per-sample differences to the first
 variant (the reference); saves /tmp/s14/many2_N_sSEED.npz. Results: docs/results/integrators_stiff_s14.json.
 """
 import sys, dataclasses, time, numpy as np, jax, jax.numpy as jnp
@@ -13,7 +14,7 @@ model = sim.build_model(cfg); spec = sim.spec_of(cfg)
 seed = int(sys.argv[2]) if len(sys.argv) > 2 else 0
 key = jax.random.key(seed)
 n = int(sys.argv[1]) if len(sys.argv) > 1 else 256
-variants = eval(sys.argv[3]) if len(sys.argv) > 3 else (("ref", 10, "rk4"), ("rk4", 1, "rk4"), ("rk4_h", 2, "rk4"), ("ros2", 1, "ros2"), ("ros2_h", 2, "ros2"))
+variants = eval(sys.argv[3]) if len(sys.argv) > 3 else (("ref", 10, "rk4"), ("rk4", 1, "rk4"), ("rk4_h", 2, "rk4"), ("heun", 1, "heun"))
 res = {}
 B = 128
 for name, ps, integ in variants:

@@ -199,6 +199,9 @@ class Config:
             raise ValueError(f"unknown payload_model {self.payload_model!r}; choose from front, speed")
         if self.soil_contact not in tuple(m.value for m in SoilContact):
             raise ValueError(f"unknown soil_contact {self.soil_contact!r}; choose from elastic, fade")
+        if not self.contact_length >= 0.005:
+            raise ValueError(f"contact_length must be >= 0.005 m (the shortest measured to converge at a 1 ms step, A58), "
+                             f"got {self.contact_length!r}")
         if self.soil_contact == "elastic" and self.ts / self.n_sub / self.plant_steps > 1e-3 * (1 + 1e-9):
             raise ValueError(f"soil_contact = 'elastic' needs a plant step <= 1 ms (its spring and relaxation, A58); "
                              f"this one is {1e3 * self.ts / self.n_sub / self.plant_steps:g} ms: raise n_sub or plant_steps")
@@ -279,7 +282,7 @@ FIELD_INFO = dict(
     payload_model=(ARM, "", "front: soil enters as the teeth cut past the cut front; speed: rho b h |v_tip| (A55)"),
     soil_contact=(ARM, "", "elastic: the cutting force builds up over contact_length of travel; fade: quasi-static (A58)"),
     contact_length=(ARM, "m", "elastic contact: travel over which the cutting force builds up"),
-    speed_eps=(ARM, "m/s", "fade contact: tip speed over which the cutting force fades in"),
+    speed_eps=(ARM, "m/s", "fade contact: tip speed over which the cutting force fades in (and the speed payload rule's)"),
     ground_z=(ARM, "m", "ground height"),
     knots_x=(ARM, "m", "soil profile knots along x"),
     kc_range=(UNC, "N/m^2", "specific cutting resistance k_c"),
@@ -337,7 +340,7 @@ observer velocity-error bound; insufficient (README, docs/estimator.md), kept to
 # baselines and hashes compare ``comparable`` dicts).
 LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_excess_bound": [0.0, 0.0, 0.0],
               "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0,
-              "soil_contact": "fade"}
+              "soil_contact": "fade", "speed_eps": 0.01, "contact_length": 0.01}
 
 
 def comparable(d: dict) -> dict:

@@ -190,13 +190,15 @@ def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i,
         eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
     tip_err_i = jnp.linalg.norm(tip_i - model.ref.tip[i])
     # premises checked at every substep: the observer's error (two-rate), the payload
-    # error, the true cut depth; with diagnostics, the mismatch split into the soil
+    # error, the true cut depth, the elastic contact's |shear| <= 1 (its force within
+    # k_c b h, A58; 0 for the fade); with diagnostics, the mismatch split into the soil
     # torque's and the friction's part (through the true D^-1) and the rest
     # (payload and the rigid-body terms at the estimated state)
     prem = jnp.stack([jnp.abs(th_i - y.q), jnp.abs(thd_i - y.qd),
                       jnp.broadcast_to(jnp.abs(y.payload - m_use), (3,)),
                       jnp.broadcast_to(jnp.maximum(soil_mod.cut_depth(soil, tip_i), soil_mod.cut_depth(
-                          soil, kin.tip_position(model.arm_nom, th_i))), (3,))])
+                          soil, kin.tip_position(model.arm_nom, th_i))), (3,)),
+                      jnp.broadcast_to(jnp.linalg.norm(y.shear), (3,))])
     if spec.diagnostics:
         d_true = dyn.mass_matrix(arm, y.q, y.payload)
         qd_soil = model.ref.qd[i] if spec.soil_ff is SoilFeedforward.PLAN else thd_i  # as _ctc
@@ -213,7 +215,7 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
     """The monitor over the period, and every per-step output (``Step``)."""
     g, b = model.ctrl.gains, model.bounds
     da = cmd.da
-    prem_peak = jnp.max(s.premise[:, :7], axis=0)
+    prem_peak = jnp.max(s.premise[:, :8], axis=0)
     x_next = jnp.stack([model.ref.q[i0 + spec.n_sub] - y1.q, model.ref.qd[i0 + spec.n_sub] - y1.qd], axis=-1)
     # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
     # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
@@ -248,12 +250,13 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
         payload_err_peak=prem_peak[2, 0], payload_err_ratio=prem_peak[2, 0] / b.payload_error[k],
         depth_peak=prem_peak[3, 0],
         depth_in=~(prem_peak[3, 0] > b.depth_bound[k]),
+        contact_in=~(prem_peak[4, 0] > 1.0 + 1e-9),  # the cutting force within k_c b h (A58)
         payload_in=~(y1.payload > b.payload_cap),  # NaN (a failed sample) is counted as failed, not here
         # the largest realised value over its stated premise (above 1: the premise broke)
         premise_ratio=jnp.max(jnp.stack([
             jnp.max(prem_peak[:2] / b.premise_scale), prem_peak[2, 0] / b.payload_error[k],
             prem_peak[3, 0] / b.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound),
-            jnp.max(mis_peak / b.mismatch_bound[k]), y1.payload / b.payload_cap])),
+            jnp.max(mis_peak / b.mismatch_bound[k]), y1.payload / b.payload_cap, prem_peak[4, 0]])),
         da_in=~(jnp.abs(da) > b.da_bound[k] * (1 + 1e-9)),
         observer_ratio=b.free_space[k] * jnp.max(jnp.abs(s.eta - s.mismatch), 0) / b.observer_noise_bound,
         # Omega_eta and the tube cover saturation up to the stated excess (0: none)
@@ -263,8 +266,8 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
         tip_cut_peak=jnp.max(jnp.where(cut, s.tip_err, 0.0)), contour_cut_peak=jnp.max(jnp.where(cut, contour, 0.0)),
     )
     if spec.diagnostics:
-        out.update(m_soil_peak=prem_peak[4], m_fric_peak=prem_peak[5], m_rest_peak=prem_peak[6],
-                   edot_sub=s.premise[:, 7], eps_sub=s.premise[:, 8:10], tau_sub=s.tau, tau_load_sub=s.tau_load)
+        out.update(m_soil_peak=prem_peak[5], m_fric_peak=prem_peak[6], m_rest_peak=prem_peak[7],
+                   edot_sub=s.premise[:, 8], eps_sub=s.premise[:, 9:11], tau_sub=s.tau, tau_load_sub=s.tau_load)
     return Step(**out)
 
 

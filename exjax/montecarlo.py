@@ -86,6 +86,7 @@ def reduce_rollout(out):
         mismatch_violations=jnp.sum(~out.mismatch_in, axis=(-2, -1)),
         max_payload_err=jnp.max(out.payload_err_peak, axis=-1),  # at every substep [kg]
         depth_violations=jnp.sum(~out.depth_in, axis=-1),  # periods deeper than the envelope assumed
+        contact_violations=jnp.sum(~out.contact_in, axis=-1),  # periods with the cutting force above k_c b h
         max_depth=jnp.max(out.depth_peak, axis=-1),  # [m]
         max_premise_ratio=jnp.max(out.premise_ratio, axis=-1),  # above 1: a stated premise broke
         payload_cap_violations=jnp.sum(~out.payload_in, axis=-1),

@@ -93,6 +93,7 @@ class Step(NamedTuple):
     payload_err_ratio: jnp.ndarray  # () payload_err_peak over the period's stated premise (above 1: broken; A54)
     depth_peak: jnp.ndarray  # () deepest cut of the true and the estimated tip over the substeps [m]
     depth_in: jnp.ndarray  # () depth_peak within the envelope's depth
+    contact_in: jnp.ndarray  # () the elastic contact's |shear| <= 1 at every substep (force <= k_c b h, A58)
     payload_in: jnp.ndarray  # () the payload inside the |D^-1| grid's cap
     premise_ratio: jnp.ndarray  # () the largest realised value over its stated premise (above 1: broke)
     da_in: jnp.ndarray  # (3,) |delta_a| inside the bound the tube rests on

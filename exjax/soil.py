@@ -65,8 +65,10 @@ def soil_force(soil: Soil, tip, tip_vel, kc):
 
 
 CONTACT_SPEED_FLOOR = 1e-4
-"""[m/s] under the elastic contact's |u|: smooth at rest, and a relaxation of a held force at
-1e-4 / contact_length per second (1 % per s at 1 cm), so that |shear| <= 1 holds exactly."""
+"""[m/s] under the elastic contact's |u|: the rate is smooth at rest (finite gradients), a held
+force relaxes at 1e-4 / contact_length per second (1 % per s at 1 cm), and |shear| < 1 strictly
+(|shear| <= 1 holds for the exact flow without it). A load below failure makes the teeth creep
+at about 1e-4 m/s x load / (k_c b h): the fade's creep with eps = 1e-4 m/s instead of 0.01."""
 
 
 def shear_rate(soil: Soil, tip_vel, shear):
@@ -76,7 +78,9 @@ def shear_rate(soil: Soil, tip_vel, shear):
     along the motion it resists: (u - |u| shear) / contact_length, u the teeth's velocity.
     At rest it is held (the soil's elastic reaction, no creep); in steady motion it turns to
     u / |u| (the quasi-static force of (3)) over contact_length of travel; |shear| <= 1 is
-    invariant (on |shear| = 1 the rate points inward).
+    invariant (on |shear| = 1 the rate points inward). The rate does not depend on the cut depth:
+    in the air shear follows the motion too, so the teeth enter the soil with it developed and
+    the force comes in with the depth (the build-up over contact_length acts at reversals).
     """
     speed = jnp.sqrt(tip_vel @ tip_vel + CONTACT_SPEED_FLOOR**2)
     return (tip_vel - speed * shear) / soil.contact_length

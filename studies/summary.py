@@ -40,6 +40,7 @@ def assumption_masks(a, cfg):
         samples_accel_above_stated=lambda: np.any(a["peak_accel"] > np.asarray(cfg.accel_bound), axis=-1),
         samples_mismatch_premise_failed=lambda: a["mismatch_violations"] > 0,
         samples_deeper_than_envelope=lambda: a["depth_violations"] > 0,
+        samples_contact_above_failure=lambda: a["contact_violations"] > 0 if "contact_violations" in a else zero,
         samples_payload_above_cap=lambda: a["payload_cap_violations"] > 0,
         samples_observer_error_above_stated=lambda: np.any(a["max_observer_err"] > np.deg2rad(np.stack(
             [cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg])), axis=(-2, -1)),
@@ -68,6 +69,8 @@ def checked_premises(cfg, model, has_tube):
     if cfg.eta_method in ("envelope", "derived", "structured") and cfg.controller != "pd":
         out.append(f"cut depth of the true and the estimated state within the envelope's (the plan's +- {cfg.eta_window} periods + "
                    f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)")
+        if cfg.soil_contact == "elastic":
+            out.append("the elastic contact's cutting force within k_c b h, |shear| <= 1 (every 1 ms substep)")
     if cfg.eta_method in ("derived", "structured") and cfg.controller != "pd":
         acc = ", ".join(f"{v:g}" for v in cfg.accel_bound)
         cap = dist.bucket_cap(cfg)
@@ -106,6 +109,7 @@ def describe_broken(x):
                  samples_accel_above_stated="|a| above the stated bound",
                  samples_mismatch_premise_failed="|a - qdd| above its bound",
                  samples_deeper_than_envelope="cut deeper than the envelope assumed",
+                 samples_contact_above_failure="the elastic contact's cutting force above k_c b h",
                  samples_payload_above_cap="payload above the |D^-1| grid's cap",
                  samples_delta_a_above_bound="|delta_a| above the a-priori tube's bound",
                  samples_observer_error_above_stated="inner observer's error above the stated bound",
@@ -298,6 +302,8 @@ def premise_applies(name, cfg):
         return sets_on and m in ("derived", "structured")
     if name == "samples_deeper_than_envelope":
         return sets_on and m in ("envelope", "derived", "structured")
+    if name == "samples_contact_above_failure":
+        return sets_on and m in ("envelope", "derived", "structured") and cfg.get("soil_contact") == "elastic"
     if name == "samples_observer_error_above_stated":
         return sets_on and m == "structured"
     if name == "samples_delta_a_above_bound":

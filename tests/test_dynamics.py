@@ -278,12 +278,12 @@ def test_elastic_contact_builds_holds_and_reverses_as_the_dahl_solution():
     np.testing.assert_allclose(jnp.linalg.norm(s1), 1 - np.exp(-x / delta), rtol=1e-6)
     np.testing.assert_allclose(s1 / jnp.linalg.norm(s1), u / speed, atol=1e-12)
     held = travel(s1, jnp.zeros(2), 1.0)
-    assert 0.99 < float(jnp.linalg.norm(held) / jnp.linalg.norm(s1)) <= 1.0
+    np.testing.assert_allclose(jnp.linalg.norm(held) / jnp.linalg.norm(s1), np.exp(-1e-4 / delta), rtol=1e-9)
     full = travel(jnp.zeros(2), u, 20 * delta / speed)
     kc = 2.0e5
     quasi_static = soil_mod.soil_force(replace(soil, speed_eps=jnp.asarray(1e-9)), tip, u, kc)
     np.testing.assert_allclose(soil_mod.elastic_force(soil, tip, full, kc), quasi_static, rtol=1e-7)
-    # reversal: s(x) = -1 + 2 exp(-x / delta) along the new direction, zero at delta ln 2
+    # reversal: the component along the new direction is 1 - 2 exp(-x / delta), zero at delta ln 2
     back = travel(full, -u, delta * np.log(2) / speed)
     assert float(jnp.linalg.norm(back)) < 1e-6
     rng = np.random.default_rng(3)
@@ -291,6 +291,16 @@ def test_elastic_contact_builds_holds_and_reverses_as_the_dahl_solution():
     for v in rng.normal(scale=0.5, size=(200, 2)):
         s = travel(s, jnp.asarray(v), 0.02, n=20)
         assert float(jnp.linalg.norm(s)) <= 1.0 + 1e-12
+    # another contact length, through the configuration: the build-up scales with it
+    from exjax import simulate as sim
+    from exjax.config import two_rate_config
+    soil2 = sim.soil_of(two_rate_config(contact_length=0.02))
+    s2 = jax.lax.scan(lambda s, _: (plant.rk4_step(lambda y: (soil_mod.shear_rate(soil2, u, y), None), s,
+                                                    x / speed / 2000)[0], None), jnp.zeros(2), None, length=2000)[0]
+    np.testing.assert_allclose(jnp.linalg.norm(s2), 1 - np.exp(-x / 0.02), rtol=1e-6)
+    # finite gradients at rest (the floor under |u|)
+    g = jax.grad(lambda v: soil_mod.shear_rate(soil, v, s1)[0])(jnp.zeros(2))
+    assert bool(jnp.all(jnp.isfinite(g)))
 
 
 def test_elastic_contact_is_integrable_at_the_plants_step(arm):

@@ -138,7 +138,7 @@ def test_bad_output_path_one_line_exit_2(where, capsys, tmp_path):
                                   "structure = 'two_rate'\neta_method = 'derived'\npayload_error = 100.0",
                                   "integrator = 'rk5'", "plant_steps = 0", "plant_steps = 1.5",
                                   "soil_contact = 'sticky'", "soil_contact = 'elastic'",  # at 10 ms: too coarse (A58)
-                                  "soil_contact = 'elastic'\ncontact_length = -0.01"])
+                                  "soil_contact = 'elastic'\ncontact_length = -0.01", "contact_length = 0.001"])
 def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
     f = tmp_path / "c.toml"
     f.write_text(body)
@@ -150,6 +150,8 @@ def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
 def test_broken_assumptions_are_counted_per_sample():
     """Soil outside the controller's ranges, arm mismatch and the derived method's stated
     ingredients each count the samples that broke them; a clean sample counts nowhere."""
+    import dataclasses
+
     from exjax.config import two_rate_config
     from studies.summary import broken_assumptions
 
@@ -160,7 +162,7 @@ def test_broken_assumptions_are_counted_per_sample():
              max_payload_err=np.zeros(n), peak_accel=np.zeros((n, 3)), mismatch_violations=np.zeros(n, int),
              noise_violations=np.zeros(n, int), depth_violations=np.zeros(n, int),
              payload_cap_violations=np.zeros(n, int), payload_error_violations=np.zeros(n, int), max_observer_err=np.zeros((n, 2, 3)),
-             da_violations=np.zeros(n, int), max_tube_ratio=np.zeros((n, 2, 3)))
+             da_violations=np.zeros(n, int), max_tube_ratio=np.zeros((n, 2, 3)), contact_violations=np.zeros(n, int))
     a["noise_violations"][4] = 2  # noise beyond its bound in two periods
     a["kc_max"][1] = 300e3  # soil above the assumed k_c range
     a["mass_scale"][2, 0] = 1.1  # heavier boom than the controller's model
@@ -181,6 +183,11 @@ def test_broken_assumptions_are_counted_per_sample():
     assert (x["samples_deeper_than_envelope"], x["samples_observer_error_above_stated"]) == (1, 1)
     assert (x["samples_delta_a_above_bound"], x["samples_payload_above_cap"]) == (1, 1)
     assert x["samples_any_broken"] == 5
+    # the elastic contact's force above k_c b h (A58): counted with the elastic contact only
+    a["contact_violations"][4] = 1
+    assert broken_assumptions(a, cfg)["samples_contact_above_failure"] == 1
+    fade = broken_assumptions(a, dataclasses.replace(cfg, soil_contact="fade"))
+    assert fade["samples_contact_above_failure"] == 0
 
 
 def test_default_is_two_rate_and_literal_toml_is_the_paper_read_literally():
@@ -343,6 +350,10 @@ def test_config_hash_keeps_older_runs_resumable():
     assert comparable(dataclasses.asdict(two_rate_config())) != old  # today's plant is another configuration
     assert worst_case.config_hash(cfg, args) == worst_case.config_hash(cfg, args)
     assert worst_case.config_hash(dataclasses.replace(cfg, soil_ff="plan"), args) != worst_case.config_hash(cfg, args)
+    # a configuration saved before session 14 (no soil_contact, contact_length, speed_eps) is its own
+    from exjax.config import from_dict, same_as_saved
+    saved = json.loads((pathlib.Path(__file__).parents[1] / "docs/results/wc_6obj_1e4_s41_s13.json").read_text())["config"]
+    assert "soil_contact" not in saved and same_as_saved(saved, from_dict(saved))
 
 
 @pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
