@@ -148,7 +148,8 @@ def write_report(out_dir: pathlib.Path):
                   " (cannot fail here: the sampler draws inside the assumed range)" if by_construction(k, s["config"])
                   else " (cannot fail here: the controller clips delta_a at it, A51)"
                   if k == "samples_delta_a_above_bound" and (s.get("tube") or {}).get("delta_a_clipped_at_bound")
-                  else ""),
+                  else " (holds by the contact's construction; only the integrator can break it, A58)"
+                  if k == "samples_contact_above_failure" else ""),
                  s["samples"], v]
                 for k, v in s.get("assumptions", {}).items() if premise_applies(k, s["config"])
                 and not (k == "samples_delta_a_above_bound" and s.get("apriori_tube", "established") != "established")],
