@@ -2,7 +2,7 @@
 figures (issue 12: speed, with the figures unchanged within a stated tolerance). Not a test.
 
     python -m benchmarks.integrators [--samples 500] [--reference rk4x10]
-        [--variants rk4x1 heunx1 midpointx1 symplectic_eulerx1] [--out FILE.json]
+        [--variants rk4x1 heunx1 midpointx1 symplectic_eulerx1] [--set KEY=VALUE ...] [--out FILE.json]
 
 A variant is INTEGRATOR x STEPS: STEPS integrator steps per 1 ms substep under the held
 torque (rk4x10: RK4 at 0.1 ms). Each runs the same samples (seed 0 of the default
@@ -11,6 +11,8 @@ and saved per variant: the batch's compile and run time, samples/s, the summary 
 (max and p99 of the per-sample worst |e| at 1 ms per joint, the worst tip error, the
 peak torques, the soundness counts, the largest premise and tube ratios) and, per
 sample, the largest deviation from the reference of the worst |e| and tip error.
+``--set`` changes the configuration of every variant (a TOML value: ``--set soil_contact='"fade"'``,
+``--set contact_length=0.02``; session 14's A58 measurements).
 """
 from __future__ import annotations
 
@@ -47,9 +49,9 @@ def figures(red):
         counts={k: int(red[k].sum()) for k in COUNTS})
 
 
-def run(variant: str, n: int, chunk: int):
+def run(variant: str, n: int, chunk: int, changes=None):
     integ, steps = variant.split("x")
-    cfg = dataclasses.replace(two_rate_config(), integrator=integ, plant_steps=int(steps))
+    cfg = dataclasses.replace(two_rate_config(**(changes or {})), integrator=integ, plant_steps=int(steps))
     model, spec = sim.build_model(cfg), sim.spec_of(cfg)
     t0 = time.perf_counter()
     runner = mc.BatchRunner(model, cfg, spec, jax.random.key(0), chunk)
@@ -69,23 +71,27 @@ def main():
     ap.add_argument("--chunk", type=int, default=250)
     ap.add_argument("--reference", default="rk4x10")
     ap.add_argument("--variants", nargs="+", default=["rk4x1", "heunx1", "midpointx1", "symplectic_eulerx1"])
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="configuration changes (TOML values)")
     ap.add_argument("--out", default=None, help="also write the results to this JSON file")
     args = ap.parse_args()
-    ref, info = run(args.reference, args.samples, args.chunk)
+    import tomllib
+    changes = tomllib.loads("\n".join(args.set))
+    ref, info = run(args.reference, args.samples, args.chunk, changes)
     rows = [dict(info, figures=figures(ref))]
     print(json.dumps(rows[-1]), flush=True)
     e_ref = np.rad2deg(ref["peak_e_sub"])
     for v in args.variants:
-        red, info = run(v, args.samples, args.chunk)
+        red, info = run(v, args.samples, args.chunk, changes)
         e = np.rad2deg(red["peak_e_sub"])
         dev = dict(max_abs_dev_e_deg=np.nanmax(np.abs(e - e_ref), axis=0).tolist(),
+                   p99_abs_dev_e_deg=np.nanpercentile(np.abs(e - e_ref), 99, axis=0).tolist(),
                    median_abs_dev_e_deg=np.nanmedian(np.abs(e - e_ref), axis=0).tolist(),
                    max_abs_dev_tip_cm=float(100 * np.nanmax(np.abs(red["peak_tip_sub"] - ref["peak_tip_sub"]))))
         rows.append(dict(info, figures=figures(red), per_sample_deviation=dev))
         print(json.dumps(rows[-1]), flush=True)
     if args.out:
         with open(args.out, "w") as f:
-            json.dump(dict(reference=args.reference, rows=rows), f, indent=1)
+            json.dump(dict(reference=args.reference, changes=changes, rows=rows), f, indent=1)
 
 
 if __name__ == "__main__":

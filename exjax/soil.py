@@ -55,13 +55,15 @@ def soil_force(soil: Soil, tip, tip_vel, kc):
         tip, tip_vel: (2,) teeth position [m] and velocity [m/s].
         kc: () specific cutting force at this point of the cut [N/m^2].
     """
-    h = cut_depth(soil, tip)
-    ft = kc * soil.width * h
-    speed2 = tip_vel @ tip_vel
     # F_t direction: against the velocity, fading smoothly to zero at rest.
-    d = -tip_vel / jnp.sqrt(speed2 + soil.speed_eps**2)
-    n = jnp.stack([-d[1], d[0]])  # d turned by +90 deg: up for a drag toward the machine
-    return ft * d + soil.psi * ft * n
+    return _cutting_force(soil, tip, kc, -tip_vel / jnp.sqrt(tip_vel @ tip_vel + soil.speed_eps**2))
+
+
+def _cutting_force(soil: Soil, tip, kc, d):
+    """(2,) k_c b h (d + psi d turned by +90 deg): F_t along d (|d| <= 1), F_n = psi |F_t| normal
+    to it, up for a drag toward the machine."""
+    ft = kc * soil.width * cut_depth(soil, tip)
+    return ft * (d + soil.psi * jnp.stack([-d[1], d[0]]))
 
 
 CONTACT_SPEED_FLOOR = 1e-4
@@ -76,7 +78,8 @@ def shear_rate(soil: Soil, tip_vel, shear):
 
     ``shear`` is the tangential cutting force over its failure value k_c b h, as a vector
     along the motion it resists: (u - |u| shear) / contact_length, u the teeth's velocity.
-    At rest it is held (the soil's elastic reaction, no creep); in steady motion it turns to
+    At rest it is held (the soil's elastic reaction; it creeps only at the speed floor,
+    ``CONTACT_SPEED_FLOOR``); in steady motion it turns to
     u / |u| (the quasi-static force of (3)) over contact_length of travel; |shear| <= 1 is
     invariant (on |shear| = 1 the rate points inward). The rate does not depend on the cut depth:
     in the air shear follows the motion too, so the teeth enter the soil with it developed and
@@ -89,8 +92,7 @@ def shear_rate(soil: Soil, tip_vel, shear):
 def elastic_force(soil: Soil, tip, shear, kc):
     """(2,) force of the soil on the teeth [N] of the elastic contact: F_t = -k_c b h shear,
     F_n = psi |F_t| at +90 deg from F_t (as ``soil_force`` with shear for the velocity's unit)."""
-    ft = kc * soil.width * cut_depth(soil, tip)
-    return -ft * (shear + soil.psi * jnp.stack([-shear[1], shear[0]]))
+    return _cutting_force(soil, tip, kc, -shear)
 
 
 def load_torque(arm: Arm, soil: Soil, q, qd, kc):
