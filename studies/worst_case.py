@@ -228,13 +228,19 @@ def main(argv=None):
         for k in mc.STEP_KEYS:
             del res[k]
         tmp = path.with_suffix(".part")  # renamed when complete: an interrupt leaves no torn chunk
-        with open(tmp, "wb") as f:
-            np.savez(f, index=np.arange(s0, s1), **res)
-        tmp.replace(path)
+        saving[0] = True  # an interrupt now waits for the chunk: raised inside np.savez, it
+        try:  # broke the zip's close and ended the run with a traceback instead of exit 130
+            with open(tmp, "wb") as f:
+                np.savez(f, index=np.arange(s0, s1), **res)
+            tmp.replace(path)
+        finally:
+            saving[0] = False
         done += s1 - s0
         ran += s1 - s0
         failed[0] += int((~res["finite"].astype(bool)).sum())
         progress.update(s1 - s0, f"chunk {ci + 1}/{len(starts)}, {failed[0]} failed so far")
+        if stop[0]:
+            raise KeyboardInterrupt
 
     # SIGTERM (a batch system's time limit, kill) stops the run like Ctrl-C: the saved chunks
     # stay and the message says how to resume. (A job started in the background by a
@@ -242,11 +248,19 @@ def main(argv=None):
     import signal
     import threading
 
+    saving, stop = [False], [False]
+
     def on_term(signum, frame):
-        raise KeyboardInterrupt
+        if saving[0]:
+            stop[0] = True  # raised once the chunk is saved (finish)
+        else:
+            raise KeyboardInterrupt
 
     on_main = threading.current_thread() is threading.main_thread()
     old_term = signal.signal(signal.SIGTERM, on_term) if on_main else None
+    old_int = signal.getsignal(signal.SIGINT) if on_main else None
+    if on_main and old_int is signal.default_int_handler:  # Ctrl-C the same way (an ignored SIGINT stays ignored)
+        signal.signal(signal.SIGINT, on_term)
     try:
         for ci in mine:
             s0, s1, path = starts[ci], min(starts[ci] + chunk, n), paths[ci]
@@ -269,6 +283,7 @@ def main(argv=None):
     finally:
         if on_main:
             signal.signal(signal.SIGTERM, old_term)
+            signal.signal(signal.SIGINT, old_int)
     progress.close()
     if n_proc > 1:  # process 0 goes on when every process has saved its chunks
         _dist.barrier("exjax: chunks saved", n_proc)

@@ -493,6 +493,30 @@ def test_integration_check_agrees_or_says_not(four):
     assert bad["figures"]["stick"]["agree"]
 
 
+def test_sigterm_while_a_chunk_is_written_waits_for_it(tmp_path, monkeypatch, capsys):
+    """A SIGTERM that lands inside the chunk's np.savez stops the run after the chunk is
+    saved: exit 130 and the resume message, not a traceback from a half-closed zip (seen in
+    CI, session 14), and the chunk written whole."""
+    import os
+    import signal
+
+    save = np.savez
+    sent = []
+
+    def savez_with_term(*a, **k):
+        if not sent:
+            sent.append(1)
+            os.kill(os.getpid(), signal.SIGTERM)
+        return save(*a, **k)
+
+    monkeypatch.setattr(np, "savez", savez_with_term)
+    out = tmp_path / "o"
+    assert run(["--samples", 8, "--chunk", 4, "--config", LITERAL, "--integration-check", 0, "--out", out]) == 130
+    assert "rerun with --resume" in capsys.readouterr().err
+    chunks = list((out / "chunks").glob("chunk_*.npz"))
+    assert len(chunks) == 1 and len(np.load(chunks[0])["index"]) == 4
+
+
 def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
     """SIGTERM (a batch system's time limit) stops a run like Ctrl-C: exit 130, the saved
     chunks kept, a message naming --resume; the resumed run covers every sample."""
