@@ -137,7 +137,8 @@ def min_max(verts, g, p, r):
     return da, a * da**2 + np.max(c - 2 * s * da)
 
 
-def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1, two_rate=False, elastic=False):
+def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1, two_rate=False, elastic=False,
+                  contact_length=None):
     """The 'paper' controller, one sample, single-rate or two-rate.
 
     Single-rate: noise (n_steps, 3) [rad], the torque held over the period. Two-rate
@@ -146,12 +147,15 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     observer's path with the nominal density (explicit Euler), the estimator on the
     period's first sample and the design model (A_d, B_d) of the model. Two-rate here means
     the default's payload_estimate = "estimated" (the plan's payload is not implemented).
-    ``elastic``: the plant's elastic soil contact (A58), else the fading quasi-static force.
+    ``elastic``: the plant's elastic soil contact (A58), else the fading quasi-static force;
+    ``contact_length``: the sample's (A59; default the model's).
 
     Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
     """
     g = lambda a: np.asarray(a, float)  # noqa: E731
     true = Plant(model.arm_nom, model.soil, model.knots_x)
+    if contact_length is not None:
+        true.delta = float(contact_length)
     nom = Plant(model.arm_nom, model.ctrl.soil, model.knots_x)
     ref_q, ref_qd, ref_qdd = g(model.ref.q), g(model.ref.qd), g(model.ref.qdd)
     m_nom, d_shift, w_sup = g(model.ref.payload), g(model.ref.d_shift), g(model.est.w_support)

@@ -109,6 +109,8 @@ class Config:
     soil_contact: str = "fade"  # fade | elastic: how the plant's cutting force follows the teeth (A58;
     # elastic needs a plant step <= 1 ms: the two-rate family's)
     contact_length: float = 0.01  # elastic: travel over which the force builds up to k_c b h [m] (A58)
+    contact_length_spread: float = 1.0  # elastic: each sample's contact length drawn log-uniform in
+    # [contact_length / spread, contact_length * spread] (A59; 1: every sample at contact_length)
     speed_eps: float = 0.01  # fade: tip speed over which the plant's cutting force fades in [m/s]
     ground_z: float = -1.8
     kc_range: tuple = (117600.0, 245000.0)
@@ -199,9 +201,14 @@ class Config:
             raise ValueError(f"unknown payload_model {self.payload_model!r}; choose from front, speed")
         if self.soil_contact not in tuple(m.value for m in SoilContact):
             raise ValueError(f"unknown soil_contact {self.soil_contact!r}; choose from elastic, fade")
-        if not self.contact_length >= 0.005:
-            raise ValueError(f"contact_length must be >= 0.005 m (the shortest measured to converge at a 1 ms step, A58), "
-                             f"got {self.contact_length!r}")
+        spread = self.contact_length_spread
+        if not (isinstance(spread, (int, float)) and math.isfinite(spread) and spread >= 1):
+            raise ValueError(f"contact_length_spread must be a finite number >= 1, got {spread!r}")
+        if spread > 1 and self.soil_contact != "elastic":
+            raise ValueError("contact_length_spread > 1 needs soil_contact = 'elastic' (the fade has no contact length)")
+        if not self.contact_length / spread >= 0.005 * (1 - 1e-12):
+            raise ValueError(f"contact_length / contact_length_spread must be >= 0.005 m (the shortest measured to "
+                             f"converge at a 1 ms step, A58), got {self.contact_length / spread!r}")
         if self.soil_contact == "elastic" and self.ts / self.n_sub / self.plant_steps > 1e-3 * (1 + 1e-9):
             raise ValueError(f"soil_contact = 'elastic' needs a plant step <= 1 ms (its spring and relaxation, A58); "
                              f"this one is {1e3 * self.ts / self.n_sub / self.plant_steps:g} ms: raise n_sub or plant_steps")
@@ -281,7 +288,8 @@ FIELD_INFO = dict(
     bucket_volume=(ARM, "m^3", "bucket capacity: the payload stops at rho_s x this (0: none)"),
     payload_model=(ARM, "", "front: soil enters as the teeth cut past the cut front; speed: rho b h |v_tip| (A55)"),
     soil_contact=(ARM, "", "elastic: the cutting force builds up over contact_length of travel; fade: quasi-static (A58)"),
-    contact_length=(ARM, "m", "elastic contact: travel over which the cutting force builds up"),
+    contact_length=(ARM, "m", "elastic contact: travel over which the cutting force builds up (the nominal)"),
+    contact_length_spread=(SAMPLER, "", "elastic contact: each sample's length log-uniform in [nominal / this, nominal x this]"),
     speed_eps=(ARM, "m/s", "fade contact: tip speed over which the cutting force fades in (and the speed payload rule's)"),
     ground_z=(ARM, "m", "ground height"),
     knots_x=(ARM, "m", "soil profile knots along x"),
@@ -313,7 +321,8 @@ FIELD_INFO = dict(
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
                 eta_margin=0.1, eta_depth_margin=0.2, payload_estimate="estimated", payload_error=1200.0,
                 payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
-                observer_rate_bound_deg=(60.0, 75.0, 300.0), soil_contact="elastic")
+                observer_rate_bound_deg=(60.0, 75.0, 300.0), soil_contact="elastic",
+                contact_length_spread=2.0)
 """The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
 on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
 along the observer's path, and the structured Omega_eta (docs/estimator.md): the soil torque's
@@ -322,7 +331,8 @@ mismatch in any direction at the envelope's depth (plan + 20 cm), the payload er
 capacity and 6x the plan's) under |a| <= accel_bound, the rigid-body and friction terms at the stated
 observer error, margin 0.1, plus the observer's part; every premise checked at every
 1 ms substep. The plant: RK4 at 1 ms (A21, A47) with the elastic soil contact (A58), which RK4
-at 1 ms resolves (the fading force of the literal reading it did not)."""
+at 1 ms resolves (the fading force of the literal reading it did not), its contact length drawn
+per sample in [0.5, 2] cm (A59)."""
 
 TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_depth_margin=0.05, payload_error=2500.0,
                         payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0))
@@ -330,7 +340,7 @@ TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_dept
 premises but 100-300 times the realised |eta| (docs/estimator.md); kept to compare."""
 
 TWO_RATE_CORNER = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_margin=3.0,
-                       observer_vel_bound=0.2, soil_contact="elastic")
+                       observer_vel_bound=0.2, soil_contact="elastic", contact_length_spread=2.0)
 """The earlier two-rate defaults (A17): the stated corner method with margin 3 and an assumed
 observer velocity-error bound; insufficient (README, docs/estimator.md), kept to show it."""
 
@@ -340,7 +350,8 @@ observer velocity-error bound; insufficient (README, docs/estimator.md), kept to
 # baselines and hashes compare ``comparable`` dicts).
 LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_excess_bound": [0.0, 0.0, 0.0],
               "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0,
-              "soil_contact": "fade", "speed_eps": 0.01, "contact_length": 0.01}
+              "soil_contact": "fade", "speed_eps": 0.01, "contact_length": 0.01,
+              "contact_length_spread": 1.0}
 
 
 def comparable(d: dict) -> dict:

@@ -129,8 +129,10 @@ def box(cfg: Config, model: sim.Model, spec: sim.LoopSpec):
     kc, rho = mh(*r["kc"], (k,)), mh(*r["rho"], (k,))
     x0 = mh(np.broadcast_to(r["x0"][0], (3, 2)), np.broadcast_to(r["x0"][1], (3, 2)), (3, 2))
     ms = mh(*r["mass_scale"], (3,))
-    mid = sim.Sample(kc=kc[0], rho=rho[0], noise=np.zeros(nz), x0=x0[0], mass_scale=ms[0])
-    half = sim.Sample(kc=kc[1], rho=rho[1], noise=np.array(noise_half), x0=x0[1], mass_scale=ms[1])
+    cl = mh(*r["contact_length"], ())
+    mid = sim.Sample(kc=kc[0], rho=rho[0], noise=np.zeros(nz), x0=x0[0], mass_scale=ms[0], contact_length=cl[0])
+    half = sim.Sample(kc=kc[1], rho=rho[1], noise=np.array(noise_half), x0=x0[1], mass_scale=ms[1],
+                      contact_length=cl[1])
     return mid, half
 
 
@@ -151,7 +153,7 @@ def inside(mid, half, s, rtol=1e-12) -> bool:
 
 
 # ---------------------------------------------------------------- saving
-FIELDS = ("kc", "rho", "noise", "x0", "mass_scale")
+FIELDS = ("kc", "rho", "noise", "x0", "mass_scale", "contact_length")
 
 
 def save_realisation(path, s: sim.Sample, **meta):
@@ -160,9 +162,13 @@ def save_realisation(path, s: sim.Sample, **meta):
 
 
 def load_realisation(path):
-    """(Sample, metadata dict) from ``save_realisation``'s file."""
+    """(Sample, metadata dict) from ``save_realisation``'s file. A file saved before the
+    contact length was sampled (A59) loads at the one value it ran at (``LATER_KEYS``)."""
+    from exjax.config import LATER_KEYS
+
     with np.load(path) as z:
-        s = sim.Sample(**{f: jnp.asarray(z[f]) for f in FIELDS})
+        old = {"contact_length": LATER_KEYS["contact_length"]}
+        s = sim.Sample(**{f: jnp.asarray(z[f] if f in z.files else old[f]) for f in FIELDS})
         meta = {k[5:]: z[k].item() for k in z.files if k.startswith("meta_")}
     return s, meta
 

@@ -49,6 +49,11 @@ def true_arm(model, sample):
     return replace(a, mass=a.mass * sample.mass_scale, inertia=a.inertia * sample.mass_scale)
 
 
+def true_soil(model, sample):
+    """The plant's soil: the model's with the sample's contact length (A59)."""
+    return replace(model.soil, contact_length=sample.contact_length)
+
+
 def measure(model, spec, y, noise, k, i0, q_meas_prev):
     q_meas = y.q + noise[0]
     e_meas = model.ref.q[i0] - q_meas
@@ -137,6 +142,7 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
     """The period's n_sub plant substeps. Two-rate: the inner observer and computed torque
     at every substep on their own angle samples; single-rate and pd: the held torque."""
     g, soil, dt = model.ctrl.gains, model.soil, spec.ts / spec.n_sub
+    soil_true = true_soil(model, sample)
     inner = spec.two_rate and inner_loop
 
     def sub(sc, j):
@@ -163,7 +169,7 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
         else:
             a, tau, tau_cmd = cmd.acc, cmd.tau0, cmd.tau0_cmd
             m_use = model.ref.payload[i]
-        y_next, (qdd, tl, tip_i) = plant.step(arm, soil, model.knots_x, sample.kc, sample.rho, y, tau, dt,
+        y_next, (qdd, tl, tip_i) = plant.step(arm, soil_true, model.knots_x, sample.kc, sample.rho, y, tau, dt,
                                                  spec.integrator, spec.plant_steps, spec.payload_model,
                                                  spec.soil_contact)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)

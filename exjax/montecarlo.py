@@ -22,19 +22,27 @@ def _widen(rng, scale):
 def sample_ranges(cfg: Config):
     """The box every realisation lies in (the sampler's and the searches' ranges), as
     NumPy (lo, hi) pairs: k_c, rho_s (possibly widened about their middle on purpose),
-    the initial error (e, e_dot) and the link mass scale; the angle noise lies in
-    +- Model.noise_true."""
+    the initial error (e, e_dot), the link mass scale and the elastic contact's length; the
+    angle noise lies in +- Model.noise_true."""
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
+    c, spread = cfg.contact_length, cfg.contact_length_spread
     return dict(kc=_widen(cfg.kc_range, cfg.sample_range_scale), rho=_widen(cfg.rho_range, cfg.sample_range_scale),
                 x0=(-np.array([e0, v0]) * cfg.init_error_sample_scale, np.array([e0, v0]) * cfg.init_error_sample_scale),
-                mass_scale=(1.0 - cfg.mass_mismatch, 1.0 + cfg.mass_mismatch))
+                mass_scale=(1.0 - cfg.mass_mismatch, 1.0 + cfg.mass_mismatch),
+                contact_length=(c / spread, c * spread))
+
+
+CONTACT_STREAM = 0xA59
+"""The contact length's draw comes from fold_in(sample key, CONTACT_STREAM), apart from the
+split that draws everything else, so adding it (A59) left every other draw of a sample as it was."""
 
 
 def sample_one(model: sim.Model, cfg: Config, seed_key, index, spec: sim.LoopSpec | None = None):
     """One realisation, a function of (seed, index) alone: k_c and rho_s drawn
     independently at each knot along the cut (uniform in their, possibly widened,
     ranges: "varied arbitrarily"), every angle-noise value the loop consumes, the
-    initial error uniform in the initial set, optional mass mismatch."""
+    initial error uniform in the initial set, optional mass mismatch, and the elastic
+    contact's length log-uniform in its range (A59)."""
     key = jax.random.fold_in(seed_key, index)
     k_kc, k_rho, k_noise, k_x0, k_m = jax.random.split(key, 5)
     n = model.knots_x.shape[0]
@@ -44,7 +52,9 @@ def sample_one(model: sim.Model, cfg: Config, seed_key, index, spec: sim.LoopSpe
     x0 = jax.random.uniform(k_x0, (3, 2), minval=-1.0, maxval=1.0) * jnp.asarray(r["x0"][1])
     scale = 1.0 + cfg.mass_mismatch * jax.random.uniform(k_m, (3,), minval=-1.0, maxval=1.0)
     noise = sim.noise_from_key(model, spec or sim.spec_of(cfg), k_noise)
-    return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=scale)
+    u = jax.random.uniform(jax.random.fold_in(key, CONTACT_STREAM), (), minval=-1.0, maxval=1.0)
+    contact = cfg.contact_length * cfg.contact_length_spread**u
+    return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=scale, contact_length=contact)
 
 
 STEP_KEYS = ("step_eta", "step_edot", "step_edot_halfwidth")  # per-step (n, 3) figures, reduced over samples
@@ -166,7 +176,7 @@ class BatchRunner:
                 red = reduce_rollout(sim.rollout(model, s, spec))
                 red.update(kc_mean=jnp.mean(s.kc), kc_min=jnp.min(s.kc), kc_max=jnp.max(s.kc),
                            rho_mean=jnp.mean(s.rho), rho_min=jnp.min(s.rho), rho_max=jnp.max(s.rho),
-                           mass_scale=s.mass_scale)
+                           mass_scale=s.mass_scale, contact_length=s.contact_length)
                 return red
 
             return jax.vmap(one)(idx)

@@ -171,16 +171,17 @@ def ascend(ev: Evaluator, objective: Objective, u, tr: "_Tracker", cost: float, 
 
 def lowdim_to_unit(ev: Evaluator, z, n_segments: int):
     """Unit-coordinate realisation from CMA-ES's vector z in [-1, 1]^d: the soil knots,
-    the initial error, the mass scale, and the noise piecewise constant over
-    ``n_segments`` equal parts of the dig per joint."""
+    the initial error, the mass scale, the contact length, and the noise piecewise
+    constant over ``n_segments`` equal parts of the dig per joint."""
     k = ev.mid.kc.shape[0]
     nz = ev.mid.noise.shape
     z = np.asarray(z)
-    parts = np.split(z, np.cumsum([k, k, 6, 3]))
+    parts = np.split(z, np.cumsum([k, k, 6, 3, 1]))
     total = nz[0] * nz[1]
     seg = (np.arange(total) * n_segments) // total
-    noise = parts[4].reshape(n_segments, 3)[seg].reshape(nz)
-    return sim.Sample(kc=parts[0], rho=parts[1], noise=noise, x0=parts[2].reshape(3, 2), mass_scale=parts[3])
+    noise = parts[5].reshape(n_segments, 3)[seg].reshape(nz)
+    return sim.Sample(kc=parts[0], rho=parts[1], noise=noise, x0=parts[2].reshape(3, 2), mass_scale=parts[3],
+                      contact_length=parts[4][0])
 
 
 def run_cmaes(ev: Evaluator, objective: Objective, budget: float, seed: int, n_segments: int = 20,
@@ -192,7 +193,7 @@ def run_cmaes(ev: Evaluator, objective: Objective, budget: float, seed: int, n_s
 
     t0, tr = time.perf_counter(), _Tracker(objective, budget, stop_on_falsify)
     k = ev.mid.kc.shape[0]
-    dim = 2 * k + 6 + 3 + 3 * n_segments
+    dim = 2 * k + 6 + 3 + 1 + 3 * n_segments
     es = cma.CMAEvolutionStrategy(np.zeros(dim), sigma0, {"bounds": [-1.0, 1.0], "popsize": ev.batch,
                                                           "seed": seed + 1, "verbose": -9})
     while tr.left() >= ev.batch:

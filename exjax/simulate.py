@@ -151,6 +151,7 @@ class Sample:
     # the estimator's measurement at a control step is the period's first one
     x0: jnp.ndarray  # (3, 2) initial tracking error (e, e_dot) [rad, rad/s]
     mass_scale: jnp.ndarray  # (3,) true link mass and inertia over the nominal (mismatch when != 1)
+    contact_length: jnp.ndarray  # () the plant's elastic-contact length [m] (A58, A59; unused by the fade)
 
 
 def spec_of(cfg: Config) -> LoopSpec:
@@ -362,12 +363,12 @@ def free_space_mask(ref_tip, cfg: Config):
 
 
 def nominal_sample(model: Model, spec: LoopSpec, key=None) -> Sample:
-    """Mid-range soil everywhere, zero initial error, the nominal arm; noise uniform in its
-    bound from ``key`` (default key(0))."""
+    """Mid-range soil everywhere, zero initial error, the nominal arm and contact length; noise
+    uniform in its bound from ``key`` (default key(0))."""
     k = model.knots_x.shape[0]
     noise = noise_from_key(model, spec, jax.random.key(0) if key is None else key)
     return Sample(kc=jnp.full(k, model.ctrl.kc_nom), rho=jnp.full(k, model.ctrl.rho_nom), noise=noise,
-                  x0=jnp.zeros((3, 2)), mass_scale=jnp.ones(3))
+                  x0=jnp.zeros((3, 2)), mass_scale=jnp.ones(3), contact_length=model.soil.contact_length)
 
 
 def noise_from_key(model: Model, spec: LoopSpec, key):

@@ -93,7 +93,7 @@ def searched_masks(red, best, cfg):
     (K,) a premise broke, (K,) a bound broke or the sample failed)."""
     kc, rho = np.asarray(best.kc), np.asarray(best.rho)
     meta = dict(kc_min=kc.min(-1), kc_max=kc.max(-1), rho_min=rho.min(-1), rho_max=rho.max(-1),
-                mass_scale=np.asarray(best.mass_scale))
+                mass_scale=np.asarray(best.mass_scale), contact_length=np.asarray(best.contact_length))
     broken = np.any(np.stack(list(assumption_masks({**red, **meta}, cfg).values())), axis=0)
     bad = ((red["containment_violations"] > 0) | (red["cost_violations"] > 0) | (red["eta_violations"] > 0)
            | (red["max_tube_ratio"].max(axis=(-2, -1)) > 1 + 1e-9) | ~red["finite"].astype(bool))

@@ -209,11 +209,13 @@ def write_report(out_dir: pathlib.Path):
     axs[1].set_xlabel("per-sample max digging (tip-path) error [cm]")
     fig.tight_layout()
     sec.append(Section("Cost and digging error", fig_to_img(fig, "cost and digging histograms")))
-    fig, axs = plt.subplots(1, 2, figsize=(10, 3))
+    drivers = [("kc_mean", "mean k_c along the cut [kN/m^2]", 1e-3), ("rho_mean", "mean rho_s along the cut [kg/m^3]", 1.0)]
+    if "contact_length" in a and np.ptp(a["contact_length"]) > 0:  # sampled (A59); older runs: fixed
+        drivers.append(("contact_length", "elastic contact length [cm]", 100.0))
+    fig, axs = plt.subplots(1, len(drivers), figsize=(5 * len(drivers), 3))
     eb = np.rad2deg(a["max_e"][:, 2])
     top = float(np.nanmax(eb[ok])) if ok.any() else 1.0
-    for k, (key, xl, sc) in enumerate((("kc_mean", "mean k_c along the cut [kN/m^2]", 1e-3),
-                                       ("rho_mean", "mean rho_s along the cut [kg/m^3]", 1.0))):
+    for k, (key, xl, sc) in enumerate(drivers):
         axs[k].scatter(a[key][ok] * sc, eb[ok], s=3, label="finite samples")
         if n_fail:
             axs[k].scatter(a[key][~ok] * sc, np.full(n_fail, top), marker="x", color="r", s=12,
@@ -221,11 +223,12 @@ def write_report(out_dir: pathlib.Path):
         axs[k].set_xlabel(xl), axs[k].set_ylabel("bucket max |e| [deg]")
         axs[k].legend(fontsize=7)
     corr = [float(np.corrcoef(a[k][ok], a["max_e"][ok, 2])[0, 1]) if ok.sum() > 2 else float("nan")
-            for k in ("kc_mean", "rho_mean")]
+            for k, _, _ in drivers]
+    names = {"kc_mean": "mean k_c", "rho_mean": "mean rho_s", "contact_length": "contact length"}
     fig.tight_layout()
     sec.append(Section("What drives the worst cases", fig_to_img(fig, "drivers") + (
-        f"<p>Correlation with the bucket's max error (finite samples): mean k_c {corr[0]:+.2f}, mean rho_s "
-        f"{corr[1]:+.2f}.</p>")))
+        "<p>Correlation with the bucket's max error (finite samples): "
+        + ", ".join(f"{names[k]} {c:+.2f}" for (k, _, _), c in zip(drivers, corr)) + ".</p>")))
     t = w["t"]
     fig, axs = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
     for i, j in enumerate(JOINTS):

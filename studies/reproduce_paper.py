@@ -77,7 +77,7 @@ def run_batch(cfg, n, seed):
     red = {k: np.asarray(v) for k, v in mc.reduce_rollout(out).items()}
     red.update(kc_min=np.asarray(batch.kc).min(-1), kc_max=np.asarray(batch.kc).max(-1),
                rho_min=np.asarray(batch.rho).min(-1), rho_max=np.asarray(batch.rho).max(-1),
-               mass_scale=np.asarray(batch.mass_scale))
+               mass_scale=np.asarray(batch.mass_scale), contact_length=np.asarray(batch.contact_length))
     return model, sim.as_arrays(out), red
 
 

@@ -70,7 +70,7 @@ def _no_soil_ff(m):
 def variant_setup(name, cfg):
     """(config, model transform, sample transform) of one variant."""
     changes = dict(no_delta_a=dict(controller="ctc"), comp_fade=dict(comp_speed_eps=0.3),
-                   plant_fade=dict(soil_contact="fade", speed_eps=0.3), soil_ff_plan=dict(soil_ff="plan"),
+                   plant_fade=dict(soil_contact="fade", speed_eps=0.3, contact_length_spread=1.0), soil_ff_plan=dict(soil_ff="plan"),
                    inner_2ms=dict(n_sub=cfg.n_sub // 2, plant_steps=2 * cfg.plant_steps)).get(name, {})
     cfg_v = dataclasses.replace(cfg, **changes).validate()
     model_fn = dict(no_soil_ff=_no_soil_ff).get(name, _same)

@@ -36,7 +36,7 @@ def batched_rollout():
 
 def make_batch(model, n, seed=0, kc_range=None, spec=None):
     """n samples with random k_c / rho profiles inside the ranges, random noise
-    (single-rate noise layout unless ``spec`` says otherwise)."""
+    (single-rate noise layout unless ``spec`` says otherwise), the nominal contact length."""
     k = model.knots_x.shape[0]
     keys = jax.random.split(jax.random.key(seed), 4)
     lo, hi = model.soil.kc_range if kc_range is None else jnp.asarray(kc_range)
@@ -46,7 +46,8 @@ def make_batch(model, n, seed=0, kc_range=None, spec=None):
     x0 = jax.random.uniform(keys[3], (n, 3, 2), minval=-1, maxval=1) * jnp.deg2rad(0.4)
     spec = spec or sim.LoopSpec()
     noise = jax.vmap(lambda k: sim.noise_from_key(model, spec, k))(jax.random.split(keys[2], n))
-    return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=jnp.ones((n, 3)))
+    return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=jnp.ones((n, 3)),
+                      contact_length=jnp.full(n, model.soil.contact_length))
 
 
 @pytest.fixture(scope="session")

@@ -20,7 +20,7 @@ N_STEPS = 14  # 1.4 s: the free-space window of the observer objective (1.0-1.3 
 def short():
     """Two-rate loop at 10 ms inner steps over a short horizon (small and quick to compile);
     the quasi-static soil force, as the elastic contact needs a 1 ms plant step (A58)."""
-    cfg = two_rate_config(mode="bucket", n_sub=10, soil_contact="fade")
+    cfg = two_rate_config(mode="bucket", n_sub=10, soil_contact="fade", contact_length_spread=1.0)
     model = sim.build_model(cfg)
     spec = dataclasses.replace(sim.spec_of(cfg), n_steps=N_STEPS)
     return cfg, model, spec

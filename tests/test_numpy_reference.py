@@ -2,6 +2,7 @@
 over the approach and the start of the cut (the literal loop later diverges, which
 amplifies round-off)."""
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import make_batch
@@ -31,7 +32,8 @@ def test_numpy_loop_agrees_with_jax_rollout(model, spec):
 @pytest.mark.slow
 def test_numpy_two_rate_loop_agrees_with_jax_rollout():
     """The same for the two-rate default (observer, computed torque and the payload estimate
-    at every 1 ms substep) over the first 2.5 s of the dig, into the soil."""
+    at every 1 ms substep) over the first 2.5 s of the dig, into the soil, at a contact length
+    other than the nominal (the sample's, A59)."""
     import dataclasses
 
     from exjax.config import two_rate_config
@@ -42,9 +44,10 @@ def test_numpy_two_rate_loop_agrees_with_jax_rollout():
     n = 25
     spec = dataclasses.replace(sim.spec_of(cfg), n_steps=n)
     s = jax.tree_util.tree_map(lambda a: a[0], make_batch(model, 1, seed=7, spec=spec))
+    s = dataclasses.replace(s, contact_length=jnp.asarray(0.017))
     out = sim.as_arrays(jax.jit(sim.rollout, static_argnums=2)(model, s, spec))
     ref = numpy_rollout(model, np.asarray(s.kc), np.asarray(s.rho), np.asarray(s.noise), np.asarray(s.x0),
-                        n_steps=n, n_sub=cfg.n_sub, ts=cfg.ts, two_rate=True, elastic=True)
+                        n_steps=n, n_sub=cfg.n_sub, ts=cfg.ts, two_rate=True, elastic=True, contact_length=0.017)
     assert np.abs(out["q"][-1] - out["q"][0]).max() > 1e-3  # the arm moved
     assert out["depth"].max() > 0.05 and out["payload"][-1] > 10  # it cut and filled the bucket
     np.testing.assert_allclose(ref["q"], out["q"], rtol=1e-7, atol=1e-9)

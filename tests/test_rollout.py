@@ -229,3 +229,28 @@ def test_paper_metrics_in_the_cut_and_zero_initial_error(two_rate, batched_rollo
     assert float(jnp.abs(s1.x0).max()) > 0 and float(jnp.abs(s0.x0).max()) == 0.0
     np.testing.assert_array_equal(np.asarray(s0.kc), np.asarray(s1.kc))
     np.testing.assert_array_equal(np.asarray(s0.noise), np.asarray(s1.noise))
+
+
+def test_contact_length_is_drawn_in_its_range_and_leaves_the_other_draws(model, cfg):
+    """A59: each sample's elastic-contact length is log-uniform in [c / spread, c x spread],
+    drawn apart from the other draws (a spread of 1 gives the same k_c, rho, noise, x0 and
+    mass scale, and every sample at c); the searches' box is that range."""
+    from exjax import falsify as fz
+    from exjax import montecarlo as mc
+
+    spec = sim.spec_of(cfg)
+    wide = dataclasses.replace(cfg, soil_contact="elastic", contact_length_spread=2.0)
+    key = jax.random.key(11)
+    draw = lambda c: jax.vmap(lambda i: mc.sample_one(model, c, key, i, spec))(np.arange(400))  # noqa: E731
+    a, b = draw(cfg), draw(wide)
+    for f in ("kc", "rho", "noise", "x0", "mass_scale"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    assert np.all(np.asarray(a.contact_length) == cfg.contact_length)
+    c = np.asarray(b.contact_length)
+    assert c.min() >= 0.005 * (1 - 1e-12) and c.max() <= 0.02 * (1 + 1e-12)
+    assert c.min() < 0.0055 and c.max() > 0.018  # the ends are reached
+    frac_below = np.mean(c < 0.01)  # log-uniform: half below the nominal (binomial sd 0.025)
+    assert 0.4 < frac_below < 0.6
+    mid, half = fz.box(wide, model, spec)
+    assert float(mid.contact_length) == pytest.approx(0.0125) and float(half.contact_length) == pytest.approx(0.0075)
+    assert all(fz.inside(mid, half, jax.tree_util.tree_map(lambda x: x[i], b)) for i in range(0, 400, 57))

@@ -16,6 +16,7 @@ KEYS = {"samples", "seed", "controller", "tracking_error_deg", "tracking_bound_d
 
 
 LITERAL = pathlib.Path(__file__).parents[1] / "configs" / "literal.toml"
+ELASTIC = "structure = 'two_rate'\nn_sub = 100\nsoil_contact = 'elastic'"  # a valid elastic-contact base
 
 
 def run(args):
@@ -138,7 +139,10 @@ def test_bad_output_path_one_line_exit_2(where, capsys, tmp_path):
                                   "structure = 'two_rate'\neta_method = 'derived'\npayload_error = 100.0",
                                   "integrator = 'rk5'", "plant_steps = 0", "plant_steps = 1.5",
                                   "soil_contact = 'sticky'", "soil_contact = 'elastic'",  # at 10 ms: too coarse (A58)
-                                  "soil_contact = 'elastic'\ncontact_length = -0.01", "contact_length = 0.001"])
+                                  "soil_contact = 'elastic'\ncontact_length = -0.01", "contact_length = 0.001",
+                                  "contact_length_spread = 2.0",  # the fade has no contact length (A59)
+                                  f"{ELASTIC}\ncontact_length_spread = 0.5", f"{ELASTIC}\ncontact_length_spread = nan",
+                                  f"{ELASTIC}\ncontact_length = 0.008\ncontact_length_spread = 2.0"])
 def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
     f = tmp_path / "c.toml"
     f.write_text(body)
@@ -342,9 +346,9 @@ def test_config_hash_keeps_older_runs_resumable():
     from exjax.config import LATER_KEYS, comparable, two_rate_config
 
     args = types.SimpleNamespace(seed=0, dtype="float64", chunk=250)
-    # the default before A54, A55 and A58
+    # the default before A54, A55, A58 and A59
     cfg = dataclasses.replace(two_rate_config(), payload_speed_bound=0.0, payload_model="speed", bucket_volume=0.0,
-                              soil_contact="fade")
+                              soil_contact="fade", contact_length_spread=1.0)
     old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in LATER_KEYS}
     assert comparable(dataclasses.asdict(cfg)) == old
     assert comparable(dataclasses.asdict(two_rate_config())) != old  # today's plant is another configuration
@@ -354,6 +358,11 @@ def test_config_hash_keeps_older_runs_resumable():
     from exjax.config import from_dict, same_as_saved
     saved = json.loads((pathlib.Path(__file__).parents[1] / "docs/results/wc_6obj_1e4_s41_s13.json").read_text())["config"]
     assert "soil_contact" not in saved and same_as_saved(saved, from_dict(saved))
+    # one saved in session 14 (the elastic contact at one length for every sample) is spread 1 (A59)
+    saved = json.loads((pathlib.Path(__file__).parents[1] / "docs/results/wc_default_1e4_s0_s14.json").read_text())["config"]
+    assert saved["soil_contact"] == "elastic" and "contact_length_spread" not in saved
+    assert same_as_saved(saved, two_rate_config(contact_length_spread=1.0))
+    assert not same_as_saved(saved, two_rate_config())
 
 
 @pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
@@ -546,7 +555,8 @@ def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
     assert "rerun with --resume" in err
     kept = len(list((out / "chunks").glob("chunk_*.npz")))
     assert 2 <= kept < 100 and not (out / "summary.json").exists()
-    assert run(["--samples", 400, "--chunk", 4, "--config", LITERAL, "--out", out, "--resume"]) == 0
+    assert run(["--samples", 400, "--chunk", 4, "--config", LITERAL, "--integration-check", 0, "--out", out,
+                "--resume"]) == 0
     assert json.loads((out / "summary.json").read_text())["samples"] == 400
 
 
@@ -668,7 +678,7 @@ def test_searches_of_several_objectives_are_pooled(monkeypatch):
         v = float(len(objective))
         red = dict(finite=np.ones(k, bool), peak_e_sub=np.full((k, 3), v))
         best = Sample(kc=np.full((k, 2), v), rho=np.zeros((k, 2)), noise=np.zeros((k, 1, 1, 3)),
-                      x0=np.zeros((k, 3, 2)), mass_scale=np.ones((k, 3)))
+                      x0=np.zeros((k, 3, 2)), mass_scale=np.ones((k, 3)), contact_length=np.full(k, 0.01))
         facts = dict(objective=objective, k=k, budget=budget, sims_used=10.0 * v, grad_cost_sims=v, steps=int(v),
                      start_indices=list(range(k)), starts_searched=k)
         if objective == "boom":
