@@ -15,11 +15,20 @@ extreme-value estimate of each joint's error tail.
   SciPy's shape c is minus the usual xi: c > 0 is a bounded (Weibull-type) tail, c < 0 a
   heavy (Frechet-type) one. An estimate, never a guarantee:
   it extrapolates a fitted model beyond the data.
+  The first fit is SciPy's ``genextreme.fit``; the bootstrap refits run SciPy's own
+  optimiser (``optimize.fmin``, as ``fit`` does) on ``gev_nnlf``, SciPy's penalised
+  likelihood of ``genextreme`` written once in plain NumPy: the same function, value for
+  value (tested), at about a twentieth of the cost, since SciPy's generic wrappers took
+  0.45 ms per evaluation and the refits dominated a run's analysis (session 15: 36 of 39 s
+  at N = 400).
 """
 from __future__ import annotations
 
 import numpy as np
-from scipy import stats
+from scipy import optimize, stats
+
+_LOGXMAX = float(np.log(np.finfo(float).max))
+_TINY = float(np.finfo(float).tiny)
 
 
 def violation_bound(k: int, n: int, beta: float = 1e-3) -> float:
@@ -43,6 +52,46 @@ def block_maxima(x, block: int):
     return x[:m * block].reshape(m, block).max(axis=1)
 
 
+def gev_nnlf(theta, x) -> float:
+    """SciPy's penalised negative log-likelihood of ``genextreme`` at theta = (c, loc, scale)
+    (``genextreme._penalized_nnlf``): -sum log pdf over the data inside the support, plus
+    100 log(float max) per point outside it or of non-finite density, plus N log(scale);
+    inf where scale <= 0 or c is not finite. The same operations in the same order, so the
+    same values (``tests/test_stats.py``)."""
+    c, loc, scale = (float(v) for v in theta)
+    if not (np.isfinite(c) and scale > 0):
+        return np.inf
+    z = (x - loc) / scale
+    lo = 1.0 / min(c, -_TINY) if c < 0 else -np.inf
+    hi = 1.0 / max(c, _TINY) if c > 0 else np.inf
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        inside = (lo <= z) & (z <= hi)
+        z = z[inside]
+        if c != 0:
+            cz = c * z
+            lex = np.log1p(-cz)
+            ll = lex / c  # SciPy's log1p(-c z) / c, the same value
+        else:
+            cz, lex, ll = np.zeros_like(z), np.log1p(-0.0 * z), -z
+        logpdf = np.where(~((cz == 1) | (cz == -np.inf)), -np.exp(ll) + ll - lex, -np.inf)
+        if c == 1:
+            logpdf[z == 1] = 0.0
+    fin = np.isfinite(logpdf)
+    n_bad = int(np.count_nonzero(~inside)) + int(fin.size - np.count_nonzero(fin))
+    return -np.sum(logpdf[fin]) + n_bad * _LOGXMAX * 100 + x.size * np.log(scale)
+
+
+def gev_refit(x, start):
+    """``genextreme.fit(x, c, loc=loc, scale=scale)`` from start = (c, loc, scale): SciPy's
+    optimiser on ``gev_nnlf``, as ``fit`` runs it (``optimize.fmin``, its defaults)."""
+    x = np.ravel(np.asarray(x, float))
+    vals = optimize.fmin(gev_nnlf, np.asarray(start, float), args=(x,), disp=0)
+    if not (np.isfinite(vals[0]) and vals[2] > 0):
+        raise stats.FitError("Optimization converged to parameters that are outside the range allowed by the "
+                             "distribution.")
+    return tuple(float(v) for v in vals)
+
+
 def gev_tail(maxima, period: float = 1e6, n_boot: int = 100, conf: float = 0.95, seed: int = 0,
              max_fit: int = 10_000, keep_boot: bool = False) -> dict:
     """GEV fit of per-sample maxima and the 1-in-``period`` level with a bootstrap interval.
@@ -61,8 +110,7 @@ def gev_tail(maxima, period: float = 1e6, n_boot: int = 100, conf: float = 0.95,
     x = block_maxima(x, block)
     c, loc, scale = stats.genextreme.fit(x)
     rng = np.random.default_rng(seed)
-    params = [[float(v) for v in stats.genextreme.fit(rng.choice(x, x.size), c, loc=loc, scale=scale)]
-              for _ in range(n_boot)]
+    params = [list(gev_refit(rng.choice(x, x.size), (c, loc, scale))) for _ in range(n_boot)]
     fit = dict(samples=n_finite, block=int(block), fitted_maxima=int(x.size), c=float(c), xi=float(-c),
                loc=float(loc), scale=float(scale), boot_params=params)
     fit.update(level_at(fit, period, conf), observed_max=observed,

@@ -85,3 +85,26 @@ def test_tail_check_finds_a_right_fit_calibrated_and_a_wrong_one_not(tmp_path):
     r = json.loads((tmp_path / "t.json").read_text())["joints"]
     assert all(v["fit_p_max_below_observed"] > 0.998 and v["observed_side"] == "above" for v in r.values()), r
     assert run_cli(tail_check.main, [str(tmp_path), "--fit-samples", "5000"]) == 2  # more than a tenth
+
+
+def test_gev_likelihood_and_refit_are_scipys():
+    """exjax.stats.gev_nnlf is SciPy's penalised genextreme likelihood value for value (inside
+    the support: the public ``nnlf``; points outside it: the penalty ``fit`` minimises), and
+    gev_refit is ``genextreme.fit`` from a start, to round-off."""
+    rng = np.random.default_rng(3)
+    for trial in range(200):
+        x = ss.genextreme.rvs(rng.uniform(-0.5, 0.8), loc=rng.uniform(-1, 3), scale=rng.uniform(0.1, 2),
+                              size=int(rng.integers(50, 2000)), random_state=rng)
+        th = (rng.uniform(-1.0, 1.2) if trial % 7 else 0.0, rng.uniform(-1, 3), rng.uniform(0.05, 2))
+        ref = ss.genextreme._penalized_nnlf(th, x)
+        assert xs.gev_nnlf(th, x) == pytest.approx(ref, rel=1e-13), th
+        inside = ss.genextreme.nnlf(th, x)
+        if np.isfinite(inside):
+            assert xs.gev_nnlf(th, x) == pytest.approx(inside, rel=1e-13)
+    assert xs.gev_nnlf((0.1, 0.0, -1.0), x) == np.inf and xs.gev_nnlf((np.nan, 0.0, 1.0), x) == np.inf
+    x = ss.genextreme.rvs(0.15, loc=2.0, scale=0.5, size=3000, random_state=8)
+    start = ss.genextreme.fit(x)
+    for k in range(5):
+        b = rng.choice(x, x.size)
+        np.testing.assert_allclose(xs.gev_refit(b, start), ss.genextreme.fit(b, start[0], loc=start[1], scale=start[2]),
+                                   rtol=1e-9)
