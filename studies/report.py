@@ -221,6 +221,8 @@ def write_report(out_dir: pathlib.Path):
             axs[k].scatter(a[key][~ok] * sc, np.full(n_fail, top), marker="x", color="r", s=12,
                            label=f"failed ({n_fail}), drawn at the top")
         axs[k].set_xlabel(xl), axs[k].set_ylabel("bucket max |e| [deg]")
+        if key == "contact_length":
+            axs[k].set_xscale("log")  # drawn log-uniform (A59)
         axs[k].legend(fontsize=7)
     corr = [float(np.corrcoef(a[k][ok], a["max_e"][ok, 2])[0, 1]) if ok.sum() > 2 else float("nan")
             for k, _, _ in drivers]

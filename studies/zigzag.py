@@ -1,6 +1,6 @@
 """The bucket's zigzag, diagnosed: switch one mechanism off at a time on the worst samples.
 
-    python -m studies.zigzag [--config FILE.toml] [--run DIR | --indices 54 4298 2302]
+    python -m studies.zigzag [--config FILE.toml] [--run DIR | --indices 7506 4413 7837]
         [--seed 0] [--variants ...] [--out DIR [--force]]
 
 In the worst samples of the two-rate loop the bucket error alternates sign at every
@@ -46,7 +46,7 @@ VARIANTS = dict(
     soil_ff_plan="the estimate's direction from the plan's tip velocity (soil_ff = plan)",
     inner_2ms="the inner loop at 2 ms (n_sub = 50; the plant still at 1 ms)",
 )
-DEFAULT_INDICES = (54, 4298, 2302)  # the default run's three worst bucket samples (seed 0, N = 10^4, session 14)
+DEFAULT_INDICES = (7506, 4413, 7837)  # the default run's three worst bucket samples at 1 ms (seed 0, N = 10^4, session 15)
 CUT_M = 0.01  # "in the soil": the true tip deeper than 1 cm at the control step
 MAX_FLIPS = 3  # at most this many sign changes of the bucket error in the cut: no zigzag
 

@@ -2,6 +2,12 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from studies._cli import enable_compile_cache  # noqa: E402
+
+# the studies' persistent XLA cache (EXJAX_CACHE): a program one test file, worker or the quick
+# selection compiled (a model build's jitted bounds, a batch) is read back, not compiled again
+enable_compile_cache()
+
 import dataclasses  # noqa: E402
 
 import jax.numpy as jnp  # noqa: E402

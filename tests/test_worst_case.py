@@ -78,7 +78,8 @@ def test_chunking_gives_the_same_samples_and_summary(tmp_path):
     # amplifies the round-off differences between batch shapes.
     cfg = pathlib.Path(__file__).parents[1] / "configs" / "two_rate.toml"
     for chunk in (4, 2):
-        assert run(["--samples", 4, "--chunk", chunk, "--out", tmp_path / str(chunk), "--config", cfg]) == 0
+        assert run(["--samples", 4, "--chunk", chunk, "--out", tmp_path / str(chunk), "--config", cfg,
+                    "--integration-check", 0]) == 0
     a, b = load_samples(tmp_path / "4"), load_samples(tmp_path / "2")
     np.testing.assert_array_equal(a["kc_mean"], b["kc_mean"])  # same samples, by seed and index
     for k in ("max_e", "max_tip_err", "max_cost_ratio"):
@@ -88,13 +89,15 @@ def test_chunking_gives_the_same_samples_and_summary(tmp_path):
 
 
 def test_resume_recomputes_only_missing_chunks(tmp_path):
-    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--config", LITERAL]) == 0
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--config", LITERAL,
+                "--integration-check", 0]) == 0
     first = json.loads((tmp_path / "summary.json").read_text())
     # an interrupted run: one chunk gone; --resume recomputes only that one
     chunks = sorted((tmp_path / "chunks").glob("chunk_*.npz"))
     assert len(chunks) == 2
     chunks[1].unlink()
-    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--resume", "--config", LITERAL]) == 0
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 3, "--resume", "--config", LITERAL,
+                "--integration-check", 0]) == 0
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["tracking_error_deg"] == first["tracking_error_deg"]
     # the timing is the last segment's, and says so
@@ -102,7 +105,8 @@ def test_resume_recomputes_only_missing_chunks(tmp_path):
     assert first["timing"]["samples_kept"] == 0
     assert "Resumed: 2 of the 4 samples were kept" in (tmp_path / "report.html").read_text()
     # resume refuses another configuration
-    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 4, "--resume", "--config", LITERAL]) == 2
+    assert run(["--samples", 4, "--chunk", 2, "--out", tmp_path, "--seed", 4, "--resume", "--config", LITERAL,
+                "--integration-check", 0]) == 2
 
 
 @pytest.mark.parametrize("args", [
@@ -239,7 +243,7 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
     assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
     adv = tmp_path / "adv"
     assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--config", LITERAL, "--adversarial", 2,
-                "--adversarial-budget", 300]) == 0  # bucket: the falsify run's gradient program, cached
+                "--adversarial-budget", 300, "--integration-check", 0]) == 0  # bucket: the falsify run's gradient program, cached
     sa = json.loads((adv / "summary.json").read_text())
     assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
     assert sa["adversarial"]["objectives"] == ["bucket"]
@@ -309,7 +313,7 @@ def test_default_out_is_a_new_folder_each_run(four, monkeypatch):
     root = four.parent
     monkeypatch.chdir(root.parents[1])
     first = (four / "summary.json").read_text()
-    assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--config", LITERAL]) == 0
+    assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--config", LITERAL, "--integration-check", 0]) == 0
     assert (four / "summary.json").read_text() == first
     runs = sorted(p for p in root.iterdir() if p.name != "latest")
     assert len(runs) == 2 and all((r / "report.html").exists() for r in runs)
@@ -424,7 +428,7 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
     each) give those of one process on one device."""
     from studies import merge
 
-    base = ["--samples", 4, "--chunk", 2, "--seed", 3, "--config", LITERAL]
+    base = ["--samples", 4, "--chunk", 2, "--seed", 3, "--config", LITERAL, "--integration-check", 0]
     assert run(base + ["--out", tmp_path / "single"]) == 0
     for i in (0, 1):
         assert run(base + ["--shard", f"{i}/2", "--out", tmp_path / f"s{i}"]) == 0
@@ -443,7 +447,7 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
         np.testing.assert_array_equal(a[k], b[k])
     # the same run as 2 processes on JAX's distributed runtime, each with this process's
     # devices: the per-device batch, and so the compiled program, is the single run's
-    logs = run_distributed("worst_case", base + ["--integration-check", 0, "--out", tmp_path / "d"], tmp_path)
+    logs = run_distributed("worst_case", base + ["--out", tmp_path / "d"], tmp_path)
     assert "process 0 writes the summary" in logs[1]
     dist = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert dist["timing"]["processes"] == 2 and dist["provenance"]["processes"] == 2
