@@ -216,34 +216,17 @@ def test_shipped_two_rate_config_is_the_documented_default():
 
 @pytest.mark.slow
 def test_falsify_and_adversarial_command_lines(four, tmp_path):
-    """studies.falsify against a worst_case baseline of the same configuration, and
-    worst_case --adversarial: summaries, saved realisations that re-run, ranges kept."""
+    """worst_case --adversarial: its summary, the saved realisations, the ranges kept; and
+    studies.falsify refuses a baseline of another configuration. (The falsify command line
+    against a baseline of its own configuration: test_falsify_runs_split_over_two_processes.)"""
     from studies import falsify
 
-    out = tmp_path / "fz"
-    assert run_cli(falsify.main, ["--objective", "bucket", "--method", "gradient", "random", "--budget", "80",
-                                  "--runs", "1", "--starts", "2", "--baseline", str(four), "--seed", "3", "--config", str(LITERAL),
-                                  "--out", str(out)]) == 0
-    s = json.loads((out / "summary.json").read_text())
-    assert [e["method"] for e in s["results"]] == ["gradient", "random"]
-    assert len(s["results"][0]["history"][0]) >= 2  # the pool and at least one gradient step
-    base = json.loads((four / "summary.json").read_text())
-    for e in s["results"]:
-        assert {"objective", "method", "runs", "budget", "best", "best_per_run", "falsified_runs",
-                "median_sims_to_falsify", "random_best_10000", "timing"} <= set(e)
-        # the literal loop diverges: the batched search and a single forward run may differ by
-        # amplified round-off (recorded), but the saved file re-runs bit for bit
-        assert e["npz_rerun_bitwise"] and e["inside_ranges"] and isinstance(e["reproduced"], bool)
-        assert e["search_rel_diff"] >= 0
-        assert (out / e["npz"]).exists() and max(e["sims_used_per_run"]) <= 80
-        assert e["random_best_10000"] == pytest.approx(base["objectives_random"]["bucket"], rel=1e-12)
-    assert (out / "report.html").read_text().startswith("<!DOCTYPE html>")
     # a baseline of another configuration is refused before any compute
     cfg = pathlib.Path(__file__).parents[1] / "configs" / "two_rate.toml"
     assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
     adv = tmp_path / "adv"
     assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--config", LITERAL, "--adversarial", 2,
-                "--adversarial-budget", 300, "--integration-check", 0]) == 0  # bucket: the falsify run's gradient program, cached
+                "--adversarial-budget", 300, "--integration-check", 0]) == 0  # bucket, from 2 starts
     sa = json.loads((adv / "summary.json").read_text())
     assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
     assert sa["adversarial"]["objectives"] == ["bucket"]
@@ -460,17 +443,20 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_falsify_runs_split_over_two_processes(tmp_path):
-    """studies.falsify on 2 processes: process 0 takes the first run (gradient, its budget
-    counted in its measured gradient cost, which every process receives), process 1 the
-    second (random), and process 0 summarises both; the random run is the one this process
-    finds alone, bit for bit. (Process 0 runs the gradient: its devices are this process's,
-    so it finds the gradient program in the compilation cache; process 1's are others.)"""
+def test_falsify_runs_split_over_two_processes(four, tmp_path):
+    """studies.falsify on 2 processes against a worst_case baseline of the same configuration:
+    process 0 takes the first run (gradient, its budget counted in its measured gradient cost,
+    which every process receives), process 1 the second (random), and process 0 summarises
+    both; the random run is the one this process finds alone, bit for bit; the summary's
+    fields, the saved realisations that re-run, the ranges kept. (Process 0 runs the gradient:
+    its devices are this process's, so it finds the gradient program in the compilation cache;
+    process 1's are others.)"""
     from studies import falsify
 
     # the budget leaves room for one gradient step of 2 starts after the pool (10) for a measured
     # cost of a gradient up to 45 simulations (it is timed: 17-30 here; at 60 a cost of 28 left none)
-    base = ["--objective", "bucket", "--budget", 100, "--runs", 1, "--starts", 2, "--seed", 3, "--config", LITERAL]
+    base = ["--objective", "bucket", "--budget", 100, "--runs", 1, "--starts", 2, "--seed", 3, "--config", LITERAL,
+            "--baseline", four]
     assert run_cli(falsify.main, [*map(str, base), "--method", "random", "--out", str(tmp_path / "one")]) == 0
     logs = run_distributed("falsify", base + ["--method", "gradient", "random", "--out", tmp_path / "d"], tmp_path)
     assert "process 0 writes the summary" in logs[1] and "waiting for process 0's measurement" in logs[1]
@@ -483,6 +469,16 @@ def test_falsify_runs_split_over_two_processes(tmp_path):
     assert len(g["history"][0]) >= 2  # the pool and a gradient step
     assert sorted(f.name for f in (tmp_path / "d" / "runs").iterdir()) == ["bucket_gradient_000.npz",
                                                                            "bucket_random_000.npz"]
+    base_s = json.loads((four / "summary.json").read_text())
+    for e in d["results"]:
+        assert {"objective", "method", "runs", "budget", "best", "best_per_run", "falsified_runs",
+                "median_sims_to_falsify", "random_best_10000", "timing"} <= set(e)
+        # the literal loop diverges: the batched search and a single forward run may differ by
+        # amplified round-off (recorded), but the saved file re-runs bit for bit
+        assert e["npz_rerun_bitwise"] and e["inside_ranges"] and isinstance(e["reproduced"], bool)
+        assert e["search_rel_diff"] >= 0 and (tmp_path / "d" / e["npz"]).exists()
+        assert e["random_best_10000"] == pytest.approx(base_s["objectives_random"]["bucket"], rel=1e-12)
+    assert (tmp_path / "d" / "report.html").read_text().startswith("<!DOCTYPE html>")
 
 
 def test_integration_check_agrees_or_says_not(four):
