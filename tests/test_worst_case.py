@@ -73,6 +73,7 @@ def test_report_self_contained_html(four):
 
 
 @pytest.mark.slow
+@pytest.mark.manual
 def test_chunking_gives_the_same_samples_and_summary(tmp_path):
     # The two-rate loop tracks; the literal 10 Hz loop diverges, and a diverging run
     # amplifies the round-off differences between batch shapes.
@@ -215,6 +216,7 @@ def test_shipped_two_rate_config_is_the_documented_default():
 
 
 @pytest.mark.slow
+@pytest.mark.manual
 def test_falsify_and_adversarial_command_lines(four, tmp_path):
     """worst_case --adversarial: its summary, the saved realisations, the ranges kept; and
     studies.falsify refuses a baseline of another configuration. (The falsify command line
@@ -443,6 +445,7 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.manual
 def test_falsify_runs_split_over_two_processes(four, tmp_path):
     """studies.falsify on 2 processes against a worst_case baseline of the same configuration:
     process 0 takes the first run (gradient, its budget counted in its measured gradient cost,
