@@ -18,9 +18,8 @@ extreme-value estimate of each joint's error tail.
   The first fit is SciPy's ``genextreme.fit``; the bootstrap refits run SciPy's own
   optimiser (``optimize.fmin``, as ``fit`` does) on ``gev_nnlf``, SciPy's penalised
   likelihood of ``genextreme`` written once in plain NumPy: the same function, value for
-  value (tested), at about a twentieth of the cost, since SciPy's generic wrappers took
-  0.45 ms per evaluation and the refits dominated a run's analysis (session 15: 36 of 39 s
-  at N = 400).
+  value (tested), without SciPy's generic wrappers, which dominated the refits (session 15:
+  3.7 -> 0.9 s per joint at N = 400, 8.8 -> 3.5 s at N = 10^4, the same fits to the bit).
 """
 from __future__ import annotations
 
@@ -72,7 +71,7 @@ def gev_nnlf(theta, x) -> float:
             lex = np.log1p(-cz)
             ll = lex / c  # SciPy's log1p(-c z) / c, the same value
         else:
-            cz, lex, ll = np.zeros_like(z), np.log1p(-0.0 * z), -z
+            cz, lex, ll = np.zeros_like(z), np.zeros_like(z), -z  # the Gumbel limit
         logpdf = np.where(~((cz == 1) | (cz == -np.inf)), -np.exp(ll) + ll - lex, -np.inf)
         if c == 1:
             logpdf[z == 1] = 0.0

@@ -209,13 +209,14 @@ def write_report(out_dir: pathlib.Path):
     axs[1].set_xlabel("per-sample max digging (tip-path) error [cm]")
     fig.tight_layout()
     sec.append(Section("Cost and digging error", fig_to_img(fig, "cost and digging histograms")))
-    drivers = [("kc_mean", "mean k_c along the cut [kN/m^2]", 1e-3), ("rho_mean", "mean rho_s along the cut [kg/m^3]", 1.0)]
+    drivers = [("kc_mean", "mean k_c", "along the cut [kN/m^2]", 1e-3), ("rho_mean", "mean rho_s", "along the cut [kg/m^3]", 1.0)]
     if "contact_length" in a and np.ptp(a["contact_length"]) > 0:  # sampled (A59); older runs: fixed
-        drivers.append(("contact_length", "elastic contact length [cm]", 100.0))
+        drivers.append(("contact_length", "elastic contact length", "[cm]", 100.0))
     fig, axs = plt.subplots(1, len(drivers), figsize=(5 * len(drivers), 3))
     eb = np.rad2deg(a["max_e"][:, 2])
     top = float(np.nanmax(eb[ok])) if ok.any() else 1.0
-    for k, (key, xl, sc) in enumerate(drivers):
+    for k, (key, name, unit, sc) in enumerate(drivers):
+        xl = f"{name} {unit}"
         axs[k].scatter(a[key][ok] * sc, eb[ok], s=3, label="finite samples")
         if n_fail:
             axs[k].scatter(a[key][~ok] * sc, np.full(n_fail, top), marker="x", color="r", s=12,
@@ -225,12 +226,11 @@ def write_report(out_dir: pathlib.Path):
             axs[k].set_xscale("log")  # drawn log-uniform (A59)
         axs[k].legend(fontsize=7)
     corr = [float(np.corrcoef(a[k][ok], a["max_e"][ok, 2])[0, 1]) if ok.sum() > 2 else float("nan")
-            for k, _, _ in drivers]
-    names = {"kc_mean": "mean k_c", "rho_mean": "mean rho_s", "contact_length": "contact length"}
+            for k, *_ in drivers]
     fig.tight_layout()
     sec.append(Section("What drives the worst cases", fig_to_img(fig, "drivers") + (
         "<p>Correlation with the bucket's max error (finite samples): "
-        + ", ".join(f"{names[k]} {c:+.2f}" for (k, _, _), c in zip(drivers, corr)) + ".</p>")))
+        + ", ".join(f"{name} {c:+.2f}" for (_, name, *_), c in zip(drivers, corr)) + ".</p>")))
     t = w["t"]
     fig, axs = plt.subplots(3, 1, figsize=(8, 6), sharex=True)
     for i, j in enumerate(JOINTS):
