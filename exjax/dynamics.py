@@ -36,12 +36,10 @@ def christoffel_matrix(arm: Arm, q, qd, payload=0.0):
 
 def _centripetal(arm: Arm, q, qd):
     """(3, 2) acceleration of each centre of mass at qdd = 0 [m/s^2] (see ``coriolis``)."""
-    a = kin.link_angles(q)
     w2 = kin.cumsum3(qd) ** 2
-    unit = lambda ang: jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)  # noqa: E731
-    seg = -(arm.length * w2)[:, None] * unit(a)
+    seg = -(arm.length * w2)[:, None] * kin.link_units(q)
     base = kin.cumsum3(seg) - seg  # acceleration of each link's proximal joint
-    return base - (arm.com_dist * w2)[:, None] * unit(a + arm.com_angle)
+    return base - (arm.com_dist * w2)[:, None] * kin.com_units(arm, q)
 
 
 def coriolis(arm: Arm, q, qd, payload=0.0):

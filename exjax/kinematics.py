@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from exjax.fastmath import sincos
 from exjax.params import Arm
 
 
@@ -34,10 +35,23 @@ def link_angles(q):
     return cumsum3(q)
 
 
+def link_units(q):
+    """(3, 2) unit vectors (cos alpha_j, sin alpha_j) along the links (``fastmath.sincos``)."""
+    s, c = sincos(link_angles(q))
+    return jnp.stack([c, s], axis=-1)
+
+
+def com_units(arm: Arm, q):
+    """(3, 2) unit vectors toward the centres of mass, at alpha_j + com_angle_j: the link's
+    unit turned by com_angle (the angle sum by rotation, no further sin or cos per state)."""
+    u = link_units(q)
+    s, c = sincos(arm.com_angle)
+    return jnp.stack([u[:, 0] * c - u[:, 1] * s, u[:, 1] * c + u[:, 0] * s], axis=-1)
+
+
 def joint_positions(arm: Arm, q):
     """(4, 2) positions [m] of boom foot, stick joint, bucket joint and teeth."""
-    a = link_angles(q)
-    seg = arm.length[:, None] * jnp.stack([jnp.cos(a), jnp.sin(a)], axis=-1)
+    seg = arm.length[:, None] * link_units(q)
     return jnp.concatenate([jnp.zeros((1, 2), seg.dtype), cumsum3(seg)])
 
 
@@ -54,9 +68,8 @@ def tip_jacobian(arm: Arm, q):
 
 def com_positions(arm: Arm, q):
     """(3, 2) centre-of-mass positions [m] of boom, stick, bucket."""
-    a = link_angles(q) + arm.com_angle
     p = joint_positions(arm, q)
-    return p[:3] + arm.com_dist[:, None] * jnp.stack([jnp.cos(a), jnp.sin(a)], axis=-1)
+    return p[:3] + arm.com_dist[:, None] * com_units(arm, q)
 
 
 def com_jacobians(arm: Arm, q):

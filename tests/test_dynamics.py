@@ -40,6 +40,32 @@ def test_tip_matches_convention(arm):
     np.testing.assert_allclose(exjax.tip_jacobian(arm, q), jax.jacfwd(exjax.tip_position, 1)(arm, q), rtol=1e-12)
 
 
+def test_sincos_matches_numpy_to_an_ulp_and_differentiates():
+    """fastmath.sincos (the kinematics' sin and cos) against NumPy's libm, and its derivative."""
+    from exjax.fastmath import sincos
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([np.linspace(-20.0, 20.0, 200_001), rng.uniform(-1e3, 1e3, 100_000),
+                        np.pi / 4 * np.arange(-40, 41), [0.0, -0.0, 1e-300]])
+    s, c = jax.jit(sincos)(jnp.asarray(x))
+    assert np.max(np.abs(np.asarray(s) - np.sin(x))) <= 2.3e-16
+    assert np.max(np.abs(np.asarray(c) - np.cos(x))) <= 2.3e-16
+    g = jax.vmap(jax.grad(lambda u: sincos(u)[0] - 2.0 * sincos(u)[1]))(jnp.asarray(x[:1000]))
+    np.testing.assert_allclose(g, np.cos(x[:1000]) + 2.0 * np.sin(x[:1000]), rtol=0, atol=1e-15)
+
+
+def test_com_positions_match_the_direct_formula(arm):
+    """The centres of mass (the link's unit turned by com_angle) against cos and sin of
+    alpha_j + com_angle_j in NumPy."""
+    q, _ = random_states(50, seed=3)
+    l_, d, off = (np.asarray(v) for v in (arm.length, arm.com_dist, arm.com_angle))
+    for qi in np.asarray(q):
+        a = np.cumsum(qi)
+        joints = np.concatenate([[[0.0, 0.0]], np.cumsum(l_[:, None] * np.stack([np.cos(a), np.sin(a)], -1), 0)])
+        expect = joints[:3] + d[:, None] * np.stack([np.cos(a + off), np.sin(a + off)], -1)
+        np.testing.assert_allclose(kin.com_positions(arm, jnp.asarray(qi)), expect, rtol=0, atol=1e-13)
+
+
 def test_mass_matrix_spd(arm):
     q, _ = random_states(200)
     for payload in (0.0, 1500.0):
