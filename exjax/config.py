@@ -130,7 +130,7 @@ class Config:
     payload_speed_bound: float = 0.0  # > 0: the payload error also <= rho_max b this int h_env dt per period [m/s] (A54)
     accel_bound: tuple = (math.inf, math.inf, math.inf)  # derived: assumed bound on |a| [rad/s^2]
     observer_angle_bound_deg: tuple = (1.5, 1.5, 5.0)  # structured: stated bound on |th - q| of the inner observer [deg]
-    observer_rate_bound_deg: tuple = (60.0, 75.0, 300.0)  # structured: the same for |thd - qd| [deg/s]
+    observer_rate_bound_deg: tuple = (60.0, 100.0, 300.0)  # structured: the same for |thd - qd| [deg/s]
     # what the Monte-Carlo samples (may break the controller's assumptions on purpose)
     sample_range_scale: float = 1.0  # true k_c, rho_s ranges widened about their middle by this factor
     mass_mismatch: float = 0.0  # true link masses drawn in (1 +- mass_mismatch) x nominal
@@ -321,7 +321,7 @@ FIELD_INFO = dict(
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
                 eta_margin=0.1, eta_depth_margin=0.2, payload_estimate="estimated", payload_error=1200.0,
                 payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
-                observer_rate_bound_deg=(60.0, 75.0, 300.0), soil_contact="elastic",
+                observer_rate_bound_deg=(60.0, 100.0, 300.0), soil_contact="elastic",
                 contact_length_spread=2.0)
 """The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
 on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
