@@ -350,8 +350,10 @@ def test_config_hash_keeps_older_runs_resumable():
     # one saved in session 14 (the elastic contact at one length for every sample) is spread 1 (A59)
     saved = json.loads((pathlib.Path(__file__).parents[1] / "docs/results/wc_default_1e4_s0_s14.json").read_text())["config"]
     assert saved["soil_contact"] == "elastic" and "contact_length_spread" not in saved
-    assert same_as_saved(saved, two_rate_config(contact_length_spread=1.0))
-    assert not same_as_saved(saved, two_rate_config())
+    before_a52_raise = dict(observer_rate_bound_deg=(60.0, 75.0, 300.0))  # session 16 raised the stick's to 100
+    assert same_as_saved(saved, two_rate_config(contact_length_spread=1.0, **before_a52_raise))
+    assert not same_as_saved(saved, two_rate_config(**before_a52_raise))
+    assert not same_as_saved(saved, two_rate_config(contact_length_spread=1.0))
 
 
 @pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
