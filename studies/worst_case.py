@@ -200,6 +200,7 @@ def main(argv=None):
     mine = [ci for ci in range(len(starts)) if shard is None or ci % shard[1] == shard[0]]
     paths = {ci: chunk_dir / f"chunk_{starts[ci]:08d}_{min(starts[ci] + chunk, n):08d}.npz" for ci in mine}
     need_batch = any(not p.exists() for p in paths.values())  # a merge (or a finished resume) runs none
+    t_programs = time.perf_counter()
     runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk, compile_now=False)
     with ThreadPoolExecutor(1) as pool:
         batch_future = pool.submit(runner.compile) if need_batch else None
@@ -212,6 +213,7 @@ def main(argv=None):
         if batch_future is not None:
             batch_future.result()
     compile_s = runner.compile_s
+    programs_s = time.perf_counter() - t_programs  # the batch, the worst trace and the integration check's programs
     print(f"[worst_case] batch of {runner.padded} compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
     done = ran = 0
     progress = Progress(sum(min(starts[ci] + chunk, n) - starts[ci] for ci in mine), "worst_case")
@@ -304,11 +306,13 @@ def main(argv=None):
 
     from studies import _store
 
+    t_merge = time.perf_counter()
     try:  # one chunk in memory at a time: the merge's memory does not grow with N
         arrays, stepmax = _store.merge_chunks(sorted(chunk_dir.glob("chunk_*.npz")), out_dir, n,
                                               require=[f"{_store.STEPMAX}{k}" for k in mc.STEP_KEYS])
     except _store.ChunkError as e:
         raise CliError(f"{e}; rerun without --resume" if "older version" in str(e) else str(e)) from None
+    merge_s = time.perf_counter() - t_merge
 
     # worst sample's traces (reproducible from seed and index)
     ok = arrays["finite"]
@@ -322,11 +326,14 @@ def main(argv=None):
     timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=ran / run_s if ran > 0 else float("nan"),
                   device=f"{len(devices)} x {devices[0].device_kind} ({devices[0].platform})", processes=n_proc,
                   samples_run=int(ran), samples_kept=int(n - ran),  # kept: chunks of an interrupted run (--resume)
-                  total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s)
+                  total_s=None, startup_s=t_build - t_start, build_s=build_s, worst_trace_s=trace_s, merge_s=merge_s,
+                  programs_s=programs_s)
     from studies.report import write_report
     from studies.summary import JOINTS, summarise
 
+    t_summary = time.perf_counter()
     summary = summarise(arrays, cfg, args, model, timing, stepmax)
+    timing["summary_s"] = time.perf_counter() - t_summary  # the statistics, the tail fits included
     summary["provenance"] = prov
     out_dir.mkdir(parents=True, exist_ok=True)
     from exjax import falsify as fz
@@ -346,7 +353,9 @@ def main(argv=None):
     if cfg.eta_method in ("structured", "derived") and cfg.controller != "pd":
         from exjax import disturbance as dist
 
+        t_parts = time.perf_counter()
         parts = dist.ingredients(model, cfg)
+        timing["ingredients_s"] = time.perf_counter() - t_parts
         bounds.update({f"part_{k}": v for k, v in parts.items()})
         realised = dict(mismatch=arrays["max_mismatch"], observer=arrays["max_observer_part"],
                         total=arrays["max_eta_peak"])
