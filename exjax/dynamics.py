@@ -37,9 +37,10 @@ def christoffel_matrix(arm: Arm, q, qd, payload=0.0):
 def _centripetal(arm: Arm, q, qd):
     """(3, 2) acceleration of each centre of mass at qdd = 0 [m/s^2] (see ``coriolis``)."""
     w2 = kin.cumsum3(qd) ** 2
-    seg = -(arm.length * w2)[:, None] * kin.link_units(q)
+    u = kin.link_units(q)
+    seg = -(arm.length * w2)[:, None] * u
     base = kin.cumsum3(seg) - seg  # acceleration of each link's proximal joint
-    return base - (arm.com_dist * w2)[:, None] * kin.com_units(arm, q)
+    return base - (arm.com_dist * w2)[:, None] * kin.com_units(arm, u)
 
 
 def coriolis(arm: Arm, q, qd, payload=0.0):

@@ -2,8 +2,9 @@
 
 XLA's CPU backend evaluates ``jnp.sin`` and ``jnp.cos`` in float64 by a scalar call to the C
 library per element (about 14 ns each here, against 3 ns for ``jnp.exp``, which it
-vectorises), and the two-rate loop evaluates 72 of them per sample and substep: about a
-third of its time (session 16, benchmarks/loop_cost_split.py). ``sincos`` is the classical
+vectorises); the two-rate loop evaluated 72 of them per sample and substep. Replacing them made
+the default command 1.28x faster (median of two alternating runs each,
+docs/results/sincos_ab_s16.json). ``sincos`` is the classical
 Cody-Waite reduction by pi/2 in three parts and Cephes' minimax polynomials on
 [-pi/4, pi/4] (the coefficients of Moshier's ``sin.c``), written as array arithmetic that
 XLA fuses and vectorises: both values for about 3 ns per element. Accuracy (tested):

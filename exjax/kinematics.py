@@ -41,17 +41,17 @@ def link_units(q):
     return jnp.stack([c, s], axis=-1)
 
 
-def com_units(arm: Arm, q):
-    """(3, 2) unit vectors toward the centres of mass, at alpha_j + com_angle_j: the link's
-    unit turned by com_angle (the angle sum by rotation, no further sin or cos per state)."""
-    u = link_units(q)
+def com_units(arm: Arm, u):
+    """(3, 2) unit vectors toward the centres of mass, at alpha_j + com_angle_j: the link units
+    u (``link_units``) turned by com_angle (the angle sum by rotation, no further sin or cos)."""
     s, c = sincos(arm.com_angle)
     return jnp.stack([u[:, 0] * c - u[:, 1] * s, u[:, 1] * c + u[:, 0] * s], axis=-1)
 
 
-def joint_positions(arm: Arm, q):
-    """(4, 2) positions [m] of boom foot, stick joint, bucket joint and teeth."""
-    seg = arm.length[:, None] * link_units(q)
+def joint_positions(arm: Arm, q, u=None):
+    """(4, 2) positions [m] of boom foot, stick joint, bucket joint and teeth (u: the link
+    units, when the caller has them)."""
+    seg = arm.length[:, None] * (link_units(q) if u is None else u)
     return jnp.concatenate([jnp.zeros((1, 2), seg.dtype), cumsum3(seg)])
 
 
@@ -68,8 +68,8 @@ def tip_jacobian(arm: Arm, q):
 
 def com_positions(arm: Arm, q):
     """(3, 2) centre-of-mass positions [m] of boom, stick, bucket."""
-    p = joint_positions(arm, q)
-    return p[:3] + arm.com_dist[:, None] * com_units(arm, q)
+    u = link_units(q)
+    return joint_positions(arm, q, u)[:3] + arm.com_dist[:, None] * com_units(arm, u)
 
 
 def com_jacobians(arm: Arm, q):
