@@ -216,8 +216,23 @@ def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i,
     return eta, mismatch, tau, tl, a, e_i, tip_err_i, tube_r, prem
 
 
-def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior, contained,
-           margin, cmd: Command, s: Substeps):
+def cost_floor(b_dt, p, eta, da, r):
+    """(3,) a lower bound on the guaranteed cost bound of ANY set of the paper's form whose
+    Omega_eta is an interval at every instant holding 0 and the realised eta (even one
+    chosen for this very sample): such a prediction set holds a point plus the reach
+    R = {sum_i b_dt[i] u_i : |u_i| <= |eta_i| / 2}, symmetric, and for every r in R the
+    max of x' P x over it is at least r' P r. Evaluated at the two points of R extreme in e
+    and in e_dot. b_dt: (3, n_sub, 2) the design model's input response times the substep
+    (eta held over each substep); eta: (n_sub, 3). docs/estimator.md, "The cost's floor"."""
+    h = 0.5 * jnp.abs(eta).T  # (3, n_sub)
+    sgn = jnp.sign(b_dt)  # (3, n_sub, 2): the bang-bang input extreme in e, in e_dot
+    pts = jnp.einsum("jn,jna,jnc->jca", h, b_dt, sgn)  # (3, 2 points, 2 coordinates)
+    quad = jnp.einsum("jca,jab,jcb->jc", pts, p, pts)
+    return jnp.max(quad, axis=-1) + r * da**2
+
+
+def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior,
+           contained, margin, cmd: Command, s: Substeps):
     """The monitor over the period, and every per-step output (``Step``)."""
     g, b = model.ctrl.gains, model.bounds
     da = cmd.da
@@ -241,7 +256,8 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
         tau_peak=jnp.max(jnp.abs(s.tau), 0), tau_chatter=jnp.sum(jnp.diff(s.tau, axis=0) ** 2, axis=0),
         payload_hat=obs[3], tau_load=s.tau_load[0], depth=soil_mod.cut_depth(model.soil, tip), payload=y.payload,
         tip=tip, tip_des=tip_des, tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1],
-        x_hat=post.x_hat, delta_a=da, cost_bound=cmd.cost_bound, cost=cost, contained=contained,
+        x_hat=post.x_hat, delta_a=da, cost_bound=cmd.cost_bound, cost=cost,
+        cost_floor=cost_floor(b_dt, p, s.eta, da, g.r), contained=contained,
         eta_in=mon.eta_in(s.eta, b.eta_lo[k], b.eta_hi[k]),
         w_in=mon.disturbance_in(tmpl, model.est.w_support[k], w_true, spec.containment_tol),
         eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= b.mismatch_bound[k],
@@ -273,7 +289,8 @@ def record(model, spec, tmpl, p, arm, k, i0, y, y1, obs, x_true, meas: Measureme
     )
     if spec.diagnostics:
         out.update(m_soil_peak=prem_peak[5], m_fric_peak=prem_peak[6], m_rest_peak=prem_peak[7],
-                   edot_sub=s.premise[:, 8], eps_sub=s.premise[:, 9:11], tau_sub=s.tau, tau_load_sub=s.tau_load)
+                   edot_sub=s.premise[:, 8], eps_sub=s.premise[:, 9:11], tau_sub=s.tau, tau_load_sub=s.tau_load,
+                   eta_sub=s.eta)
     return Step(**out)
 
 
@@ -301,6 +318,8 @@ def rollout(model, sample, spec):
     arm = true_arm(model, sample)
     ctrl = CONTROLLERS[spec.controller]
     p = ctl.p_blocks(model.ctrl.gains)  # the cost's P blocks: once per rollout, not per period
+    g = model.ctrl.gains  # the design model's response to eta held over each substep (the cost's floor)
+    b_dt = ctl.design_model(g.kp, g.kv, spec.ts, spec.two_rate, n_quad=spec.n_sub)[2] * (spec.ts / spec.n_sub)
 
     def period(carry, xs):
         y, h_pred, q_meas_prev, obs = carry
@@ -311,7 +330,7 @@ def rollout(model, sample, spec):
         post, contained, margin = ctrl.estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
         cmd = ctrl.command(model, spec, tmpl, p, post, meas, k, i0, h_pred)
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
-        out = record(model, spec, tmpl, p, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs)
+        out = record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs)
         return (y1, cmd.h_next, meas.q_meas, obs1), out
 
     q0 = model.ref.q[0] - sample.x0[:, 0]

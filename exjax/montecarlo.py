@@ -129,6 +129,12 @@ def reduce_rollout(out):
         max_tube_ratio_after=jnp.max(out.tube_ratio[..., 1:, :, :], axis=-3),  # from t = Ts on
         da_violations=jnp.sum(~out.da_in, axis=(-2, -1)),
         median_cost_ratio=jnp.nanmedian(ratio, axis=(-2, -1)),
+        # the cost's floor (loop.cost_floor): what the best interval Omega_eta could reach
+        median_cost_floor_ratio=jnp.nanmedian(out.cost / out.cost_floor, axis=(-2, -1)),
+        median_bound_over_floor=jnp.nanmedian(out.cost_bound / out.cost_floor, axis=(-2, -1)),
+        # a check that can fail: while eta is inside Omega_eta, a bound below the floor means
+        # a set or the floor is wrong (1e-3: the floor's 1 ms quadrature against Omega_eta's finer one)
+        floor_above_bound=jnp.sum((out.cost_floor > out.cost_bound * (1 + 1e-3) + 1e-15) & out.eta_in, axis=(-2, -1)),
         # the tightness-profile objectives (exjax.falsify): every step and joint at once
         mean_log_eta_ratio=jnp.mean(jnp.log(out.eta_ratio + 1e-6), axis=(-2, -1)),
         mean_log_edot=jnp.mean(jnp.log(e_dot_abs[..., 1:, :] + 1e-4), axis=(-2, -1)),

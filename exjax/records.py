@@ -43,7 +43,7 @@ class Substeps(NamedTuple):
 
 class Step(NamedTuple):
     """The per-control-step outputs of ``rollout`` (under ``lax.scan`` every field gains a
-    leading axis n_steps; under vmap, the batch before it). The last seven are None unless
+    leading axis n_steps; under vmap, the batch before it). The last eight are None unless
     ``spec.diagnostics``. ``as_arrays`` gives them as a dict of NumPy arrays."""
     t: jnp.ndarray  # () time of the control step [s]
     q: jnp.ndarray  # (3,) true joint angles at the step [rad]
@@ -66,6 +66,7 @@ class Step(NamedTuple):
     delta_a: jnp.ndarray  # (3,) the outer correction [rad/s^2]
     cost_bound: jnp.ndarray  # (3,) the guaranteed cost bound (nan without sets)
     cost: jnp.ndarray  # (3,) the realised cost of the step
+    cost_floor: jnp.ndarray  # (3,) what any interval Omega_eta holding 0 and the realised eta would bound it by, at least
     contained: jnp.ndarray  # (3,) the true state inside Omega_r
     eta_in: jnp.ndarray  # (3,) every substep's eta inside Omega_eta
     w_in: jnp.ndarray  # (3,) the period's exact disturbance w_k inside B_d Omega_eta
@@ -111,6 +112,7 @@ class Step(NamedTuple):
     eps_sub: jnp.ndarray | None = None  # (n_sub, 2, 3) diagnostics: the observer's corrected error
     tau_sub: jnp.ndarray | None = None  # (n_sub, 3) diagnostics: torque at every substep [N m]
     tau_load_sub: jnp.ndarray | None = None  # (n_sub, 3) diagnostics: soil load torque at every substep [N m]
+    eta_sub: jnp.ndarray | None = None  # (n_sub, 3) diagnostics: eta at every substep [rad/s^2]
 
 
 

@@ -78,7 +78,16 @@ def apriori_section(s, st):
               "is a defect, whatever the verdict.</p>"
             + table(trows, ["ratio", *JOINTS, "target"])
             + f"<p>Realised cost over its guaranteed bound: median {c.get('median_realised_over_bound', float('nan')):.2g}, "
-              f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1).</p>")
+              f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1)."
+            + (f" An oracle's floor: realised cost over the least bound a set of this form could give if its "
+               f"Omega_eta knew each sample's own eta (an interval holding 0 and eta at every instant): median "
+               f"{c['median_realised_over_floor']:.2g}; our bound over that floor: median "
+               f"{c['median_bound_over_floor']:.3g}; steps with our bound below it "
+               f"{c['floor_above_bound_steps']} (a check that can fail). A set fixed before the samples must hold "
+               f"every sample's eta: <code>python -m studies.cost_floor</code> measures that floor (docs/estimator.md, "
+               f"the cost's floor)."
+               if "median_realised_over_floor" in c else "")
+            + "</p>")
 
 
 def ingredients_section(s, bnd, a, ok, fig_to_img, table):

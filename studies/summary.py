@@ -53,6 +53,23 @@ def assumption_masks(a, cfg):
     return {k: (f() if premise_applies(k, c) else zero) for k, f in masks.items()}
 
 
+def cost_floor_facts(a, sel, sets_on):
+    """The cost's floor (``loop.cost_floor``): the median over samples of each sample's median
+    over steps and joints of the realised cost over the floor, which bounds from above what
+    any interval Omega_eta holding 0 and the realised eta could reach; the bound over the
+    floor; and the steps where the bound fell below the floor while eta was inside
+    Omega_eta (a check that can fail). None for runs written before session 17 or without sets."""
+    if not sets_on or "median_cost_floor_ratio" not in a:
+        return {}
+    return dict(median_realised_over_floor=float(np.nanmedian(a["median_cost_floor_ratio"][sel])),
+                median_bound_over_floor=float(np.nanmedian(a["median_bound_over_floor"][sel])),
+                floor_above_bound_steps=int(a["floor_above_bound"].sum()),
+                floor_meaning="realised cost over the least bound any set of the paper's form could give with an "
+                              "Omega_eta that at every instant is an interval holding 0 and this sample's own eta "
+                              "(docs/estimator.md, the cost's floor): a median below 0.1 here means the target "
+                              "median realised / bound >= 0.1 is out of reach for every such set")
+
+
 def broken_assumptions(a, cfg):
     """Per-assumption counts of the samples that broke it (summary.json "assumptions")."""
     masks = assumption_masks(a, cfg)
@@ -241,6 +258,7 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
         tube=tube_facts,
         cost=dict(max_realised_over_bound=float(np.nanmax(a["max_cost_ratio"][sel])) if sets_on else None,
                   median_realised_over_bound=float(np.nanmedian(a["median_cost_ratio"][sel])) if sets_on else None,
+                  **cost_floor_facts(a, sel, sets_on),
                   violations=cost_v, checks=checks if sets_on else 0,
                   violations_while_assumptions_held=int(a["cost_violations_premise"].sum()) if sets_on else 0),
         containment=dict(checks=checks if sets_on else 0, violations=cont_v,

@@ -84,7 +84,10 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     obs_pad = (np.asarray(model.bounds.eta_hi) - np.asarray(model.bounds.eta_hi_base)) - (np.asarray(model.bounds.mismatch_bound) - base)
     assert np.all(out["observer_peak"] <= obs_pad) and np.all(obs_pad > 0)
     assert out["observer_peak"].max() > 0.1 * obs_pad.min()  # a bound of the right order, not vacuous
-    # the guarantee check must catch a deliberately too-small Omega_eta
+    # the cost's floor (loop.cost_floor): positive, and never above our bound while eta is
+    # inside Omega_eta (ours is one of the interval classes the floor covers)
+    assert np.all(out["cost_floor"] > 0)
+    assert np.all(out["cost_floor"] <= out["cost_bound"] * (1 + 1e-3))
     # the payload-error premise per period (A54): the ratio the monitor reports is the
     # realised error over that period's premise, below 1 here
     pe = np.asarray(model.bounds.payload_error)
@@ -98,6 +101,38 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     assert (~bad["w_in"]).sum() > 0
     assert (~bad["contained"]).sum() > 0
     assert bad["payload_err_ratio"].max() > 1
+    # and the floor check catches the bound of the too-small sets below what the realised eta reaches
+    assert (bad["cost_floor"] > bad["cost_bound"] * (1 + 1e-3)).any()
+
+
+def test_cost_floor_is_the_reach_of_the_half_interval_class():
+    """loop.cost_floor against an independent reference: for eta = 2h held constant, the
+    point of the reach {int b u : |u| <= h} extreme in e has e = h int_0^Ts |[expm(A s) B]_e| ds
+    (scipy's quad and expm, not the design model's quadrature)."""
+    import jax.numpy as jnp
+    import scipy.integrate
+    import scipy.linalg
+
+    from exjax import control as ctl
+    from exjax.loop import cost_floor
+
+    kp, kv, ts, n_sub = np.array([30.0, 100.0, 400.0]), np.array([11.0, 20.0, 40.0]), 0.1, 100
+    b_dt = ctl.design_model(jnp.asarray(kp), jnp.asarray(kv), ts, True, n_quad=n_sub)[2] * (ts / n_sub)
+    h = np.array([2.0, 5.0, 40.0])
+    da, r = jnp.array([0.3, -1.0, 2.0]), jnp.array([1e-3, 2e-3, 1e-4])
+    # eta over the whole period, then over its second half only: time to go in [0, Ts/2]
+    # (this one would catch the input response read forwards in time)
+    for first, reach in ((0, ts), (n_sub // 2, ts / 2)):
+        eta = jnp.zeros((n_sub, 3)).at[first:].set(2 * jnp.asarray(h))
+        for c in (0, 1):
+            p = np.zeros((3, 2, 2))
+            p[:, c, c] = 1.0
+            got = np.asarray(cost_floor(b_dt, jnp.asarray(p), eta, da, r))
+            ref = np.array([(h[j] * scipy.integrate.quad(lambda s: abs(scipy.linalg.expm(
+                np.array([[0.0, 1.0], [-kp[j], -kv[j]]]) * s)[c, 1]), 0.0, reach, limit=200)[0]) ** 2
+                for j in range(3)])
+            # 5e-4: the floor's 1 ms midpoint rule where b changes sign inside a substep (Kp = 400)
+            np.testing.assert_allclose(got, ref + np.asarray(r * da**2), rtol=5e-4)
 
 
 @pytest.mark.slow

@@ -243,3 +243,35 @@ def test_state_bound_attained_at_a_corner_and_never_exceeded_inside(arm):
     old = np.max(np.stack([np.abs(np.linalg.inv(dyn.mass_matrix(arm, q, mm))) for mm in grid]), axis=0) @ np.max(
         np.abs(np.asarray(f(s0, s1, sa, np.full(512, m))[1])), axis=0)
     assert np.all(bound / 1.2 <= old * (1 + 1e-12)) and np.any(bound / 1.2 < 0.9 * old)
+
+
+def test_tube_floor_is_the_reach_of_the_envelope_class(capsys):
+    """studies.cost_floor.tube_floor against independent references: scipy's quad of
+    |[expm(A s) B]_e| for a constant half-width switched on at t = 0.2 s (an underdamped
+    joint, where |g| differs from g), expm itself for the initial box; and the study's bad
+    input is a one-line error (status 2) before any compute."""
+    import scipy.integrate
+    import scipy.linalg
+
+    from studies._cli import run_cli
+    from studies import cost_floor
+
+    kp, kv, dt, n = np.array([900.0, 400.0, 100.0]), np.array([60.0, 8.0, 3.0]), 1e-3, 600
+    h = np.array([3.0, 10.0, 50.0])
+    half = np.zeros((n, 3))
+    half[200:] = h
+    got = cost_floor.tube_floor(kp, kv, dt, half, 0.0, 0.0)
+    got_init = cost_floor.tube_floor(kp, kv, dt, np.zeros((n, 3)), 0.01, 0.02)
+    for j in range(3):
+        a = np.array([[0.0, 1.0], [-kp[j], -kv[j]]])
+        for i in (250, 400, 600):  # e at t = i dt from the input over [0.2 s, t]
+            ref = h[j] * scipy.integrate.quad(lambda s: abs(scipy.linalg.expm(a * s)[0, 1]), 0.0, (i - 200) * dt,
+                                              limit=400)[0]
+            np.testing.assert_allclose(got[i, j], ref, rtol=2e-3)
+        assert np.all(got[:201, j] == 0)
+        phi = scipy.linalg.expm(a * 0.3)
+        np.testing.assert_allclose(got_init[300, j], abs(phi[0, 0]) * 0.01 + abs(phi[0, 1]) * 0.02, rtol=1e-9)
+    for bad in (["--samples", "0"], ["--samples", "-5"], ["--chunk", "x"], ["--no-such-option"]):
+        assert run_cli(cost_floor.main, bad) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "Traceback" not in err[0]

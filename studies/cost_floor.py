@@ -1,0 +1,208 @@
+"""How high can the realised cost over its guaranteed bound be for any sound set? The cost's
+floor (docs/estimator.md, "The cost's floor") with the disturbance class a bound fixed
+before the samples run must have: at every 1 ms instant an interval holding every sample's
+eta there.
+
+    python -m studies.cost_floor [--config FILE.toml] [--samples 1000] [--seed 53]
+        [--chunk 100] [--out DIR [--force]]
+
+Writes DIR/cost_floor.json and DIR/cost_floor.npz (the per-instant envelope of eta and the
+floor per step). About 2 minutes on 2 CPU cores at the defaults.
+
+Any prediction set of the paper's form sound for these samples holds, for each, a point plus
+R = {int b u : |u(s)| <= (max_n eta_n(s) - min_n eta_n(s)) / 2}, so its cost bound is at least
+max_{r in R} r' P r + r_w delta_a^2 (the same proof as loop.cost_floor). The envelope over N
+samples lies inside the envelope over all admissible ones, so the floor computed here is a
+lower bound of the floor any a-priori interval class must pay; its realised-over-floor median
+bounds from above the median realised / bound any such set can reach.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import sys
+import time
+
+import jax
+
+from studies._cli import JOINTS, CliError, Parser, add_out_options, load_config, mark_latest, output_dir, run_cli
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from exjax import control as ctl  # noqa: E402
+from exjax import montecarlo as mc  # noqa: E402
+from exjax import simulate as sim  # noqa: E402
+from exjax.loop import cost_floor  # noqa: E402
+
+
+def parse(argv):
+    from studies._cli import positive_int
+
+    p = Parser(prog="python -m studies.cost_floor", description=__doc__.split("\n\n")[0],
+               epilog="Run time here at the defaults: about 2 minutes.")
+    p.add_argument("--config", type=pathlib.Path, default=None,
+                   help="TOML config; default: the two-rate configuration (exjax.config.TWO_RATE), as worst_case")
+    p.add_argument("--samples", type=positive_int, default=1000, help="random samples")
+    p.add_argument("--seed", type=int, default=53, help="seed of the random samples")
+    p.add_argument("--chunk", type=positive_int, default=100, help="samples per compiled batch")
+    add_out_options(p, "cost_floor")
+    return p.parse_args(argv)
+
+
+def floors(b_dt, p, r, half, da):
+    """(N, K, 3) floor of each sample's step: the reach of the class of half-width ``half``
+    (K, n_sub, 3) plus r delta_a^2 (``da`` (N, K, 3))."""
+    f0 = jax.vmap(lambda h: cost_floor(b_dt, p, 2 * h, jnp.zeros(3), r))(jnp.asarray(half))  # (K, 3)
+    return np.asarray(f0)[None] + np.asarray(r)[None, None] * np.asarray(da) ** 2
+
+
+def tube_floor(kp, kv, dt, half, e0, v0):
+    """(T + 1, 3) the least half-width, at every substep, of the reach of the design model (8)
+    from the initial box |e| <= e0, |e_dot| <= v0 driven by eta with |eta - c(s)| <= half(s)
+    (half (T, 3), held over each substep): |Phi_00(t)| e0 + |Phi_01(t)| v0 + sum |g_e| half.
+    Any a-priori tube on |e| of that form holds it (the reach is symmetric about its centre);
+    with delta_a as a further bounded input it is wider still."""
+    import scipy.linalg
+
+    n = half.shape[0]
+    out = np.zeros((n + 1, 3))
+    for j in range(3):
+        a = np.array([[0.0, 1.0], [-kp[j], -kv[j]]])
+        step, mid = scipy.linalg.expm(a * dt), scipy.linalg.expm(a * dt / 2)
+        phi, taps, x = np.eye(2), np.zeros(n), mid[:, 1]
+        init = np.zeros(n + 1)
+        for i in range(n + 1):
+            init[i] = abs(phi[0, 0]) * e0 + abs(phi[0, 1]) * v0
+            phi = step @ phi
+            if i < n:
+                taps[i] = abs(x[0]) * dt  # eta held over the substep ending (i + 1/2) dt before
+                x = step @ x
+        out[1:, j] = np.convolve(half[:, j], taps)[:n]
+        out[:, j] += init
+    return out
+
+
+def main(argv=None):
+    from exjax.config import TWO_RATE
+
+    args = parse(argv)
+    cfg = load_config(args.config, base=None if args.config else TWO_RATE)
+    if cfg.controller == "pd":
+        raise CliError("the pd controller has no information sets and no cost bound")
+    out_dir = output_dir(args, "cost_floor", f"{args.config.stem if args.config else 'two_rate'}-n{args.samples}-s{args.seed}")
+    t0 = time.perf_counter()
+    model = sim.build_model(cfg)
+    spec = dataclasses.replace(sim.spec_of(cfg), diagnostics=True)
+    key = jax.random.key(args.seed)
+    f = jax.jit(jax.vmap(lambda s: sim.rollout(model, s, spec)))
+    hi = lo = None
+    marks, envelopes = {100, 200, 500, 1000, 2000, 5000, 10000}, {}  # the envelope after the first N samples
+    keep = {k: [] for k in ("cost", "cost_bound", "cost_floor", "delta_a", "finite", "e_peak")}
+    for s0 in range(0, args.samples, args.chunk):
+        idx = jnp.arange(s0, min(s0 + args.chunk, args.samples))
+        out = f(jax.vmap(lambda i: mc.sample_one(model, cfg, key, i, spec))(idx))
+        ok = np.asarray(jnp.all(out.finite, axis=-1))
+        eta = np.asarray(out.eta_sub)[ok]  # (B, K, n_sub, 3)
+        if eta.shape[0]:
+            hi = eta.max(axis=0) if hi is None else np.maximum(hi, eta.max(axis=0))
+            lo = eta.min(axis=0) if lo is None else np.minimum(lo, eta.min(axis=0))
+        n_done = int(idx[-1]) + 1
+        if hi is not None and (n_done in marks or n_done == args.samples):
+            envelopes[n_done] = 0.5 * (hi - lo)
+        for k in keep:
+            keep[k].append(np.asarray(getattr(out, k)))
+        print(f"[cost_floor] {int(idx[-1]) + 1}/{args.samples} samples, {int((~ok).sum())} failed in this batch",
+              file=sys.stderr, flush=True)
+    a = {k: np.concatenate(v) for k, v in keep.items()}
+    ok = a["finite"].all(axis=-1)
+    failed = int((~ok).sum())
+    if not ok.any():
+        raise CliError(f"all {args.samples} samples failed numerically: no floor to compute")
+    g = model.ctrl.gains
+    b_dt = ctl.design_model(g.kp, g.kv, spec.ts, spec.two_rate, n_quad=spec.n_sub)[2] * (spec.ts / spec.n_sub)
+    p = ctl.p_blocks(g)
+    half = 0.5 * (hi - lo)  # (K, n_sub, 3): the least interval holding every finite sample's eta
+    da = a["delta_a"][ok]
+    floor = floors(b_dt, p, g.r, half, da)
+    cost, bound, oracle = a["cost"][ok], a["cost_bound"][ok], a["cost_floor"][ok]
+    # the same reach with our own Omega_eta's half-width (per period, held over its substeps):
+    # what the disturbance part of our bound costs, against the posterior set's part
+    ours = 0.5 * (np.asarray(model.bounds.eta_hi) - np.asarray(model.bounds.eta_lo))[: half.shape[0], None, :]
+    floor_ours = floors(b_dt, p, g.r, np.broadcast_to(ours, half.shape), da)
+
+    def med(x):  # each sample's median over steps and joints, then the median over samples
+        return float(np.median(np.nanmedian(x, axis=(1, 2))))
+
+    def med_joint(x):
+        return {j: float(np.median(np.nanmedian(x[..., i], axis=1))) for i, j in enumerate(JOINTS)}
+
+    # the a-priori tube's floor (design model, the same envelope) against the worst |e| of these samples
+    dt = spec.ts / spec.n_sub
+    tf = tube_floor(np.asarray(g.kp), np.asarray(g.kv), dt, half.reshape(-1, 3), np.deg2rad(cfg.init_e_deg),
+                    np.deg2rad(cfg.init_edot_deg))
+    worst_e = a["e_peak"][ok].max(axis=(0, 1))  # every 1 ms state
+    tube = np.asarray(model.bounds.tube_e)
+    tube_max = tube.max(axis=0) if np.all(np.isfinite(tube)) and tube.max() > 0 else None
+    tube_facts = dict(
+        floor_max_deg=dict(zip(JOINTS, np.rad2deg(tf.max(axis=0)).tolist())),
+        worst_e_deg=dict(zip(JOINTS, np.rad2deg(worst_e).tolist())),
+        floor_over_worst=dict(zip(JOINTS, (tf.max(axis=0) / worst_e).tolist())),
+        ours_max_deg=dict(zip(JOINTS, np.rad2deg(tube_max).tolist())) if tube_max is not None else None,
+        ours_over_floor=dict(zip(JOINTS, (tube_max / tf.max(axis=0)).tolist())) if tube_max is not None else None,
+        meaning="floor: the least a-priori bound on |e| over the dig that a tube of the design model's form (8) "
+                "with an interval eta class holding every one of these samples' eta can give (with delta_a taken "
+                "as a further bounded input, as exjax.tube does, it is wider still); over the worst |e| of these "
+                "samples: the a-priori ratio such a tube could reach at best against random samples")
+    below = int((bound < floor * (1 - 1e-3) - 1e-15).sum())
+    below_ours = int((bound < floor_ours * (1 - 1e-3) - 1e-15).sum())
+    summary = dict(
+        config=str(args.config) if args.config else "exjax.config.TWO_RATE", samples=args.samples, seed=args.seed,
+        failed_samples=failed,
+        median_realised_over_bound=med(cost / bound),
+        median_realised_over_floor_apriori=med(cost / floor),
+        median_realised_over_floor_apriori_per_joint=med_joint(cost / floor),
+        median_bound_over_floor_apriori=med(bound / floor),
+        median_realised_over_floor_oracle=med(cost / oracle),
+        median_realised_over_floor_by_envelope_samples={
+            str(n): med(cost / floors(b_dt, p, g.r, h, da)) for n, h in sorted(envelopes.items())},
+        median_ours_reach_over_floor_apriori=med(floor_ours / floor),
+        median_bound_over_ours_reach=med(bound / floor_ours),
+        share_of_sample_steps_above_0_1=float(np.mean(cost / floor >= 0.1)),
+        bound_below_floor_steps=below,
+        bound_below_ours_reach_steps=below_ours,
+        apriori_tube=tube_facts,
+        eta_halfwidth_median=dict(zip(JOINTS, np.median(half, axis=(0, 1)).tolist())),
+        target="median realised / bound >= 0.1 (issue 11)",
+        meaning="apriori: the floor of any set whose Omega_eta is an interval at every 1 ms instant holding every one "
+                "of these samples' eta (a set fixed before the samples run must hold at least that); oracle: the "
+                "per-sample floor of loop.cost_floor (an interval holding 0 and the sample's own eta); "
+                "by_envelope_samples: the a-priori floor from the envelope of the first N samples only (it widens "
+                "with N, so the ratio falls); ours_reach: the same reach with our Omega_eta's half-width, so "
+                "bound = (bound / ours_reach) x (ours_reach / floor) x floor splits our bound's excess into the "
+                "posterior set's and template's part and Omega_eta's part. "
+                "bound_below_floor_steps: steps where our bound fell below the a-priori floor (a check that can "
+                "fail: our Omega_eta is such an interval while no eta leaves it)",
+        wall_s=time.perf_counter() - t0)
+    (out_dir / "cost_floor.json").write_text(json.dumps(summary, indent=2))
+    np.savez(out_dir / "cost_floor.npz", eta_hi=hi, eta_lo=lo, floor_step=floors(b_dt, p, g.r, half, np.zeros((1, *cost.shape[1:])))[0])
+    mark_latest(out_dir, "cost_floor")
+    print(f"[cost_floor] realised / bound median {summary['median_realised_over_bound']:.3g}; realised / a-priori "
+          f"floor median {summary['median_realised_over_floor_apriori']:.3g} (per joint "
+          + ", ".join(f"{v:.3g}" for v in summary["median_realised_over_floor_apriori_per_joint"].values())
+          + f"); bound / floor median {summary['median_bound_over_floor_apriori']:.3g} (Omega_eta's reach / floor "
+          f"{summary['median_ours_reach_over_floor_apriori']:.3g}, bound / Omega_eta's reach "
+          f"{summary['median_bound_over_ours_reach']:.3g}); {below} steps with the bound "
+          f"below the floor; the a-priori tube's floor over the worst |e| "
+          + ", ".join(f"{v:.3g}" for v in tube_facts["floor_over_worst"].values())
+          + (", ours over it " + ", ".join(f"{v:.3g}" for v in tube_facts["ours_over_floor"].values())
+             if tube_facts["ours_over_floor"] else "")
+          + f"; {failed} failed samples; wrote {out_dir / 'cost_floor.json'} ({summary['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run_cli(main))
