@@ -39,13 +39,25 @@ def payload_grid(m_nom, cfg: Config):
     return jnp.linspace(0.0, 1.0, 5) * jnp.minimum(top, bucket_cap(cfg))
 
 
+_tip_path = jax.jit(jax.vmap(kin.tip_position, (None, 0)))  # (S, 2) tip positions along a path
+
+
+# The build's bounds compile their pose-by-pose cores with arrays only, never the Config,
+# so that configurations that differ elsewhere (a premise, a sample count) share them, in a
+# process and in the persistent cache; the period maxima and windows are NumPy on the host.
+@jax.jit
+def _dinv_poses(arm: Arm, q, grid):
+    """(S, 3, 3) the max over the payloads ``grid`` of |D(q_i, m)^-1| at every pose."""
+    return jax.vmap(lambda qi: jnp.max(jax.vmap(lambda mm: jnp.abs(jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm))))(grid),
+                                       axis=0))(q)
+
+
 def dinv_bound(arm: Arm, q, m_nom, cfg: Config):
     """(n_steps, 3, 3) elementwise bound of |D^-1| per period along the plan: the max
     over the period and +- eta_window periods, and over payloads from 0 to
     payload_factor x the plan's (rho at its maximum)."""
-    n, ns, grid = cfg.n_steps, cfg.n_sub, payload_grid(m_nom, cfg)
-    vals = jax.vmap(lambda qi: jnp.max(jax.vmap(lambda mm: jnp.abs(jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm))))(grid),
-                                       axis=0))(q[: n * ns])
+    n, ns = cfg.n_steps, cfg.n_sub
+    vals = np.asarray(_dinv_poses(arm, jnp.asarray(q[: n * ns]), payload_grid(m_nom, cfg)))
     return window_max(vals.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window)
 
 
@@ -158,7 +170,7 @@ def premise_limits(arm: Arm, soil: Soil, q, m_nom, cfg: Config):
     inf = dict(depth_bound=np.full(n, np.inf), payload_cap=np.asarray(np.inf))
     if cfg.eta_method not in ("envelope", "derived", "structured"):
         return inf
-    tip_z = np.asarray(jax.jit(jax.vmap(kin.tip_position, (None, 0)))(arm, jnp.asarray(q[: n * ns])))[:, 1]
+    tip_z = np.asarray(_tip_path(arm, jnp.asarray(q[: n * ns])))[:, 1]
     h = np.asarray(soil_mod.smooth_relu(np.asarray(soil.ground_z) - tip_z + cfg.eta_depth_margin,
                                         np.asarray(soil.depth_smoothing)))
     out = dict(depth_bound=window_max(h.reshape(n, ns).max(axis=1), cfg.eta_window), payload_cap=inf["payload_cap"])
@@ -196,9 +208,15 @@ def soil_mismatch_bound(arm: Arm, soil: Soil, q, m_nom, depth_bound, cfg: Config
     and +- eta_window periods."""
     n, ns, grid = cfg.n_steps, cfg.n_sub, payload_grid(m_nom, cfg)
     kc_nom = 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])
-    unit = jax.vmap(lambda qi: soil_row_bound(arm, soil, qi, grid, cfg.kc_range[1], kc_nom, 1.0))(q[: n * ns])
+    unit = np.asarray(_soil_poses(arm, soil, jnp.asarray(q[: n * ns]), grid, cfg.kc_range[1], kc_nom))
     g = window_max(unit.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
-    return g * jnp.asarray(depth_bound)[:, None]
+    return g * np.asarray(depth_bound)[:, None]
+
+
+@jax.jit
+def _soil_poses(arm: Arm, soil: Soil, q, grid, kc_hi, kc_nom):
+    """(S, 3) ``soil_row_bound`` at unit depth at every pose."""
+    return jax.vmap(lambda qi: soil_row_bound(arm, soil, qi, grid, kc_hi, kc_nom, 1.0))(q)
 
 
 def state_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
@@ -210,11 +228,21 @@ def state_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
     checked), at every 10th substep of the plan, times 1.2, then over the period and
     +- eta_window periods (A53)."""
     n, ns = cfg.n_steps, cfg.n_sub
-    e0 = np.deg2rad(np.asarray(cfg.observer_angle_bound_deg))
-    e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg))
-    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T  # (8, 3)
-    a_c = jnp.asarray(signs * np.asarray(cfg.accel_bound))
+    e0 = np.deg2rad(np.asarray(cfg.observer_angle_bound_deg, float))
+    e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg, float))
     idx, grid = np.arange(0, n * ns, max(ns // 10, 1)), payload_grid(m_nom, cfg)
+    acc = np.asarray(_state_poses(arm, jnp.asarray(q[idx]), jnp.asarray(qd[idx]), jnp.asarray(np.asarray(m_nom)[idx]),
+                                  grid, e0, e1, np.asarray(cfg.accel_bound, float))) * 1.2  # (len(idx), 3) [rad/s^2]
+    per = acc.reshape(n, -1, 3).max(axis=1)
+    return window_max(per, cfg.eta_window)
+
+
+@jax.jit
+def _state_poses(arm: Arm, q, qd, m, grid, e0, e1, a_max):
+    """(S, 3) at every pose, the largest |row_j| of D^-1 times the rigid-body torque
+    difference over the 512 corners of the observer-error and |a| boxes and the payloads."""
+    signs = jnp.asarray(np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T)  # (8, 3)
+    a_c = signs * a_max
 
     def at(qi, qdi, mi):
         def diff(s0, s1, a):
@@ -223,13 +251,11 @@ def state_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
                     + dyn.coriolis_gravity(arm, qi, qdi, mi) - dyn.coriolis_gravity(arm, qh, qdh, mi))
 
         f = jax.vmap(jax.vmap(jax.vmap(diff, (None, None, 0)), (None, 0, None)), (0, None, None))
-        tau = f(jnp.asarray(signs), jnp.asarray(signs), a_c).reshape(-1, 3)  # (512, 3) [N m]
+        tau = f(signs, signs, a_c).reshape(-1, 3)  # (512, 3) [N m]
         d_inv = jax.vmap(lambda mm: jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm)))(grid)  # (5, 3, 3)
         return jnp.max(jnp.abs(jnp.einsum("gjl,cl->gcj", d_inv, tau)), axis=(0, 1))
 
-    acc = jax.vmap(at)(q[idx], qd[idx], m_nom[idx]) * 1.2  # (len(idx), 3) [rad/s^2]
-    per = acc.reshape(n, -1, 3).max(axis=1)
-    return window_max(per, cfg.eta_window)
+    return jax.vmap(at)(q, qd, m)
 
 
 def structured_parts(arm: Arm, soil: Soil, parts, cfg: Config):
@@ -239,14 +265,14 @@ def structured_parts(arm: Arm, soil: Soil, parts, cfg: Config):
     with a stated torque excess, the saturation's |D^-1| times it (A49)."""
     q, qd, _, m_nom = parts
     lim = premise_limits(arm, soil, q, m_nom, cfg)
-    dinv = np.asarray(jax.jit(dinv_bound, static_argnums=3)(arm, q, m_nom, cfg))
+    dinv = dinv_bound(arm, q, m_nom, cfg)
     e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg))
     out = dict(
-        soil=np.asarray(jax.jit(soil_mismatch_bound, static_argnums=5)(arm, soil, q, m_nom, lim["depth_bound"], cfg)),
+        soil=soil_mismatch_bound(arm, soil, q, m_nom, lim["depth_bound"], cfg),
         payload=payload_mismatch_bound(arm, q, qd, m_nom, payload_error_bound(lim["depth_bound"], soil.width, cfg), cfg,
                                        True),
         friction=np.einsum("kjl,l->kj", dinv, 2 * np.asarray(arm.coulomb) + np.asarray(arm.viscous) * e1),
-        state=np.asarray(jax.jit(state_mismatch_bound, static_argnums=4)(arm, q, qd, m_nom, cfg)))
+        state=state_mismatch_bound(arm, q, qd, m_nom, cfg))
     if any(v > 0 for v in cfg.torque_excess_bound):  # saturation: D^-1 (command - delivered), A49
         out["saturation"] = np.einsum("kjl,l->kj", dinv, np.asarray(cfg.torque_excess_bound, float))
     return out, dinv
@@ -289,7 +315,7 @@ def _base_envelope(arm, soil, parts, cfg):
 def _base_derived(arm, soil, parts, cfg):
     q, qd, _, m_nom = parts
     lo, hi, _ = _base_envelope(arm, soil, parts, cfg)
-    dinv = jax.jit(dinv_bound, static_argnums=3)(arm, q, m_nom, cfg)
+    dinv = dinv_bound(arm, q, m_nom, cfg)
     pe = payload_error_bound(premise_limits(arm, soil, q, m_nom, cfg)["depth_bound"], soil.width, cfg)
     pay = payload_mismatch_bound(arm, q, qd, m_nom, pe, cfg)
     return lo - pay, hi + pay, dinv

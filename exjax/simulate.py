@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -211,6 +212,23 @@ def nominal_payload(arm: Arm, soil: Soil, rho, q, qd, dt, model: PayloadModel = 
     return jnp.concatenate([jnp.zeros(1, m.dtype), m])
 
 
+class GainsKey(NamedTuple):
+    """The Config fields ``with_gains`` reads, and only those: its static argument where it
+    is compiled, so configurations that differ elsewhere share the program. A field read
+    there but missing here fails at once (AttributeError), never silently."""
+    structure: str
+    eta_method: str
+    ts: float
+    n_sub: int
+    observer_angle_bound_deg: tuple
+    observer_rate_bound_deg: tuple
+    observer_vel_bound: float
+
+    @classmethod
+    def of(cls, cfg: Config) -> "GainsKey":
+        return cls(*(getattr(cfg, f) for f in cls._fields))
+
+
 def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
     """The model with new gains and everything that depends on them recomputed, in JAX
     (differentiable): the design model (Phi, Gam), two-rate's inflation of Omega_eta by
@@ -236,6 +254,9 @@ def with_gains(model: "Model", cfg: Config, gains: ctl.Gains) -> "Model":
                                   tube_edot=jnp.full_like(b.tube_edot, inf), da_bound=jnp.full_like(b.da_bound, inf)))
 
 
+_with_gains_jit = jax.jit(with_gains, static_argnums=1)  # cfg: a GainsKey
+
+
 def tube_defined(cfg: Config) -> bool:
     """Whether the configuration has an a-priori tube: two-rate, derived or structured
     Omega_eta, with sets (it may still fail to settle: ``tube.TubeDiverged``)."""
@@ -257,12 +278,12 @@ def apriori_tube(model: Model, cfg: Config):
                             np.asarray(ctl.p_blocks(g)))
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _set_arrays(cfg: Config, arm: Arm, q, qd):
-    """The initial set (M,), D(q0), the desired tip path (S, 2) and the planned tip velocity (S, 2)."""
-    template = _template(cfg)
-    e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
-    init = sets.box_supports(template, jnp.array([-e0, -v0]) - ROUND_OUT, jnp.array([e0, v0]) + ROUND_OUT)
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _set_arrays(n_dirs: int, ts: float, e0, v0, arm: Arm, q, qd):
+    """The initial set (M,), D(q0), the desired tip path (S, 2) and the planned tip velocity
+    (S, 2). Static: the template's size and Ts only, so that configurations share the program."""
+    template = sets.make_template(n_dirs, ts)
+    init = sets.box_supports(template, jnp.stack([-e0, -v0]) - ROUND_OUT, jnp.stack([e0, v0]) + ROUND_OUT)
     return (init, dyn.mass_matrix(arm, q[0], 0.0), jax.vmap(kin.tip_position, (None, 0))(arm, q),
             jax.vmap(lambda qi, qdi: kin.tip_jacobian(arm, qi) @ qdi)(q, qd))
 
@@ -307,7 +328,8 @@ def build_model(cfg: Config) -> Model:
     dt_sub = ts / ns
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     eps0 = np.stack([np.full(3, e0) + 0.5 * dt_sub**2 * np.abs(np.asarray(qdd[0])), np.full(3, v0)], axis=-1)
-    init, d0, ref_tip, tip_vel = _set_arrays(cfg, arm, q, qd)
+    init, d0, ref_tip, tip_vel = _set_arrays(cfg.n_dirs, cfg.ts, np.deg2rad(float(cfg.init_e_deg)),
+                                             np.deg2rad(float(cfg.init_edot_deg)), arm, q, qd)
     tip_normal, in_cut = path_frame(np.asarray(ref_tip), np.asarray(tip_vel), soil)
     wn = cfg.pd_wn
     model = Model(
@@ -339,7 +361,7 @@ def build_model(cfg: Config) -> Model:
             accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3,
                                    float)),
     )
-    model = jax.jit(with_gains, static_argnums=1)(model, cfg, gains)
+    model = _with_gains_jit(model, GainsKey.of(cfg), gains)
     try:
         tube = apriori_tube(model, cfg)
     except tube_mod.TubeDiverged:  # no a-priori bound for these gains: the tube stays inf (unknown),
