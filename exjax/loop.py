@@ -24,6 +24,7 @@ import jax.numpy as jnp
 
 from exjax import control as ctl
 from exjax import dynamics as dyn
+from exjax import eta_period
 from exjax import estimator as est
 from exjax import kinematics as kin
 from exjax import monitor as mon
@@ -79,6 +80,7 @@ class SetController:
     on the predicted set."""
     correction: Callable
     inner_loop: bool = True  # two-rate: CTC on the inner observer at every substep
+    uses_sets: bool = True  # the prediction for k + 1 takes the period's Omega_eta (A60)
 
     def estimate(self, model, spec, tmpl, h_pred, meas: Measurement, x_true, i0):
         """(posterior, contained, margin): Omega_r, and the monitor's flags on it."""
@@ -107,6 +109,7 @@ class SetController:
 class PDController:
     """The baseline: PD on the measurement and a finite-difference rate, no sets, no delta_a."""
     inner_loop: bool = False
+    uses_sets: bool = False
 
     def estimate(self, model, spec, tmpl, h_pred, meas: Measurement, x_true, i0):
         nan = jnp.full(3, jnp.nan)
@@ -232,15 +235,16 @@ def cost_floor(b_dt, p, eta, da, r):
 
 
 def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior,
-           contained, margin, cmd: Command, s: Substeps):
-    """The monitor over the period, and every per-step output (``Step``)."""
+           contained, margin, cmd: Command, s: Substeps, dis: eta_period.PeriodBound):
+    """The monitor over the period, and every per-step output (``Step``); eta and w are held
+    against the period's Omega_eta ``dis`` as the estimator used it."""
     g, b = model.ctrl.gains, model.bounds
     da = cmd.da
     prem_peak = jnp.max(s.premise[:, :8], axis=0)
     x_next = jnp.stack([model.ref.q[i0 + spec.n_sub] - y1.q, model.ref.qd[i0 + spec.n_sub] - y1.qd], axis=-1)
     # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
     # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
-    eta_ratio = jnp.max(jnp.maximum(s.eta / b.eta_hi[k], s.eta / b.eta_lo[k]), axis=0)
+    eta_ratio = jnp.max(jnp.maximum(s.eta / dis.hi, s.eta / dis.lo), axis=0)
     cost = jnp.einsum("ji,jil,jl->j", x_next, p, x_next) + g.r * da**2
     w_true = x_next - jnp.einsum("jab,jb->ja", model.est.phi, x_true) - cmd.c0 + model.est.gam * da[:, None]
     tip = kin.tip_position(arm, y.q)
@@ -258,8 +262,8 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
         tip=tip, tip_des=tip_des, tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1],
         x_hat=post.x_hat, delta_a=da, cost_bound=cmd.cost_bound, cost=cost,
         cost_floor=cost_floor(b_dt, p, s.eta, da, g.r), contained=contained,
-        eta_in=mon.eta_in(s.eta, b.eta_lo[k], b.eta_hi[k]),
-        w_in=mon.disturbance_in(tmpl, model.est.w_support[k], w_true, spec.containment_tol),
+        eta_in=mon.eta_in(s.eta, dis.lo, dis.hi), eta_halfwidth=jnp.maximum(-dis.lo, dis.hi),
+        w_in=mon.disturbance_in(tmpl, dis.w_support, w_true, spec.containment_tol),
         eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= b.mismatch_bound[k],
         accel_peak=jnp.max(jnp.abs(s.accel), 0),
         payload_err=y.payload - (obs[3] if spec.payload_estimate is PayloadEstimate.ESTIMATED
@@ -320,6 +324,7 @@ def rollout(model, sample, spec):
     p = ctl.p_blocks(model.ctrl.gains)  # the cost's P blocks: once per rollout, not per period
     g = model.ctrl.gains  # the design model's response to eta held over each substep (the cost's floor)
     b_dt = ctl.design_model(g.kp, g.kv, spec.ts, spec.two_rate, n_quad=spec.n_sub)[2] * (spec.ts / spec.n_sub)
+    sums = eta_period.input_response_sums(tmpl, ctl.design_model(g.kp, g.kv, spec.ts, spec.two_rate)[2], spec.ts)
 
     def period(carry, xs):
         y, h_pred, q_meas_prev, obs = carry
@@ -330,8 +335,13 @@ def rollout(model, sample, spec):
         post, contained, margin = ctrl.estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
         cmd = ctrl.command(model, spec, tmpl, p, post, meas, k, i0, h_pred)
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
-        out = record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs)
-        return (y1, cmd.h_next, meas.q_meas, obs1), out
+        # the period's Omega_eta from the |a| it commanded (A60), and the prediction with it
+        w_prior = model.est.w_support[k]
+        dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums)
+        h_next = cmd.h_next + (dis.w_support - w_prior) if ctrl.uses_sets else cmd.h_next
+        out = record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs,
+                     dis)
+        return (y1, h_next, meas.q_meas, obs1), out
 
     q0 = model.ref.q[0] - sample.x0[:, 0]
     y0 = plant.initial_state(arm, q0, model.ref.qd[0] - sample.x0[:, 1])

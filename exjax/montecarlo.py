@@ -57,14 +57,14 @@ def sample_one(model: sim.Model, cfg: Config, seed_key, index, spec: sim.LoopSpe
     return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=scale, contact_length=contact)
 
 
-STEP_KEYS = ("step_eta", "step_edot", "step_edot_halfwidth")  # per-step (n, 3) figures, reduced over samples
+STEP_KEYS = ("step_eta", "step_edot", "step_edot_halfwidth", "step_eta_halfwidth")  # per-step (n, 3), reduced over samples
 
 
 def step_maxima(red):
     """{key: (n, 3)} the per-step maxima over the finite samples of a batch's reductions
     (the tightness ratios compare them); -inf where no sample is finite."""
     ok = np.asarray(red["finite"]).astype(bool)[:, None, None]
-    return {k: np.max(np.where(ok, np.asarray(red[k], float), -np.inf), axis=0) for k in STEP_KEYS}
+    return {k: np.max(np.where(ok, np.asarray(red[k], float), -np.inf), axis=0) for k in STEP_KEYS if k in red}
 
 
 def reduce_rollout(out):
@@ -142,6 +142,7 @@ def reduce_rollout(out):
         step_eta=out.eta_peak.astype(jnp.float32),  # the period's largest |eta|
         step_edot=e_dot_abs.astype(jnp.float32),  # true |e_dot| at the step
         step_edot_halfwidth=out.edot_halfwidth.astype(jnp.float32),  # Omega_r's e_dot half-width
+        step_eta_halfwidth=out.eta_halfwidth.astype(jnp.float32),  # the period's Omega_eta as the estimator used it
     )
 
 

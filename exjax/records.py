@@ -68,7 +68,8 @@ class Step(NamedTuple):
     cost: jnp.ndarray  # (3,) the realised cost of the step
     cost_floor: jnp.ndarray  # (3,) what any interval Omega_eta holding 0 and the realised eta would bound it by, at least
     contained: jnp.ndarray  # (3,) the true state inside Omega_r
-    eta_in: jnp.ndarray  # (3,) every substep's eta inside Omega_eta
+    eta_in: jnp.ndarray  # (3,) every substep's eta inside the period's Omega_eta (as the estimator used it, A60)
+    eta_halfwidth: jnp.ndarray  # (3,) that Omega_eta's half-width [rad/s^2]
     w_in: jnp.ndarray  # (3,) the period's exact disturbance w_k inside B_d Omega_eta
     eta_peak: jnp.ndarray  # (3,) largest |eta| over the substeps [rad/s^2]
     mismatch_peak: jnp.ndarray  # (3,) largest |a - qdd| over the substeps [rad/s^2]

@@ -17,6 +17,7 @@ import numpy as np
 
 from exjax import control as ctl
 from exjax import disturbance as dist
+from exjax import eta_period
 from exjax import dynamics as dyn
 from exjax import kinematics as kin
 from exjax import observer as obs_mod
@@ -118,6 +119,9 @@ class Bounds:
     premise_scale: jnp.ndarray  # (2, 3) stated observer-error bounds (structured) [rad, rad/s] (inf: none)
     payload_error: jnp.ndarray  # (n_steps,) stated payload-error bound per period [kg] (inf: none; A54)
     accel_bound: jnp.ndarray  # (3,) stated |a| bound [rad/s^2] (inf: none)
+    # the estimator's M from the period's commanded |a| (A60): min(M, post_const + post_gain @ alpha)
+    post_gain: jnp.ndarray  # (n_steps, 3, 3) [1] (0 where the method has none)
+    post_const: jnp.ndarray  # (n_steps, 3) [rad/s^2] (inf where the method has none)
 
 
 @pytree_dataclass
@@ -323,6 +327,9 @@ def build_model(cfg: Config) -> Model:
         d_v = qdk[1:] - qdk[:-1] - ts * qddk[:-1]
         d_shift = np.stack([d_e, d_v], axis=-1)
     lo, hi, dinv = dist.METHODS[cfg.eta_method].base(arm, soil, (q, qd, qdd, m_nom), cfg)
+    post_gain, post_const = (eta_period.posterior_affine(arm, soil, (q, qd, qdd, m_nom), cfg, dinv)
+                             if cfg.eta_method == "structured"
+                             else (np.zeros((n, 3, 3)), np.full((n, 3), np.inf)))
     lim = dist.premise_limits(arm, soil, q, m_nom, cfg)
     resp = obs_mod.responses(cfg.observer_alpha, cfg.observer_beta, ts / ns)
     dt_sub = ts / ns
@@ -359,7 +366,8 @@ def build_model(cfg: Config) -> Model:
                                      if cfg.eta_method in ("derived", "structured")
                                      else np.full(n, np.inf)),
             accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3,
-                                   float)),
+                                   float),
+            post_gain=post_gain, post_const=post_const),
     )
     model = _with_gains_jit(model, GainsKey.of(cfg), gains)
     try:

@@ -112,7 +112,7 @@ def main(argv=None):
     cfg = from_dict(s["config"])
     parts = [_store.load_samples(args.run_dir, mmap=False)]
     with np.load(args.run_dir / "bounds.npz") as b:
-        stepmax = [{k: b[f"stepmax_{k}"] for k in STEP_KEYS}]
+        stepmax = [{k: b[f"stepmax_{k}"] for k in STEP_KEYS if f"stepmax_{k}" in b.files}]
     adv = args.run_dir / "adversarial.npz"
     if adv.exists():
         with np.load(adv) as z:

@@ -62,7 +62,8 @@ def apriori_section(s, st):
     t = s.get("tightness") or {}
     trows = [[k, *(f'{t[k][j]:.1f}' if t.get(k, {}).get(j) is not None else "-" for j in JOINTS),
               t.get("targets", {}).get(k, "-")]
-             for k in ("eta_halfwidth_ratio", "eta_halfwidth_ratio_peak", "edot_halfwidth_ratio", "apriori_ratio")
+             for k in ("eta_halfwidth_ratio", "eta_halfwidth_ratio_peak", "eta_halfwidth_ratio_sets",
+                       "edot_halfwidth_ratio", "apriori_ratio")
              if k in t]
     c = s["cost"]
     word = st["tube"] or "-"

@@ -82,7 +82,9 @@ def checked_premises(cfg, model, has_tube):
     """The premises of the guarantee that every run checks, in words (the verdict lists them)."""
     out = [f"angle noise within +-{cfg.noise_deg:g} deg (every sample the loop uses)",
            "soil k_c and rho_s inside the controller's ranges, the true arm the nominal one (per sample)",
-           "every disturbance w_k inside B_d Omega_eta (every control step)"]
+           "every disturbance w_k inside B_d Omega_eta (every control step; "
+           + ("the period's Omega_eta from the |a| it commanded, A60)" if cfg.eta_method == "structured"
+              and cfg.controller != "pd" else "the stated Omega_eta)")]
     if cfg.eta_method in ("envelope", "derived", "structured") and cfg.controller != "pd":
         out.append(f"cut depth of the true and the estimated state within the envelope's (the plan's +- {cfg.eta_window} periods + "
                    f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)")
@@ -163,7 +165,9 @@ def tightness(arrays, model, sources="random", stepmax=None):
     largest half-width over largest |eta|); edot_halfwidth_ratio: median over control
     steps of the largest e_dot half-width of any sample's Omega_r over the largest true
     |e_dot| of any sample at that step; apriori_ratio: the a-priori tube's largest |e|
-    bound over the largest |e| at any substep. None where no tube exists.
+    bound over the largest |e| at any substep. None where no tube exists. eta_halfwidth_ratio_sets
+    (runs since session 17): the same as eta_halfwidth_ratio for the Omega_eta the estimator
+    used in each period (A60), the largest of any sample at the step.
     """
     parts = arrays if isinstance(arrays, (list, tuple)) else [arrays]
     ok = [p["finite"].astype(bool) for p in parts]
@@ -172,10 +176,12 @@ def tightness(arrays, model, sources="random", stepmax=None):
     cat = {"peak_e_sub": np.concatenate([p["peak_e_sub"][o] for p, o in zip(parts, ok)])}
     sm = stepmax if stepmax is not None else [step_maxima(p) for p in parts]
     sm = sm if isinstance(sm, (list, tuple)) else [sm]
-    cat.update({k: np.stack([x[k] for x in sm]) for k in STEP_KEYS})  # (sources, n, 3)
+    cat.update({k: np.stack([x[k] for x in sm]) for k in STEP_KEYS if all(k in x for x in sm)})  # (sources, n, 3)
     hw = np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi))  # (n, 3)
+    sets_hw = [x["step_eta_halfwidth"] for x in sm if "step_eta_halfwidth" in x]  # runs since session 17 (A60)
     with np.errstate(divide="ignore", invalid="ignore"):
         eta_step = hw / cat["step_eta"].max(axis=0)
+        sets_step = np.max(sets_hw, axis=0) / cat["step_eta"].max(axis=0) if len(sets_hw) == len(sm) else None
         edot_step = cat["step_edot_halfwidth"].max(axis=0) / cat["step_edot"].max(axis=0)
     tube = np.asarray(model.bounds.tube_e)
     has_tube = _has_tube(model)
@@ -188,6 +194,8 @@ def tightness(arrays, model, sources="random", stepmax=None):
         out["eta_halfwidth_ratio_peak"][j] = float(hw[:, i].max() / cat["step_eta"][:, :, i].max())
         out["edot_halfwidth_ratio"][j] = float(np.nanmedian(edot_step[1:, i]))  # step 0: the initial set
         out["apriori_ratio"][j] = float(tube[:, i].max() / worst_e[i]) if has_tube else None
+    if sets_step is not None:  # the estimator's Omega_eta per period (A60): the largest of any sample at the step
+        out["eta_halfwidth_ratio_sets"] = {j: float(np.nanmedian(sets_step[:, i])) for i, j in enumerate(JOINTS)}
     return out
 
 

@@ -88,21 +88,31 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     # inside Omega_eta (ours is one of the interval classes the floor covers)
     assert np.all(out["cost_floor"] > 0)
     assert np.all(out["cost_floor"] <= out["cost_bound"] * (1 + 1e-3))
+    # the period's Omega_eta from the commanded |a| (A60): inside the a-priori one, tighter
+    # somewhere, and eta inside it at every substep (eta_in, w_in above)
+    prior = np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi))[: spec.n_steps]
+    assert np.all(out["eta_halfwidth"] <= prior * (1 + 1e-12)) and np.any(out["eta_halfwidth"] < 0.9 * prior)
+    assert out["eta_in"].all()
     # the payload-error premise per period (A54): the ratio the monitor reports is the
     # realised error over that period's premise, below 1 here
     pe = np.asarray(model.bounds.payload_error)
     np.testing.assert_allclose(out["payload_err_ratio"], out["payload_err_peak"] / pe, rtol=1e-12)
     assert np.all(out["payload_err_ratio"] <= 1) and out["payload_err_ratio"].max() > 0
-    # the guarantee check must catch a deliberately too-small Omega_eta, and the monitor a
-    # too-small payload-error premise
+    # the guarantee check must catch a deliberately too-small Omega_eta (both the a-priori one
+    # and the period's from the commanded |a|, A60, which the estimator uses where it is
+    # tighter: everywhere here), and the monitor a too-small payload-error premise
+    b = model.bounds
     small = replace(model, est=replace(model.est, w_support=model.est.w_support * 0.01),
-                    bounds=replace(model.bounds, payload_error=model.bounds.payload_error * 1e-3))
+                    bounds=replace(b, payload_error=b.payload_error * 1e-3, post_const=b.post_const * 0.01,
+                                   post_gain=b.post_gain * 0.01, eta_lo=b.eta_lo * 0.01, eta_hi=b.eta_hi * 0.01,
+                                   mismatch_bound=b.mismatch_bound * 0.01))
     bad = as_np(batched_rollout(small, batch, spec))
     assert (~bad["w_in"]).sum() > 0
     assert (~bad["contained"]).sum() > 0
     assert bad["payload_err_ratio"].max() > 1
     # and the floor check catches the bound of the too-small sets below what the realised eta reaches
     assert (bad["cost_floor"] > bad["cost_bound"] * (1 + 1e-3)).any()
+    assert (~bad["eta_in"]).sum() > 0
 
 
 def test_cost_floor_is_the_reach_of_the_half_interval_class():

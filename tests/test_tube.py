@@ -275,3 +275,80 @@ def test_tube_floor_is_the_reach_of_the_envelope_class(capsys):
         assert run_cli(cost_floor.main, bad) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "Traceback" not in err[0]
+
+
+def test_period_omega_eta_from_the_commanded_accel(arm):
+    """A60 (exjax.eta_period): the affine bound M(alpha) of the payload and rigid-body parts
+    (1) at one pose, over random accelerations inside the box alpha, payloads up to the cap
+    and observer errors inside their box, never below the realised value and attained at a
+    corner within a few per cent; (2) along the default plan, at alpha = accel_bound never
+    below the a-priori M (a max of sums is at most a sum of maxes), so the loop's
+    min(M, M(alpha)) is M at the stated box; (3) B_d of the period's interval by the sums of
+    ``input_response_sums`` equals ``sets.segment_integral_supports``."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+
+    from exjax import control as ctl
+    from exjax import disturbance as dist
+    from exjax import dynamics as dyn
+    from exjax import eta_period as ep
+    from exjax import sets
+
+    q, qd, m = np.array([0.35, -1.6, -1.4]), np.array([0.2, -0.4, 0.9]), 600.0
+    cfg = types.SimpleNamespace(**{**dataclasses.asdict(two_rate_config()), "n_sub": 1, "eta_window": 0}, n_steps=1)
+    grid = dist.payload_grid(np.array([m]), cfg)
+    e0, e1 = np.deg2rad(cfg.observer_angle_bound_deg), np.deg2rad(cfg.observer_rate_bound_deg)
+    g_p, n_p = (np.asarray(x)[0] for x in ep._payload_mats(arm, q[None], qd[None], grid))
+    g_s, n_s = (np.asarray(x)[0] for x in ep._state_mats(arm, q[None], qd[None], jnp.array([m]), grid, e0, e1))
+    alpha = np.array([12.0, 20.0, 90.0])
+    rng = np.random.default_rng(3)
+
+    def payload_part(a, mm):  # per kg of payload error: D(m)^-1 (P a + n_1)
+        p = dyn.mass_matrix(arm, q, 1.0) - dyn.mass_matrix(arm, q, 0.0)
+        b = dyn.bias_forces(arm, q, qd, 1.0) - dyn.bias_forces(arm, q, qd, 0.0)
+        return jnp.abs(jnp.linalg.solve(dyn.mass_matrix(arm, q, mm), p @ a + b))
+
+    def state_part(a, s0, s1, mm):
+        qh, qdh = q + s0 * e0, qd + s1 * e1
+        tau = (dyn.mass_matrix(arm, q, m) - dyn.mass_matrix(arm, qh, m)) @ a + dyn.coriolis_gravity(
+            arm, q, qd, m) - dyn.coriolis_gravity(arm, qh, qdh, m)
+        return jnp.abs(jnp.linalg.solve(dyn.mass_matrix(arm, q, mm), tau))
+
+    a = rng.uniform(-1, 1, (4000, 3)) * alpha
+    mm = rng.uniform(0.0, float(grid[-1]), 4000)
+    s0, s1 = rng.uniform(-1, 1, (4000, 3)), rng.uniform(-1, 1, (4000, 3))
+    pay = np.asarray(jax.jit(jax.vmap(payload_part))(a, mm))
+    st = np.asarray(jax.jit(jax.vmap(state_part))(a, s0, s1, mm))
+    assert np.all(pay <= g_p @ alpha + n_p + 1e-9) and np.all(st <= g_s @ alpha + n_s + 1e-9)
+    # attained, nearly: for each joint's row i, the corner a = alpha sign(row_i(D^-1 P)) sign((D^-1 n_1)_i)
+    p1 = np.asarray(dyn.mass_matrix(arm, q, 1.0) - dyn.mass_matrix(arm, q, 0.0))
+    n1 = np.asarray(dyn.bias_forces(arm, q, qd, 1.0) - dyn.bias_forces(arm, q, qd, 0.0))
+    for i in range(3):
+        def corner(mm):
+            d_inv = np.linalg.inv(np.asarray(dyn.mass_matrix(arm, q, mm)))
+            return float(payload_part(alpha * np.sign((d_inv @ p1)[i]) * np.sign((d_inv @ n1)[i]), mm)[i])
+        best = max(corner(g) for g in np.linspace(0.0, float(grid[-1]), 9))
+        assert best >= 0.97 * (g_p @ alpha + n_p)[i], (i, best, (g_p @ alpha + n_p)[i])
+    # (2) along the default plan
+    model = sim.build_model(two_rate_config())
+    b = model.bounds
+    stated = np.asarray(b.post_const) + np.einsum("kij,j->ki", np.asarray(b.post_gain), np.asarray(b.accel_bound))
+    assert np.all(stated >= np.asarray(b.mismatch_bound) * (1 - 1e-12))
+    # (3) the period's B_d [lo, hi] by the sums, against the quadrature
+    g = model.ctrl.gains
+    b_s = ctl.design_model(g.kp, g.kv, 0.1, True)[2]
+    tmpl = sets.Template(model.est.normals, model.est.vertex_maps)
+    sums = ep.input_response_sums(tmpl, b_s, 0.1)
+    m_a, pad = np.array([40.0, 100.0, 900.0]), np.array([5.0, 5.0, 5.0])  # eta_hi = M + the observer part
+    fake = types.SimpleNamespace(mismatch_bound=m_a[None], post_const=np.array([[10.0, 200.0, 0.0]]),
+                                 post_gain=np.zeros((1, 3, 3)), eta_lo=-(m_a + pad)[None], eta_hi=(m_a + pad)[None])
+    w_prior = np.full((3, tmpl.normals.shape[0]), 7.0)
+    got = ep.period_bound(fake, w_prior, 0, np.zeros(3), sums)
+    np.testing.assert_allclose(np.asarray(got.hi), [15.0, 105.0, 5.0])  # the stick's M(alpha) is not tighter
+    np.testing.assert_allclose(np.asarray(got.lo), -np.asarray(got.hi))
+    np.testing.assert_array_equal(np.asarray(got.w_support)[1], w_prior[1])
+    for j in (0, 2):
+        ref = sets.segment_integral_supports(tmpl, b_s[j], 0.1, float(got.lo[j]), float(got.hi[j]))
+        np.testing.assert_allclose(np.asarray(got.w_support)[j], np.asarray(ref), rtol=1e-12)

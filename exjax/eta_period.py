@@ -1,0 +1,134 @@
+"""The estimator's Omega_eta period by period, from the acceleration the controller commanded
+(A60; docs/estimator.md, "The period's Omega_eta").
+
+The structured method's payload and rigid-body parts of M are linear in the commanded
+acceleration a, which the a-priori bound (``exjax.disturbance``) takes over the stated box
+|a| <= accel_bound. The controller knows the a it commanded; once a period has run, its
+largest |a_j| per joint bounds those parts more tightly, and the estimator's prediction for
+the next control step uses that Omega_eta. The a-priori one stays for what must be fixed
+before the period: delta_a's min-max and its cost bound, and the a-priori tube.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from exjax import dynamics as dyn
+from exjax.config import Config
+from exjax.corners import window_max
+from exjax.disturbance import payload_error_bound, payload_grid, premise_limits, soil_mismatch_bound
+from exjax.params import Arm, Soil
+
+
+@jax.jit
+def _payload_mats(arm: Arm, q, qd, masses):
+    """(S, 3, 3), (S, 3): at every pose, the elementwise max over the true payloads of
+    |D(m)^-1 P| and |D(m)^-1 n_1| (``payload_mismatch_bound``'s gain, split by |a|)."""
+    def at(qi, qdi):
+        p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
+        b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
+
+        def one(m):
+            d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, m))
+            return jnp.abs(d_inv @ p), jnp.abs(d_inv @ b)
+
+        g, nn = jax.vmap(one)(masses)
+        return g.max(axis=0), nn.max(axis=0)
+
+    return jax.vmap(at)(q, qd)
+
+
+@jax.jit
+def _state_mats(arm: Arm, q, qd, m, grid, e0, e1):
+    """(S, 3, 3), (S, 3): at every pose, the elementwise max over the observer-error box's
+    corners and the payload grid of |D^-1 (D(q) - D(th))| and |D^-1 (CG(q, qd) - CG(th, thd))|
+    (``state_mismatch_bound``'s torque, split by |a|)."""
+    signs = jnp.asarray(np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T)  # (8, 3)
+
+    def at(qi, qdi, mi):
+        d_inv = jax.vmap(lambda mm: jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm)))(grid)  # (5, 3, 3)
+        dd = jax.vmap(lambda s0: dyn.mass_matrix(arm, qi, mi) - dyn.mass_matrix(arm, qi + s0 * e0, mi))(signs)
+        cg = jax.vmap(jax.vmap(lambda s0, s1: dyn.coriolis_gravity(arm, qi, qdi, mi) - dyn.coriolis_gravity(
+            arm, qi + s0 * e0, qdi + s1 * e1, mi), (None, 0)), (0, None))(signs, signs).reshape(-1, 3)
+        return (jnp.max(jnp.abs(jnp.einsum("gjl,clm->gcjm", d_inv, dd)), axis=(0, 1)),
+                jnp.max(jnp.abs(jnp.einsum("gjl,cl->gcj", d_inv, cg)), axis=(0, 1)))
+
+    return jax.vmap(at)(q, qd, m)
+
+
+def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
+    """(gain (n, 3, 3), const (n, 3)): the structured M as an affine bound in the period's
+    largest commanded |a| per joint, alpha: M(alpha) = const + gain @ alpha (A60).
+
+    The payload and rigid-body parts are linear in a; with the stated box |a| <= accel_bound
+    they are maximised over it (``payload_mismatch_bound``, ``state_mismatch_bound``). The
+    controller knows the a it commanded over each period, so after the period the largest
+    |a_j| is known, and |row_i(X a)| <= sum_j |X|_ij alpha_j with |X| the elementwise max over
+    the period's poses (and +- eta_window periods), the payloads and the observer-error
+    corners, as the stated parts take it. The other parts (soil, friction, saturation)
+    do not depend on a. The same margin and floor. The loop takes min(M, M(alpha)), both sound;
+    at alpha = accel_bound M(alpha) >= M (tested), since a max of sums is at most a sum of maxes."""
+    q, qd, _, m_nom = parts
+    n, ns = cfg.n_steps, cfg.n_sub
+    lim = premise_limits(arm, soil, q, m_nom, cfg)
+    pe = payload_error_bound(lim["depth_bound"], soil.width, cfg)
+    masses = np.linspace(0.0, float(payload_grid(np.asarray(m_nom), cfg)[-1]), 9)
+    g_pay, n_pay = (np.asarray(x) for x in _payload_mats(arm, jnp.asarray(q[: n * ns]), jnp.asarray(qd[: n * ns]),
+                                                          jnp.asarray(masses)))
+    g_pay = window_max(g_pay.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window)
+    n_pay = window_max(n_pay.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
+    scale = 1.1 * np.asarray(pe, float)
+    if cfg.payload_speed_bound <= 0:  # as payload_mismatch_bound: zero while the plan has no payload nearby
+        has = window_max(np.asarray(m_nom)[: n * ns].reshape(n, ns).max(axis=1) > 1.0, cfg.eta_window)
+        scale = np.where(has, scale, 0.0)
+    e0 = np.deg2rad(np.asarray(cfg.observer_angle_bound_deg, float))
+    e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg, float))
+    idx = np.arange(0, n * ns, max(ns // 10, 1))
+    g_st, n_st = (np.asarray(x) for x in _state_mats(arm, jnp.asarray(q[idx]), jnp.asarray(qd[idx]),
+                                                      jnp.asarray(np.asarray(m_nom)[idx]), payload_grid(m_nom, cfg),
+                                                      e0, e1))
+    g_st = window_max(1.2 * g_st.reshape(n, -1, 3, 3).max(axis=1), cfg.eta_window)
+    n_st = window_max(1.2 * n_st.reshape(n, -1, 3).max(axis=1), cfg.eta_window)
+    rest = soil_mismatch_bound(arm, soil, q, m_nom, lim["depth_bound"], cfg) + np.einsum(
+        "kjl,l->kj", dinv, 2 * np.asarray(arm.coulomb) + np.asarray(arm.viscous) * e1)
+    if any(v > 0 for v in cfg.torque_excess_bound):
+        rest = rest + np.einsum("kjl,l->kj", dinv, np.asarray(cfg.torque_excess_bound, float))
+    k = 1 + cfg.eta_margin
+    gain = k * (scale[:, None, None] * g_pay + g_st)
+    const = k * (rest + scale[:, None] * n_pay + n_st) + cfg.eta_floor
+    return gain, const
+
+
+class PeriodBound(NamedTuple):
+    """Omega_eta over one period as the estimator uses it: [lo, hi] (3,) and B_d of it (3, M)."""
+    lo: jnp.ndarray
+    hi: jnp.ndarray
+    w_support: jnp.ndarray
+
+
+def input_response_sums(tmpl, b_s, ts: float):
+    """(3, 3, M) per joint: int max(n.b, 0), int min(n.b, 0) and int |n.b| over the period, by
+    the midpoint rule of ``sets.segment_integral_supports`` (b_s (3, Q, 2)). With lo <= 0 <= hi,
+    B_d [lo, hi]'s supports are hi A+ + lo A- + 1e-3 max(|lo|, |hi|) |A| + 1e-15, the same sum."""
+    proj = jnp.einsum("jqa,ma->jqm", b_s, tmpl.normals) * (ts / b_s.shape[-2])
+    return jnp.stack([jnp.sum(jnp.maximum(proj, 0.0), axis=1), jnp.sum(jnp.minimum(proj, 0.0), axis=1),
+                      jnp.sum(jnp.abs(proj), axis=1)], axis=1)
+
+
+def period_bound(bounds, w_prior, k, alpha, sums) -> PeriodBound:
+    """The estimator's Omega_eta for period k once the period has run (A60): M replaced by
+    min(M, post_const + post_gain @ alpha), alpha the largest |a| per joint the controller
+    commanded over the period, and B_d of it (``input_response_sums``); the a-priori one
+    (``w_prior``) where that is not tighter, or the method has no such bound."""
+    m = bounds.mismatch_bound[k]
+    m_fin = jnp.where(jnp.isfinite(m), m, 0.0)
+    cand = bounds.post_const[k] + bounds.post_gain[k] @ alpha
+    tighter = jnp.isfinite(m) & (cand < m_fin)
+    d = jnp.where(tighter, m_fin - jnp.where(tighter, cand, m_fin), 0.0)  # no NaN in either branch's gradient
+    lo, hi = bounds.eta_lo[k] + d, bounds.eta_hi[k] - d
+    w = (hi[:, None] * sums[:, 0] + lo[:, None] * sums[:, 1]
+         + 1e-3 * jnp.maximum(-lo, hi)[:, None] * sums[:, 2] + 1e-15)
+    return PeriodBound(lo, hi, jnp.where(tighter[:, None], w, w_prior))
