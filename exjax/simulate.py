@@ -292,16 +292,6 @@ def _set_arrays(n_dirs: int, ts: float, e0, v0, arm: Arm, q, qd):
             jax.vmap(lambda qi, qdi: kin.tip_jacobian(arm, qi) @ qdi)(q, qd))
 
 
-def path_frame(ref_tip, tip_vel, soil: Soil):
-    """(unit normals (S, 2), in-cut mask (S,)) of the planned tip path: the normal of the
-    planned tip velocity where the plan moves faster than 1 cm/s (0 elsewhere: no direction
-    to be normal to), and whether the planned cut depth exceeds 1 mm."""
-    speed = np.linalg.norm(tip_vel, axis=-1, keepdims=True)
-    normal = np.where(speed > 0.01, np.stack([-tip_vel[:, 1], tip_vel[:, 0]], -1) / np.maximum(speed, 1e-12), 0.0)
-    depth = jax.vmap(soil_mod.cut_depth, (None, 0))(soil, jnp.asarray(ref_tip))
-    return normal, np.asarray(depth) > 1e-3
-
-
 def build_model(cfg: Config) -> Model:
     """Everything a rollout needs that does not change per sample (IK, Omega_eta, sets)."""
     cfg.validate()
@@ -337,7 +327,7 @@ def build_model(cfg: Config) -> Model:
     eps0 = np.stack([np.full(3, e0) + 0.5 * dt_sub**2 * np.abs(np.asarray(qdd[0])), np.full(3, v0)], axis=-1)
     init, d0, ref_tip, tip_vel = _set_arrays(cfg.n_dirs, cfg.ts, np.deg2rad(float(cfg.init_e_deg)),
                                              np.deg2rad(float(cfg.init_edot_deg)), arm, q, qd)
-    tip_normal, in_cut = path_frame(np.asarray(ref_tip), np.asarray(tip_vel), soil)
+    tip_normal, in_cut = traj.path_frame(np.asarray(ref_tip), np.asarray(tip_vel), soil)
     wn = cfg.pd_wn
     model = Model(
         arm_nom=arm, soil=soil, knots_x=np.asarray(cfg.knots_x), noise_true=noise * cfg.noise_sample_scale,
@@ -357,7 +347,7 @@ def build_model(cfg: Config) -> Model:
             eta_lo=np.asarray(lo), eta_hi=np.asarray(hi), eta_lo_base=np.asarray(lo), eta_hi_base=np.asarray(hi),
             dinv_abs=dinv, mismatch_bound=np.zeros((n, 3)),
             obs_resp=obs_mod.Responses(*(np.asarray(r) for r in resp)), eps0=eps0,
-            observer_noise_bound=np.zeros(3), free_space=free_space_mask(np.asarray(ref_tip), cfg),
+            observer_noise_bound=np.zeros(3), free_space=traj.free_space_mask(np.asarray(ref_tip), cfg),
             tube_e=np.zeros((n * ns + 1, 3)), tube_edot=np.zeros((n * ns + 1, 3)), da_bound=np.zeros((n, 3)),
             **lim,
             premise_scale=np.deg2rad(np.stack([cfg.observer_angle_bound_deg, cfg.observer_rate_bound_deg]))
@@ -378,18 +368,6 @@ def build_model(cfg: Config) -> Model:
         model = replace(model, bounds=replace(model.bounds, tube_e=jnp.asarray(tube.e),
                                               tube_edot=jnp.asarray(tube.edot), da_bound=jnp.asarray(tube.da)))
     return model
-
-
-def free_space_mask(ref_tip, cfg: Config):
-    """(n_steps,) 1.0 in the periods after the first second (the observer's initial error
-    has died out: its slow mode decays as 0.975^1000 at the defaults) and before the
-    plan's tip first comes within 5 cm of the ground: there the commanded-minus-realised
-    acceleration is only the friction compensated at the estimated rate, so the inner
-    observer's error is driven by the angle noise almost alone."""
-    n, ns = cfg.n_steps, cfg.n_sub
-    z = ref_tip[: n * ns, 1].reshape(n, ns)
-    above = np.cumprod(np.all(z > cfg.ground_z + 0.05, axis=1)).astype(bool)
-    return (above & (np.arange(n) * cfg.ts >= 1.0)).astype(float)
 
 
 def nominal_sample(model: Model, spec: LoopSpec, key=None) -> Sample:

@@ -21,8 +21,9 @@ import numpy as np
 import scipy.optimize
 
 from exjax import kinematics as kin
-from exjax.config import MODES  # noqa: F401  (the modes' names live in the leaf config)
-from exjax.params import Arm
+from exjax import soil as soil_mod
+from exjax.config import MODES, Config  # noqa: F401  (the modes' names live in the leaf config)
+from exjax.params import Arm, Soil
 
 
 
@@ -175,3 +176,25 @@ def mode_gamma(arm: Arm, path: DigPath, mode: str, lam: float = 1e-2, dt: float 
 def _combined_gamma(log_ratio):
     """Gamma with log10(gamma3/gamma4) = log_ratio at a fixed geometric mean of 10."""
     return np.array([GAMMA_BOOM, 10.0 ** (1 + log_ratio / 2), 10.0 ** (1 - log_ratio / 2)])
+
+
+def path_frame(ref_tip, tip_vel, soil: Soil):
+    """(unit normals (S, 2), in-cut mask (S,)) of the planned tip path: the normal of the
+    planned tip velocity where the plan moves faster than 1 cm/s (0 elsewhere: no direction
+    to be normal to), and whether the planned cut depth exceeds 1 mm."""
+    speed = np.linalg.norm(tip_vel, axis=-1, keepdims=True)
+    normal = np.where(speed > 0.01, np.stack([-tip_vel[:, 1], tip_vel[:, 0]], -1) / np.maximum(speed, 1e-12), 0.0)
+    depth = jax.vmap(soil_mod.cut_depth, (None, 0))(soil, jnp.asarray(ref_tip))
+    return normal, np.asarray(depth) > 1e-3
+
+
+def free_space_mask(ref_tip, cfg: Config):
+    """(n_steps,) 1.0 in the periods after the first second (the observer's initial error
+    has died out: its slow mode decays as 0.975^1000 at the defaults) and before the
+    plan's tip first comes within 5 cm of the ground: there the commanded-minus-realised
+    acceleration is only the friction compensated at the estimated rate, so the inner
+    observer's error is driven by the angle noise almost alone."""
+    n, ns = cfg.n_steps, cfg.n_sub
+    z = ref_tip[: n * ns, 1].reshape(n, ns)
+    above = np.cumprod(np.all(z > cfg.ground_z + 0.05, axis=1)).astype(bool)
+    return (above & (np.arange(n) * cfg.ts >= 1.0)).astype(float)

@@ -50,7 +50,6 @@ def test_contour_error_and_path_frame(arm):
     import numpy as np
 
     from exjax import kinematics as kin
-    from exjax import simulate as sim
     from exjax.params import default_soil
 
     n = jnp.array([0.6, 0.8])
@@ -60,7 +59,7 @@ def test_contour_error_and_path_frame(arm):
     vel = np.array([[1.0, 0.0], [0.0, -0.5], [1e-4, 0.0]])
     tips = np.array([[5.0, -1.0], [5.0, -2.0], [5.0, -1.7]])  # ground at -1.8 m: above, 20 cm deep, above
     soil = default_soil()
-    normal, cut = sim.path_frame(tips, vel, soil)
+    normal, cut = tr.path_frame(tips, vel, soil)
     np.testing.assert_allclose(np.linalg.norm(normal[:2], axis=1), 1.0)
     np.testing.assert_allclose(np.sum(normal[:2] * vel[:2], axis=1), 0.0, atol=1e-15)
     assert np.all(normal[2] == 0)  # slower than 1 cm/s: no direction
