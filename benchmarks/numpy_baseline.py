@@ -10,6 +10,7 @@ implementations of the same computation.
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg
 
 
 def unit(a):
@@ -166,6 +167,13 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     nz, lim = g(model.ctrl.noise), g(model.ctrl.torque_limit)
     alpha, beta, rho_nom = g(model.ctrl.obs_alpha), g(model.ctrl.obs_beta), float(model.ctrl.rho_nom)
     kc_nom = float(model.ctrl.kc_nom)
+    b = model.bounds
+    mis, post_c, post_g = g(b.mismatch_bound), g(b.post_const), g(b.post_gain)
+    eta_lo, eta_hi = g(b.eta_lo), g(b.eta_hi)
+    # the design model's input response b(s) = expm(A (Ts - s)) B at 400 midpoints, by scipy
+    mids = (np.arange(400) + 0.5) * ts / 400
+    b_mid = [np.array([scipy.linalg.expm(np.array([[0.0, 1.0], [-p_, -v_]]) * (ts - s_))[:, 1] for s_ in mids])
+             for p_, v_ in zip(kp, kv)] if two_rate else None
     n_steps = n_steps or d_shift.shape[0]
     noise = noise if two_rate else noise[:, None, :]
     q, qd, ms = ref_q[0] - x0[:, 0], ref_qd[0] - x0[:, 1], 0.0
@@ -208,6 +216,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
         das.append(da)
         bounds.append(bnd)
         sups.append(np.stack(h_r))
+        a_peak = np.zeros(3)  # the period's largest commanded |a| (A60)
         for j in range(n_sub):
             i = i0 + j
             if two_rate:
@@ -215,6 +224,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 res = q + noise[k, j] - th_p
                 th, thd = th_p + alpha * res, thd_p + beta / dt * res
                 a_prev = ref_qdd[i] + kp * (ref_q[i] - th) + kv * (ref_qd[i] - thd) + da
+                a_peak = np.maximum(a_peak, np.abs(a_prev))
                 # the payload swept along the observer's path: the plant's soil geometry, nominal density
                 _, joints, _, _, jtip = nom.geometry(th)
                 v_h = jtip @ thd
@@ -233,6 +243,16 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
             k3 = f([u + dt / 2 * w for u, w in zip(y, k2)])
             k4 = f([u + dt * w for u, w in zip(y, k3)])
             q, qd, ms, front, shear = (u + dt / 6 * (a + 2 * b + 2 * c + d) for u, a, b, c, d in zip(y, k1, k2, k3, k4))
+        if two_rate:  # the estimator's Omega_eta for the period from the a it commanded (A60)
+            for j in range(3):
+                m_a = mis[k, j]
+                m_p = min(m_a, post_c[k, j] + post_g[k, j] @ a_peak) if np.isfinite(m_a) else m_a
+                if m_p < m_a:
+                    lo, hi = eta_lo[k, j] + (m_a - m_p), eta_hi[k, j] - (m_a - m_p)
+                    proj = b_mid[j] @ normals.T  # (Q, M)
+                    w = (np.maximum(lo * proj, hi * proj).sum(axis=0) * ts / len(b_mid[j])
+                         + 1e-3 * max(-lo, hi) * np.abs(proj).sum(axis=0) * ts / len(b_mid[j]) + 1e-15)
+                    h_pred[j] = h_pred[j] + (w - w_sup[k, j])
     return dict(q=np.array(qs), delta_a=np.array(das), cost_bound=np.array(bounds), set_support=np.array(sups))
 
 
