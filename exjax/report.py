@@ -99,7 +99,9 @@ def config_table(config: dict):
 def provenance_line(p: dict) -> str:
     bits = [p.get("date", "date not recorded")]
     if "exjax_version" in p:
-        bits.append(f"exjax {p['exjax_version']}" + (f" (commit {p['git_commit'][:12]})" if p.get("git_commit") else ""))
+        c = p.get("git_commit") or ""
+        bits.append(f"exjax {p['exjax_version']}" + (f" (commit {c[:12]}" + (", with uncommitted changes" if c.endswith(
+            "-dirty") else "") + ")" if c else ""))
     if p.get("config_file"):
         bits.append(f"config {p['config_file']}")
     if p.get("seed") is not None:

@@ -60,8 +60,8 @@ def apriori_section(s, st):
                      f"{adv[j]:.3f}" if j in adv else "-", f"{b / worst:.1f}" if worst else "-",
                      bound_cell(s["tracking_bound_deg"][j], st["set"]), PAPER_DEG[j]])
     t = s.get("tightness") or {}
-    trows = [[k, *(f'{t[k][j]:.1f}' if t.get(k, {}).get(j) is not None else "-" for j in JOINTS),
-              t.get("targets", {}).get(k, "-")]
+    targets = {**t.get("targets", {}), "eta_halfwidth_ratio_sets": t.get("targets", {}).get("eta_halfwidth_ratio", "-")}
+    trows = [[k, *(f'{t[k][j]:.1f}' if t.get(k, {}).get(j) is not None else "-" for j in JOINTS), targets.get(k, "-")]
              for k in ("eta_halfwidth_ratio", "eta_halfwidth_ratio_peak", "eta_halfwidth_ratio_sets",
                        "edot_halfwidth_ratio", "apriori_ratio")
              if k in t]
@@ -78,6 +78,11 @@ def apriori_section(s, st):
             + f"<p>Tightness ({t.get('sources', 'random')} samples): each bound over the worst found; a large ratio "
               "is a defect, whatever the verdict.</p>"
             + table(trows, ["ratio", *JOINTS, "target"])
+            + ("<p>eta_halfwidth_ratio: the a-priori Omega_eta (delta_a's min-max, the cost bound and the tube use "
+               "it); eta_halfwidth_ratio_sets: the Omega_eta the estimator's sets used in each period, narrowed by the "
+               "acceleration the controller commanded (A60), the widest of any sample; both the median over control "
+               "steps of the half-width over the largest |eta| of any sample in that period.</p>"
+               if "eta_halfwidth_ratio_sets" in t else "")
             + f"<p>Realised cost over its guaranteed bound: median {c.get('median_realised_over_bound', float('nan')):.2g}, "
               f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1)."
             + (f" An oracle's floor: realised cost over the least bound a set of this form could give if its "
@@ -107,6 +112,9 @@ def ingredients_section(s, bnd, a, ok, fig_to_img, table):
     for i, j in enumerate(JOINTS):
         for k in names:
             axs[i].semilogy(tt, np.maximum(bnd[f"part_{k}"][:, i], 1e-2), lw=2 if k == "total" else 1, label=k)
+        if "stepmax_step_eta_halfwidth" in bnd:  # the estimator's Omega_eta per period (A60, since session 17)
+            axs[i].semilogy(tt, bnd["stepmax_step_eta_halfwidth"][:, i], "--", color="tab:pink", lw=1.5,
+                            label="total, the sets' (A60), widest sample")
         if realised is not None:
             axs[i].semilogy(tt, realised[:, i], "k.", ms=3, label="realised |eta|, max")
         axs[i].set_title(j), axs[i].set_xlabel("time t [s]")
@@ -115,9 +123,12 @@ def ingredients_section(s, bnd, a, ok, fig_to_img, table):
     axs[0].legend(fontsize=6)
     fig.tight_layout()
     return (table(rows, ["part of Omega_eta's half-width (max over the dig) [rad/s^2]", *JOINTS]) + fig_to_img(fig)
-            + "<p>Each line is one part of the bound per control period; the parts add up to the half-width "
-              "(total). Dots: the largest |eta| of any sample in that period. docs/estimator.md explains each part; "
-              "python -m studies.ingredients splits the realised mismatch the same way.</p>")
+            + "<p>Each line is one part of the a-priori bound per control period; the parts add up to the "
+              "half-width (total), which delta_a's min-max, the cost bound and the a-priori tube use. Dashed (runs "
+              "since session 17): the half-width the estimator's sets used in that period, narrowed by the "
+              "acceleration the controller commanded (A60), the widest of any sample. Dots: the largest |eta| of "
+              "any sample in that period. docs/estimator.md explains each part; python -m studies.ingredients "
+              "splits the realised mismatch the same way.</p>")
 
 
 def histogram(ax, x, unit, label, paper=None, bound=None, bound_state=None, failed=0, log_x=None):
