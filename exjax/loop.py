@@ -278,11 +278,13 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
         depth_in=~(prem_peak[3, 0] > b.depth_bound[k]),
         contact_in=~(prem_peak[4, 0] > 1.0 + 1e-9),  # the cutting force within k_c b h (A58)
         payload_in=~(y1.payload > b.payload_cap),  # NaN (a failed sample) is counted as failed, not here
-        # the largest realised value over its stated premise (above 1: the premise broke)
+        # the largest realised value over its stated premise (above 1: the premise broke). Not the
+        # contact's |shear| (contact_in checks it): it sits at 1 in steady cutting by the contact's
+        # construction (A58), and in this max it hid every other premise from the premise search
         premise_ratio=jnp.max(jnp.stack([
             jnp.max(prem_peak[:2] / b.premise_scale), prem_peak[2, 0] / b.payload_error[k],
             prem_peak[3, 0] / b.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound),
-            jnp.max(mis_peak / b.mismatch_bound[k]), y1.payload / b.payload_cap, prem_peak[4, 0]])),
+            jnp.max(mis_peak / b.mismatch_bound[k]), y1.payload / b.payload_cap])),
         da_in=~(jnp.abs(da) > b.da_bound[k] * (1 + 1e-9)),
         observer_ratio=b.free_space[k] * jnp.max(jnp.abs(s.eta - s.mismatch), 0) / b.observer_noise_bound,
         # Omega_eta and the tube cover saturation up to the stated excess (0: none)

@@ -93,6 +93,10 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     prior = np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi))[: spec.n_steps]
     assert np.all(out["eta_halfwidth"] <= prior * (1 + 1e-12)) and np.any(out["eta_halfwidth"] < 0.9 * prior)
     assert out["eta_in"].all()
+    # the premise search's objective sees the stated premises: none saturates by construction
+    # (the contact's |shear|, at 1 in steady cutting, sat in its max from session 14 to 17 and
+    # pinned every sample's premise ratio at 1 - 5e-9), and the contact premise itself held
+    assert out["premise_ratio"].max() < 0.95 and out["contact_in"].all()
     # the payload-error premise per period (A54): the ratio the monitor reports is the
     # realised error over that period's premise, below 1 here
     pe = np.asarray(model.bounds.payload_error)
