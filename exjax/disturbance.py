@@ -40,6 +40,7 @@ def payload_grid(m_nom, cfg: Config):
 
 
 _tip_path = jax.jit(jax.vmap(kin.tip_position, (None, 0)))  # (S, 2) tip positions along a path
+CORNERS = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T  # (8, 3) sign corners of a box
 
 
 # The build's bounds compile their pose-by-pose cores with arrays only, never the Config,
@@ -241,7 +242,7 @@ def state_mismatch_bound(arm: Arm, q, qd, m_nom, cfg: Config):
 def _state_poses(arm: Arm, q, qd, m, grid, e0, e1, a_max):
     """(S, 3) at every pose, the largest |row_j| of D^-1 times the rigid-body torque
     difference over the 512 corners of the observer-error and |a| boxes and the payloads."""
-    signs = jnp.asarray(np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T)  # (8, 3)
+    signs = jnp.asarray(CORNERS)
     a_c = signs * a_max
 
     def at(qi, qdi, mi):

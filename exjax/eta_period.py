@@ -19,7 +19,7 @@ import numpy as np
 from exjax import dynamics as dyn
 from exjax.config import Config
 from exjax.corners import window_max
-from exjax.disturbance import payload_error_bound, payload_grid, premise_limits, soil_mismatch_bound
+from exjax.disturbance import CORNERS, payload_error_bound, payload_grid, premise_limits, soil_mismatch_bound
 from exjax.params import Arm, Soil
 
 
@@ -46,7 +46,7 @@ def _state_mats(arm: Arm, q, qd, m, grid, e0, e1):
     """(S, 3, 3), (S, 3): at every pose, the elementwise max over the observer-error box's
     corners and the payload grid of |D^-1 (D(q) - D(th))| and |D^-1 (CG(q, qd) - CG(th, thd))|
     (``state_mismatch_bound``'s torque, split by |a|)."""
-    signs = jnp.asarray(np.array(np.meshgrid(*[[-1.0, 1.0]] * 3, indexing="ij")).reshape(3, -1).T)  # (8, 3)
+    signs = jnp.asarray(CORNERS)
 
     def at(qi, qdi, mi):
         d_inv = jax.vmap(lambda mm: jnp.linalg.inv(dyn.mass_matrix(arm, qi, mm)))(grid)  # (5, 3, 3)

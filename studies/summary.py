@@ -58,7 +58,7 @@ def cost_floor_facts(a, sel, sets_on):
     over steps and joints of the realised cost over the floor, which bounds from above what
     any interval Omega_eta holding 0 and the realised eta could reach; the bound over the
     floor; and the steps where the bound fell below the floor while eta was inside
-    Omega_eta (a check that can fail). None for runs written before session 17 or without sets."""
+    Omega_eta (a check that can fail). Absent for runs written before session 17 and without sets."""
     if not sets_on or "median_cost_floor_ratio" not in a:
         return {}
     return dict(median_realised_over_floor=float(np.nanmedian(a["median_cost_floor_ratio"][sel])),
