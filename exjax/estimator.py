@@ -51,3 +51,29 @@ def predict(tmpl: sets.Template, h_r, phi, c0, w_support):
 def shift(tmpl: sets.Template, h0, gam, da):
     """The prediction moved by -Gam delta_a: the set the next measurement will cut."""
     return h0 - (gam @ tmpl.normals.T) * da[:, None]
+
+
+class Replay(NamedTuple):
+    """The recursion re-run on recorded inputs (``replay``), per control step (leading axis n)."""
+    post: Posterior  # every field with a leading axis n
+    h_next: jnp.ndarray  # (n, 3, M) the prediction for step k + 1, shifted by delta_a_k
+
+
+def replay(tmpl: sets.Template, init, phi, gam, w_seq, lo_seq, hi_seq, da_seq, c0_seq=None) -> Replay:
+    """The estimator's recursion on recorded inputs, with any Omega_eta: per step k, ``update``
+    on the strip [lo_k, hi_k], then ``predict`` with B_d Omega_eta's supports w_k (3, M) and
+    ``shift`` by the applied delta_a_k (known inputs, recorded by the loop). The loop's own
+    recursion (``loop.rollout``) with w_k = the supports it used reproduces its sets
+    (tested); with another Omega_eta it gives the sets that bound would have given on the same
+    measurements and corrections (``studies.cost_floor``: the best an interval class can do)."""
+    n = lo_seq.shape[0]
+    c0_seq = jnp.zeros((n, 3, 2)) if c0_seq is None else c0_seq
+
+    def step(h_pred, xs):
+        w, lo, hi, da, c0 = xs
+        post = update(tmpl, h_pred, lo, hi)
+        h_next = shift(tmpl, predict(tmpl, post.h, phi, c0, w), gam, da)
+        return h_next, (post, h_next)
+
+    _, (post, h_next) = jax.lax.scan(step, init, (w_seq, lo_seq, hi_seq, da_seq, c0_seq))
+    return Replay(post, h_next)

@@ -9,6 +9,12 @@ eta there.
 Writes DIR/cost_floor.json and DIR/cost_floor.npz (the per-instant envelope of eta and the
 floor per step). About 2 minutes on 2 CPU cores at the defaults.
 
+The same envelope also answers the question for the e_dot half-width ratio (summary.json
+``estimator_floor``): the information sets are re-run (``exjax.estimator.replay``) on each
+sample's own measurements and applied delta_a with Omega_eta the envelope, per substep, per
+period, and per period symmetric at 1 to 6 times its width, beside the sets the loop ran.
+Whether the true state stayed in the re-run sets is checked (``lost_steps``).
+
 Any prediction set of the paper's form sound for these samples holds, for each, a point plus
 R = {int b u : |u(s)| <= (max_n eta_n(s) - min_n eta_n(s)) / 2}, so its cost bound is at least
 max_{r in R} r' P r + r_w delta_a^2 (the same proof as loop.cost_floor). The envelope over N
@@ -34,9 +40,12 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from exjax import control as ctl  # noqa: E402
+from exjax import estimator as est  # noqa: E402
+from exjax import monitor as mon  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
+from exjax import sets  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
-from exjax.loop import cost_floor  # noqa: E402
+from exjax.loop import ROUND_OUT, _feedback, cost_floor  # noqa: E402
 
 
 def parse(argv):
@@ -86,6 +95,62 @@ def tube_floor(kp, kv, dt, half, e0, v0):
     return out
 
 
+def interval_supports(tmpl: sets.Template, b_dt, lo, hi):
+    """(K, 3, M) supports of B_d {eta : lo_i <= eta <= hi_i on substep i} per period, eta's
+    interval on each substep [lo, hi] (K, n_sub, 3) and b_dt (3, n_sub, 2) the design model's
+    response at the substeps' midpoints times the substep: sum_i max(lo_i n.b_i, hi_i n.b_i),
+    with the loop's rounding (``eta_period.input_response_sums``)."""
+    proj = np.einsum("jqa,ma->jqm", np.asarray(b_dt), np.asarray(tmpl.normals))[None]  # (1, 3, Q, M)
+    lo_t, hi_t = (np.moveaxis(np.asarray(x), 1, 2)[..., None] for x in (lo, hi))  # (K, 3, Q, 1)
+    return (np.maximum(proj * lo_t, proj * hi_t).sum(axis=2)
+            + 1e-3 * (np.abs(proj) * np.maximum(np.abs(lo_t), np.abs(hi_t))).sum(axis=2) + 1e-15)
+
+
+def substep_intervals(lo, hi):
+    """(K, n_sub, 3) eta's interval over each substep from its values at the instants
+    (K, n_sub, 3): the envelope of the substep's two ends (it covers eta linear in between;
+    whether it holds the true eta is checked by the replay's containment)."""
+    flat_lo, flat_hi = (np.asarray(x).reshape(-1, 3) for x in (lo, hi))
+    nxt_lo = np.concatenate([flat_lo[1:], flat_lo[-1:]])
+    nxt_hi = np.concatenate([flat_hi[1:], flat_hi[-1:]])
+    return np.minimum(flat_lo, nxt_lo).reshape(lo.shape), np.maximum(flat_hi, nxt_hi).reshape(hi.shape)
+
+
+def estimator_floor(model, spec, tmpl, w, rec):
+    """The information sets re-run (``estimator.replay``) on every sample's own measurements
+    and applied delta_a with B_d Omega_eta's supports ``w`` (K, 3, M): (contained (N, K, 3),
+    e_dot half-width (N, K, 3), cost bound (N, K, 3) at the applied delta_a). rec: the
+    loop's per-step outputs (q_des, q_meas, delta_a, e, e_dot, x_hat), each (N, K, ...)."""
+    p, g = ctl.p_blocks(model.ctrl.gains), model.ctrl.gains
+    noise = model.ctrl.noise
+    k_idx = jnp.arange(rec["q_des"].shape[1])
+
+    def one(q_des, q_meas, da, e, e_dot, x_hat):
+        e_meas = q_des - q_meas
+        lo, hi = e_meas - noise - ROUND_OUT, e_meas + noise + ROUND_OUT
+        c0 = jax.vmap(lambda xh, k: _feedback(model, spec, est.Posterior(None, None, xh, None, None), k)[1])(x_hat, k_idx)
+        r = est.replay(tmpl, model.est.init_support, model.est.phi, model.est.gam, jnp.asarray(w), lo, hi, da, c0)
+        h_pred = jnp.concatenate([model.est.init_support[None], r.h_next[:-1]])
+        x_true = jnp.stack([e, e_dot], axis=-1)
+        contained, _ = jax.vmap(mon.containment, (None, 0, 0, 0, 0, None, None))(tmpl, h_pred, x_true, lo, hi, noise,
+                                                                               spec.containment_tol)
+        verts = jax.vmap(jax.vmap(sets.vertices, (None, 0)), (None, 0))(tmpl, r.h_next)  # (K, 3, M, 2)
+        bound = jnp.max(jnp.einsum("kjma,jab,kjmb->kjm", verts, p, verts), axis=-1) + g.r * da**2
+        return contained, r.post.edot_halfwidth, bound
+
+    f = jax.jit(jax.vmap(one))
+    keys = ("q_des", "q_meas", "delta_a", "e", "e_dot", "x_hat")
+    parts = [f(*(jnp.asarray(rec[k][s0:s0 + 500]) for k in keys)) for s0 in range(0, rec["q_des"].shape[0], 500)]
+    return tuple(np.concatenate([np.asarray(x[i]) for x in parts]) for i in range(3))
+
+
+def edot_ratio(halfwidth, e_dot):
+    """{joint: the median over control steps (from step 1) of the largest e_dot half-width over
+    the largest true |e_dot| of any sample at the step}: summary.json's edot_halfwidth_ratio."""
+    r = halfwidth.max(axis=0) / np.abs(e_dot).max(axis=0)
+    return {j: float(np.nanmedian(r[1:, i])) for i, j in enumerate(JOINTS)}
+
+
 def main(argv=None):
     from exjax.config import TWO_RATE
 
@@ -101,7 +166,8 @@ def main(argv=None):
     f = jax.jit(jax.vmap(lambda s: sim.rollout(model, s, spec)))
     hi = lo = None
     marks, envelopes = {100, 200, 500, 1000, 2000, 5000, 10000}, {}  # the envelope after the first N samples
-    keep = {k: [] for k in ("cost", "cost_bound", "cost_floor", "delta_a", "finite", "e_peak")}
+    keep = {k: [] for k in ("cost", "cost_bound", "cost_floor", "delta_a", "finite", "e_peak", "q_des", "q_meas", "e",
+                            "e_dot", "x_hat", "edot_halfwidth", "eta_halfwidth")}
     for s0 in range(0, args.samples, args.chunk):
         idx = jnp.arange(s0, min(s0 + args.chunk, args.samples))
         out = f(jax.vmap(lambda i: mc.sample_one(model, cfg, key, i, spec))(idx))
@@ -157,6 +223,39 @@ def main(argv=None):
                 "with an interval eta class holding every one of these samples' eta can give (with delta_a taken "
                 "as a further bounded input, as exjax.tube does, it is wider still); over the worst |e| of these "
                 "samples: the a-priori ratio such a tube could reach at best against random samples")
+    # the estimator's floor: the information sets re-run on the same measurements and delta_a
+    # with Omega_eta the envelope of these samples' eta, per substep and per period
+    tmpl = sets.Template(model.est.normals, model.est.vertex_maps)
+    rec = {k: a[k][ok] for k in ("q_des", "q_meas", "delta_a", "e", "e_dot", "x_hat")}
+    s_lo, s_hi = substep_intervals(lo, hi)
+    sym = np.broadcast_to(np.maximum(-s_lo, s_hi).max(axis=1, keepdims=True), s_lo.shape)  # (K, n_sub, 3)
+    classes = dict(per_substep=(s_lo, s_hi),
+                   per_period=(np.broadcast_to(s_lo.min(axis=1, keepdims=True), s_lo.shape),
+                               np.broadcast_to(s_hi.max(axis=1, keepdims=True), s_hi.shape)),
+                   **{f"per_period_symmetric_x{x:g}": (-x * sym, x * sym) for x in (1, 2, 3, 4, 6)})
+    est_facts = dict(ours=dict(edot_halfwidth_ratio=edot_ratio(a["edot_halfwidth"][ok], rec["e_dot"]),
+                               median_realised_over_bound=med(cost / bound)))
+    for name, (c_lo, c_hi) in classes.items():
+        contained, hw, bnd = estimator_floor(model, spec, tmpl, interval_supports(tmpl, b_dt, c_lo, c_hi), rec)
+        est_facts[name] = dict(edot_halfwidth_ratio=edot_ratio(hw, rec["e_dot"]),
+                               median_realised_over_bound=med(cost / bnd),
+                               lost_steps=int((~contained).sum()), sample_steps=int(contained.size),
+                               edot_halfwidth_median_deg_s=dict(zip(JOINTS, np.rad2deg(np.median(hw[:, 1:], axis=(0, 1))).tolist())))
+    est_facts["ours"]["edot_halfwidth_median_deg_s"] = dict(zip(JOINTS, np.rad2deg(
+        np.median(a["edot_halfwidth"][ok][:, 1:], axis=(0, 1))).tolist()))
+    # our sets' Omega_eta (the period's, A60) against that envelope, period by period
+    over_env = a["eta_halfwidth"][ok].max(axis=0) / sym[:, 0]
+    est_facts["ours"]["omega_eta_over_symmetric_envelope"] = dict(
+        median=dict(zip(JOINTS, np.median(over_env, axis=0).tolist())), max=dict(zip(JOINTS, over_env.max(axis=0).tolist())))
+    est_facts["meaning"] = (
+        "the information sets re-run (exjax.estimator.replay) on each sample's own measurements and applied delta_a "
+        "with Omega_eta the envelope of these samples' eta: per_substep an interval on every 1 ms substep (the "
+        "envelope of its two ends), per_period one interval per control period (the form of the structured method); "
+        "per_period_symmetric_xS: [-S m_k, S m_k], m_k the period's largest |eta| of any sample (the form of our bounds, S times the least); "
+        "ours: the sets the loop ran, omega_eta_over_symmetric_envelope their Omega_eta's half-width (the largest of any sample, per "
+        "period) over m_k. edot_halfwidth_ratio as summary.json's tightness; lost_steps: steps where the "
+        "true state left the re-run set (a check that can fail: the envelope is read at the 1 ms instants only); "
+        "delta_a and the trajectories are the loop's own, so this is what the estimator alone would give")
     below = int((bound < floor * (1 - 1e-3) - 1e-15).sum())
     below_ours = int((bound < floor_ours * (1 - 1e-3) - 1e-15).sum())
     summary = dict(
@@ -175,6 +274,7 @@ def main(argv=None):
         bound_below_floor_steps=below,
         bound_below_ours_reach_steps=below_ours,
         apriori_tube=tube_facts,
+        estimator_floor=est_facts,
         eta_halfwidth_median=dict(zip(JOINTS, np.median(half, axis=(0, 1)).tolist())),
         target="median realised / bound >= 0.1 (issue 11)",
         meaning="apriori: the floor of any set whose Omega_eta is an interval at every 1 ms instant holding every one "
@@ -200,6 +300,13 @@ def main(argv=None):
           + ", ".join(f"{v:.3g}" for v in tube_facts["floor_over_worst"].values())
           + (", ours over it " + ", ".join(f"{v:.3g}" for v in tube_facts["ours_over_floor"].values())
              if tube_facts["ours_over_floor"] else "")
+          + "; the estimator with the envelope as Omega_eta: e_dot ratio per substep "
+          + ", ".join(f"{v:.3g}" for v in est_facts["per_substep"]["edot_halfwidth_ratio"].values())
+          + ", per period " + ", ".join(f"{v:.3g}" for v in est_facts["per_period"]["edot_halfwidth_ratio"].values())
+          + ", ours " + ", ".join(f"{v:.3g}" for v in est_facts["ours"]["edot_halfwidth_ratio"].values())
+          + f" (realised / bound median {est_facts['per_substep']['median_realised_over_bound']:.3g}, "
+          f"{est_facts['per_period']['median_realised_over_bound']:.3g}; lost steps "
+          f"{est_facts['per_substep']['lost_steps']}, {est_facts['per_period']['lost_steps']})"
           + f"; {failed} failed samples; wrote {out_dir / 'cost_floor.json'} ({summary['wall_s']:.0f} s)")
     return 0
 

@@ -2,10 +2,12 @@
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import make_batch
 
+from exjax import control as ctl
 from exjax import simulate as sim
 from exjax.config import Config, two_rate_config
 from exjax.params import replace
@@ -117,6 +119,36 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     # and the floor check catches the bound of the too-small sets below what the realised eta reaches
     assert (bad["cost_floor"] > bad["cost_bound"] * (1 + 1e-3)).any()
     assert (~bad["eta_in"]).sum() > 0
+
+
+def test_estimator_replay_reproduces_the_loop_and_the_floor_can_fail(two_rate, batched_rollout):
+    """estimator.replay, the recursion on recorded measurements and delta_a, reproduces the
+    loop's sets, e_dot half-widths and cost bounds when given the loop's own B_d Omega_eta
+    (A60 off, so that the loop used the a-priori one); studies.cost_floor's interval
+    supports agree with the build's (a different quadrature); and its containment check
+    catches a 100x too small Omega_eta."""
+    from studies import cost_floor as cf
+
+    from exjax import sets
+
+    model, spec = two_rate
+    b = model.bounds
+    plain = replace(model, bounds=replace(b, post_const=jnp.full_like(b.post_const, jnp.inf)))
+    out = as_np(batched_rollout(plain, make_batch(model, 4, seed=5, spec=spec), spec))
+    tmpl = sets.Template(model.est.normals, model.est.vertex_maps)
+    contained, hw, bound = cf.estimator_floor(plain, spec, tmpl, np.asarray(model.est.w_support), out)
+    assert contained.all()
+    np.testing.assert_allclose(hw, out["edot_halfwidth"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(bound, out["cost_bound"], rtol=1e-9, atol=1e-15)
+    ns = spec.n_sub
+    lo = np.repeat(np.asarray(b.eta_lo)[:, None], ns, axis=1)
+    hi = np.repeat(np.asarray(b.eta_hi)[:, None], ns, axis=1)
+    g = model.ctrl.gains
+    b_dt = np.asarray(ctl.design_model(g.kp, g.kv, spec.ts, True, n_quad=ns)[2]) * (spec.ts / ns)
+    w = cf.interval_supports(tmpl, b_dt, lo, hi)
+    np.testing.assert_allclose(w, np.asarray(model.est.w_support), rtol=3e-3)
+    small, _, _ = cf.estimator_floor(plain, spec, tmpl, 0.01 * w, out)
+    assert (~small).sum() > 0
 
 
 def test_cost_floor_is_the_reach_of_the_half_interval_class():
