@@ -139,7 +139,7 @@ def min_max(verts, g, p, r):
 
 
 def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1, two_rate=False, elastic=False,
-                  contact_length=None):
+                  contact_length=None, rate_strip=False, rate_windows=(2, 3, 5, 8, 12, 18, 27, 40, 60, 99)):
     """The 'paper' controller, one sample, single-rate or two-rate.
 
     Single-rate: noise (n_steps, 3) [rad], the torque held over the period. Two-rate
@@ -149,7 +149,10 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     period's first sample and the design model (A_d, B_d) of the model. Two-rate here means
     the default's payload_estimate = "estimated" (the plan's payload is not implemented).
     ``elastic``: the plant's elastic soil contact (A58), else the fading quasi-static force;
-    ``contact_length``: the sample's (A59; default the model's).
+    ``contact_length``: the sample's (A59; default the model's). ``rate_strip`` (A61): after each
+    period the prediction is clipped to the e_dot interval that the period's angle samples give,
+    re-derived here as a running recursion of the known terms along the substeps and a
+    Sutherland-Hodgman clip with the coordinates swapped.
 
     Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
     """
@@ -217,9 +220,11 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
         bounds.append(bnd)
         sups.append(np.stack(h_r))
         a_peak = np.zeros(3)  # the period's largest commanded |a| (A60)
+        pv, pp, zms = np.zeros(3), np.zeros(3), []  # A61: sum of the known velocity and position terms
         for j in range(n_sub):
             i = i0 + j
             if two_rate:
+                zms.append(ref_q[i] - (q + noise[k, j]) - pp)  # the sample, less the known terms so far
                 th_p, thd_p = th + dt * thd + 0.5 * dt**2 * a_prev, thd + dt * a_prev  # alpha-beta predict
                 res = q + noise[k, j] - th_p
                 th, thd = th_p + alpha * res, thd_p + beta / dt * res
@@ -232,6 +237,8 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 tau = np.clip(ctc(nom, th, thd, a_prev, m_hat, kc_nom, kc_k, rho_k), -lim, lim)
                 dm_h, df_h = true.intake(joints[3], v_h, h_h, rho_nom, front_hat, m_hat)
                 m_hat, front_hat = m_hat + dt * dm_h, front_hat + dt * df_h
+                pp = pp + dt * pv + (ref_q[i + 1] - ref_q[i] - dt * ref_qd[i]) - dt**2 / 2 * a_prev
+                pv = pv + (ref_qd[i + 1] - ref_qd[i]) - dt * a_prev
 
             def f(yy):
                 qq, vv, mm, ff, ss = yy
@@ -253,6 +260,16 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                     w = (np.maximum(lo * proj, hi * proj).sum(axis=0) * ts / len(b_mid[j])
                          + 1e-3 * max(-lo, hi) * np.abs(proj).sum(axis=0) * ts / len(b_mid[j]) + 1e-15)
                     h_pred[j] = h_pred[j] + (w - w_sup[k, j])
+                if rate_strip:  # A61: e_dot at the period's end from pairs of the period's samples
+                    zm = np.asarray(zms)[:, j]
+                    b_ = n_sub - 1
+                    ivals = [((zm[b_] - zm[b_ - L]) / (L * dt) + pv[j] - (2 * nz[j] + 2e-12) / (L * dt) - m_p * dt * (L + 4) / 2,
+                              (zm[b_] - zm[b_ - L]) / (L * dt) + pv[j] + (2 * nz[j] + 2e-12) / (L * dt) + m_p * dt * (L + 4) / 2)
+                             for L in rate_windows if L < n_sub]
+                    lo_v, hi_v = max(v[0] for v in ivals), min(v[1] for v in ivals)
+                    poly = clip_polygon(template_vertices(normals, h_pred[j])[:, ::-1], lo_v, hi_v)[:, ::-1]
+                    if len(poly) and np.isfinite(lo_v) and np.isfinite(hi_v):
+                        h_pred[j] = (poly @ normals.T).max(axis=0)
     return dict(q=np.array(qs), delta_a=np.array(das), cost_bound=np.array(bounds), set_support=np.array(sups))
 
 

@@ -66,7 +66,7 @@ def main():
         t0 = time.perf_counter()
         ref = numpy_rollout(model, np.asarray(s.kc), np.asarray(s.rho), noise, np.asarray(s.x0), n_sub=cfg.n_sub,
                             ts=cfg.ts, two_rate=two, elastic=cfg.soil_contact == "elastic",
-                            contact_length=float(s.contact_length))
+                            contact_length=float(s.contact_length), rate_strip=cfg.rate_strip)
         per.append(time.perf_counter() - t0)
         # the same computation: the NumPy loop's angles against the JAX rollout's (whole dig)
         res.setdefault("numpy_max_abs_q_diff_deg", []).append(float(np.rad2deg(np.abs(ref["q"] - np.asarray(out.q)).max())))

@@ -75,6 +75,7 @@ class Config:
     integrator: str = "rk4"  # the plant's integrator over a substep (Integrator)
     plant_steps: int = 1  # integrator steps per substep, torque held (> 1: a fine-step reference)
     n_dirs: int = 32  # template directions of the information sets
+    rate_strip: bool = False  # two-rate: cut each prediction by the e_dot interval of the period's 1 ms samples (A61)
     # kinematic control
     mode: str = "combined"
     ik_lambda: float = 1e-2
@@ -153,7 +154,7 @@ class Config:
         if self.mode not in MODES:
             raise ValueError(f"unknown digging mode {self.mode!r}; choose from {', '.join(MODES)}")
         for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn", "comp_speed_eps", "speed_eps",
-                     "contact_length"):
+                     "contact_length", "sample_range_scale", "noise_sample_scale"):
             finite_pos(name, getattr(self, name))
         if not isinstance(self.n_sub, int) or self.n_sub < 1:
             raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
@@ -180,10 +181,6 @@ class Config:
             raise ValueError("initial-set widths and eta margins must be >= 0")
         if not (math.isfinite(self.eta_floor) and self.eta_floor > 0):
             raise ValueError("eta_floor must be a finite positive number (Omega_eta must contain 0 strictly)")
-        if not (math.isfinite(self.sample_range_scale) and self.sample_range_scale > 0):
-            raise ValueError("sample_range_scale must be a finite positive number")
-        if not (math.isfinite(self.noise_sample_scale) and self.noise_sample_scale > 0):
-            raise ValueError("noise_sample_scale must be a finite positive number")
         if not 0 <= self.init_error_sample_scale <= 1:  # above 1: outside the initial set, unchecked
             raise ValueError("init_error_sample_scale must be in [0, 1] (the initial set's fraction)")
         if not (math.isfinite(self.mass_mismatch) and 0 <= self.mass_mismatch < 1):
@@ -227,10 +224,9 @@ class Config:
         if not (0 < self.observer_alpha < 2 and 0 < self.observer_beta < 4 - 2 * self.observer_alpha):
             raise ValueError("the inner observer needs 0 < observer_alpha < 2 and 0 < observer_beta < 4 - 2 alpha "
                              "(stability of the alpha-beta filter)")
-        if not (math.isfinite(self.payload_error) and self.payload_error >= 0):
-            raise ValueError("payload_error must be finite and >= 0")
-        if not (math.isfinite(self.payload_speed_bound) and self.payload_speed_bound >= 0):
-            raise ValueError("payload_speed_bound must be finite and >= 0")
+        for name in ("payload_error", "payload_speed_bound", "eta_depth_margin"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be finite and >= 0")
         if len(self.accel_bound) != 3 or not all(v > 0 for v in self.accel_bound):
             raise ValueError("accel_bound must be three positive numbers")
         if self.eta_method in ("derived", "structured") and self.payload_error > 0 \
@@ -238,8 +234,10 @@ class Config:
             raise ValueError("eta_method = 'derived' with a payload_error needs a finite accel_bound")
         if not (math.isfinite(self.payload_factor) and self.payload_factor >= 1):
             raise ValueError("payload_factor must be finite and >= 1")
-        if not (math.isfinite(self.eta_depth_margin) and self.eta_depth_margin >= 0):
-            raise ValueError("eta_depth_margin must be finite and >= 0")
+        if self.rate_strip and (self.structure != "two_rate" or self.controller == "pd" or self.integrator
+                                == "symplectic_euler" or self.eta_method not in ("derived", "structured")):
+            raise ValueError("rate_strip needs two_rate, sets (paper, ctc), the derived or structured Omega_eta "
+                             "(|a - qdd| <= M checked) and an integrator other than symplectic_euler (A61)")
         k = list(self.knots_x)
         if len(k) < 2 or any(b <= a for a, b in zip(k, k[1:])):
             raise ValueError("knots_x must be at least two increasing positions")
@@ -262,6 +260,7 @@ FIELD_INFO = dict(
     integrator=(LOOP, "", "the plant's integrator over one substep: rk4, heun, midpoint, symplectic_euler"),
     plant_steps=(LOOP, "", "integrator steps per substep under the held torque (> 1: a fine-step reference)"),
     n_dirs=(LOOP, "", "template directions of the information sets"),
+    rate_strip=(LOOP, "", "two-rate: also cut each prediction by the e_dot interval of the period's 1 ms angle samples (A61)"),
     mode=(KIN, "", "digging mode of the dig path"),
     ik_lambda=(KIN, "", "Tikhonov regularisation of the inverse kinematics"),
     kp=(GAINS, "1/s^2", "K_p per joint (boom, stick, bucket)"),
@@ -322,7 +321,7 @@ TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3
                 eta_margin=0.1, eta_depth_margin=0.2, payload_estimate="estimated", payload_error=1200.0,
                 payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
                 observer_rate_bound_deg=(60.0, 100.0, 300.0), soil_contact="elastic",
-                contact_length_spread=2.0)
+                contact_length_spread=2.0, rate_strip=True)
 """The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
 on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
 along the observer's path, and the structured Omega_eta (docs/estimator.md): the soil torque's
@@ -335,7 +334,7 @@ at 1 ms resolves (the fading force of the literal reading it did not), its conta
 per sample in [0.5, 2] cm (A59)."""
 
 TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_depth_margin=0.05, payload_error=2500.0,
-                        payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0))
+                        payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0), rate_strip=False)
 """The session-3 two-rate default (A25-A28): the derived Omega_eta, sound under its checked
 premises but 100-300 times the realised |eta| (docs/estimator.md); kept to compare."""
 
@@ -351,7 +350,7 @@ observer velocity-error bound; insufficient (README, docs/estimator.md), kept to
 LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_excess_bound": [0.0, 0.0, 0.0],
               "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0,
               "soil_contact": "fade", "speed_eps": 0.01, "contact_length": 0.01,
-              "contact_length_spread": 1.0}
+              "contact_length_spread": 1.0, "rate_strip": False}
 
 
 def comparable(d: dict) -> dict:

@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from exjax import sets
 
@@ -56,24 +57,77 @@ def shift(tmpl: sets.Template, h0, gam, da):
 class Replay(NamedTuple):
     """The recursion re-run on recorded inputs (``replay``), per control step (leading axis n)."""
     post: Posterior  # every field with a leading axis n
-    h_next: jnp.ndarray  # (n, 3, M) the prediction for step k + 1, shifted by delta_a_k
+    h_next: jnp.ndarray  # (n, 3, M) the prediction for step k + 1, shifted by delta_a_k (and cut, A61)
+    h_cost: jnp.ndarray  # (n, 3, M) the same before the e_dot cut: what the step's cost bound is taken over
 
 
-def replay(tmpl: sets.Template, init, phi, gam, w_seq, lo_seq, hi_seq, da_seq, c0_seq=None) -> Replay:
+def replay(tmpl: sets.Template, init, phi, gam, w_seq, lo_seq, hi_seq, da_seq, c0_seq=None, rate_seq=None,
+           scale: float = 1.0) -> Replay:
     """The estimator's recursion on recorded inputs, with any Omega_eta: per step k, ``update``
     on the strip [lo_k, hi_k], then ``predict`` with B_d Omega_eta's supports w_k (3, M) and
     ``shift`` by the applied delta_a_k (known inputs, recorded by the loop). The loop's own
     recursion (``loop.rollout``) with w_k = the supports it used reproduces its sets
     (tested); with another Omega_eta it gives the sets that bound would have given on the same
-    measurements and corrections (``studies.cost_floor``: the best an interval class can do)."""
+    measurements and corrections (``studies.cost_floor``: the best an interval class can do).
+    rate_seq (n, 2, 3): the e_dot intervals the loop cut each prediction by (A61, ``cut_rate``
+    with the template's ``scale``; +-inf where none)."""
     n = lo_seq.shape[0]
     c0_seq = jnp.zeros((n, 3, 2)) if c0_seq is None else c0_seq
+    rate_seq = jnp.broadcast_to(jnp.asarray([[-jnp.inf], [jnp.inf]]), (n, 2, 3)) if rate_seq is None else rate_seq
 
     def step(h_pred, xs):
-        w, lo, hi, da, c0 = xs
+        w, lo, hi, da, c0, rate = xs
         post = update(tmpl, h_pred, lo, hi)
-        h_next = shift(tmpl, predict(tmpl, post.h, phi, c0, w), gam, da)
-        return h_next, (post, h_next)
+        h_cost = shift(tmpl, predict(tmpl, post.h, phi, c0, w), gam, da)
+        h_next, _ = cut_rate(tmpl, h_cost, rate[0], rate[1], scale)
+        return h_next, (post, h_next, h_cost)
 
-    _, (post, h_next) = jax.lax.scan(step, init, (w_seq, lo_seq, hi_seq, da_seq, c0_seq))
-    return Replay(post, h_next)
+    _, (post, h_next, h_cost) = jax.lax.scan(step, init, (w_seq, lo_seq, hi_seq, da_seq, c0_seq, rate_seq))
+    return Replay(post, h_next, h_cost)
+
+
+RATE_WINDOWS = (2, 3, 5, 8, 12, 18, 27, 40, 60, 99)
+"""[substeps] the windows of ``rate_interval``, back from the period's last angle sample: the
+best is about 2 sqrt(N / M) (5 to 40 ms here); every one is sound, and their intersection is used."""
+
+
+def rate_interval(e_meas_sub, accel, q_plan, qd_plan, dt, noise, m_bound, round_out=1e-12):
+    """(lo, hi) (3,): an interval that holds the true e_dot at the period's end, from the
+    period's 1 ms angle samples and the accelerations the inner loop commanded (A61;
+    docs/estimator.md, "The period's angle samples").
+
+    With e = q_d - q and a held over each substep, e_{j+1} = e_j + dt ed_j + (q_d,j+1 - q_d,j
+    - dt qd_d,j) - dt^2/2 a_j + r_e,j and ed_{j+1} = ed_j + (qd_d,j+1 - qd_d,j) - dt a_j + r_v,j,
+    exactly. The known terms summed (P_j, V_j) leave z = e - P, zd = ed - V a double
+    integrator driven by the residuals alone, |r_v| <= M dt and |r_e| <= M dt^2 / 2 when
+    |a - qdd| <= M at every integrator stage (RK4, Heun, midpoint). Over the last L
+    substeps, |zd_n - (z_b - z_a) / (L dt)| <= M dt (L + 4) / 2 (b = n - 1, a = b - L), and the
+    samples hold z to +- N each. So e_dot at the end lies in
+    V_n + (zm_b - zm_a) / (L dt) +- (2 N / (L dt) + M dt (L + 4) / 2) for every L.
+
+    e_meas_sub (n, 3): q_d - the angle sample at each substep's start; accel (n, 3) the
+    commanded a; q_plan, qd_plan (n + 1, 3) the plan on the period's grid; noise (3,) N;
+    m_bound (3,) M over the period."""
+    n = accel.shape[0]
+    dv = qd_plan[1:] - qd_plan[:-1] - dt * accel
+    v = jnp.concatenate([jnp.zeros((1, 3), dv.dtype), jnp.cumsum(dv, axis=0)])  # V_0 .. V_n
+    dp = dt * v[:-1] + q_plan[1:] - q_plan[:-1] - dt * qd_plan[:-1] - 0.5 * dt**2 * accel
+    p = jnp.concatenate([jnp.zeros((1, 3), dp.dtype), jnp.cumsum(dp, axis=0)[:-1]])  # P_0 .. P_{n-1}
+    zm = e_meas_sub - p
+    lags = np.asarray([w for w in RATE_WINDOWS if w < n], float)[:, None]  # (W, 1)
+    last = zm[n - 1]
+    first = zm[(n - 1 - lags[:, 0]).astype(int)]  # (W, 3)
+    mid = (last - first) / (lags * dt)
+    half = (2 * noise + 2 * round_out) / (lags * dt) + m_bound * dt * (lags + 4) / 2
+    return jnp.max(mid - half, axis=0) + v[n], jnp.min(mid + half, axis=0) + v[n]
+
+
+def cut_rate(tmpl: sets.Template, h, lo, hi, scale: float):
+    """(supports (3, M), empty (3,)): each joint's set cut by lo <= e_dot <= hi
+    (``sets.intersect_rate_strip``); where the cut is empty (data contradicting the bounds,
+    flagged) or the interval is not finite, the set is left as it was."""
+    ok = jnp.isfinite(lo) & jnp.isfinite(hi)
+    lo_s, hi_s = jnp.where(ok, lo, -1.0), jnp.where(ok, hi, 1.0)  # finite stand-ins: no NaN in either branch
+    cut, empty = jax.vmap(sets.intersect_rate_strip, (None, 0, 0, 0, None))(tmpl, h, lo_s, hi_s, scale)
+    use = ok & ~empty
+    return jnp.where(use[:, None], cut, h), ok & empty

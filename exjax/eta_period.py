@@ -103,10 +103,13 @@ def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
 
 
 class PeriodBound(NamedTuple):
-    """Omega_eta over one period as the estimator uses it: [lo, hi] (3,) and B_d of it (3, M)."""
+    """Omega_eta over one period as the estimator uses it: [lo, hi] (3,) and B_d of it (3, M);
+    mismatch (3,) the bound on |a - qdd| it rests on, M' (the monitor checks it; A61's rate
+    interval uses it)."""
     lo: jnp.ndarray
     hi: jnp.ndarray
     w_support: jnp.ndarray
+    mismatch: jnp.ndarray
 
 
 def input_response_sums(tmpl, b_s, ts: float):
@@ -131,4 +134,4 @@ def period_bound(bounds, w_prior, k, alpha, sums) -> PeriodBound:
     lo, hi = bounds.eta_lo[k] + d, bounds.eta_hi[k] - d
     w = (hi[:, None] * sums[:, 0] + lo[:, None] * sums[:, 1]
          + 1e-3 * jnp.maximum(-lo, hi)[:, None] * sums[:, 2] + 1e-15)
-    return PeriodBound(lo, hi, jnp.where(tighter[:, None], w, w_prior))
+    return PeriodBound(lo, hi, jnp.where(tighter[:, None], w, w_prior), jnp.where(tighter, cand, m))

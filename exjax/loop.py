@@ -235,7 +235,7 @@ def cost_floor(b_dt, p, eta, da, r):
 
 
 def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior,
-           contained, margin, cmd: Command, s: Substeps, dis: eta_period.PeriodBound):
+           contained, margin, cmd: Command, s: Substeps, dis: eta_period.PeriodBound, cut_empty=False, rate=None):
     """The monitor over the period, and every per-step output (``Step``); eta and w are held
     against the period's Omega_eta ``dis`` as the estimator used it."""
     g, b = model.ctrl.gains, model.bounds
@@ -264,12 +264,12 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
         cost_floor=cost_floor(b_dt, p, s.eta, da, g.r), contained=contained,
         eta_in=mon.eta_in(s.eta, dis.lo, dis.hi), eta_halfwidth=jnp.maximum(-dis.lo, dis.hi),
         w_in=mon.disturbance_in(tmpl, dis.w_support, w_true, spec.containment_tol),
-        eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= b.mismatch_bound[k],
+        eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= dis.mismatch,
         accel_peak=jnp.max(jnp.abs(s.accel), 0),
         payload_err=y.payload - (obs[3] if spec.payload_estimate is PayloadEstimate.ESTIMATED
                                  else model.ref.payload[i0]),
         observer_peak=jnp.max(jnp.abs(s.eta - s.mismatch), 0), set_support=post.h, track_bound=post.track_bound,
-        edot_halfwidth=post.edot_halfwidth, empty=post.empty, finite=finite, noise_in=meas.noise_in, e_sub=s.e,
+        edot_halfwidth=post.edot_halfwidth, empty=post.empty | cut_empty, rate_interval=rate, finite=finite, noise_in=meas.noise_in, e_sub=s.e,
         tip_err_sub=s.tip_err, tip_err_peak=jnp.max(s.tip_err),
         e_peak=jnp.maximum(jnp.max(jnp.abs(s.e), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
         eta_ratio=eta_ratio, tube_ratio=jnp.max(s.tube, axis=0), eps_peak=prem_peak[:2],
@@ -284,7 +284,7 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
         premise_ratio=jnp.max(jnp.stack([
             jnp.max(prem_peak[:2] / b.premise_scale), prem_peak[2, 0] / b.payload_error[k],
             prem_peak[3, 0] / b.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound),
-            jnp.max(mis_peak / b.mismatch_bound[k]), y1.payload / b.payload_cap])),
+            jnp.max(mis_peak / dis.mismatch), y1.payload / b.payload_cap])),
         da_in=~(jnp.abs(da) > b.da_bound[k] * (1 + 1e-9)),
         observer_ratio=b.free_space[k] * jnp.max(jnp.abs(s.eta - s.mismatch), 0) / b.observer_noise_bound,
         # Omega_eta and the tube cover saturation up to the stated excess (0: none)
@@ -341,8 +341,15 @@ def rollout(model, sample, spec):
         w_prior = model.est.w_support[k]
         dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums)
         h_next = cmd.h_next + (dis.w_support - w_prior) if ctrl.uses_sets else cmd.h_next
+        cut_empty, rate = jnp.zeros(3, bool), jnp.stack([jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf)])
+        if spec.rate_strip:  # and by the e_dot interval of the period's 1 ms samples (A61)
+            plan_q, plan_qd = (jax.lax.dynamic_slice_in_dim(x, i0, spec.n_sub + 1) for x in (model.ref.q, model.ref.qd))
+            lo_v, hi_v = est.rate_interval(subs.e - noise, subs.accel, plan_q, plan_qd, spec.ts / spec.n_sub,
+                                           model.ctrl.noise, dis.mismatch, ROUND_OUT)
+            h_next, cut_empty = est.cut_rate(tmpl, h_next, lo_v, hi_v, spec.ts)
+            rate = jnp.stack([lo_v, hi_v])
         out = record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs,
-                     dis)
+                     dis, cut_empty, rate)
         return (y1, h_next, meas.q_meas, obs1), out
 
     q0 = model.ref.q[0] - sample.x0[:, 0]

@@ -73,14 +73,15 @@ class Step(NamedTuple):
     w_in: jnp.ndarray  # (3,) the period's exact disturbance w_k inside B_d Omega_eta
     eta_peak: jnp.ndarray  # (3,) largest |eta| over the substeps [rad/s^2]
     mismatch_peak: jnp.ndarray  # (3,) largest |a - qdd| over the substeps [rad/s^2]
-    mismatch_in: jnp.ndarray  # (3,) mismatch_peak inside the stated bound M
+    mismatch_in: jnp.ndarray  # (3,) mismatch_peak inside the period's bound M' (A60; the a-priori M where none)
     accel_peak: jnp.ndarray  # (3,) largest |a| commanded [rad/s^2]
     payload_err: jnp.ndarray  # () true payload minus the controller's [kg]
     observer_peak: jnp.ndarray  # (3,) largest |Kp eps0 + Kv eps1| (the inner observer's part of eta) [rad/s^2]
     set_support: jnp.ndarray  # (3, M) support values of Omega_r
     track_bound: jnp.ndarray  # (3,) the posterior set's bound on |e| [rad]
     edot_halfwidth: jnp.ndarray  # (3,) Omega_r's e_dot half-width [rad/s]
-    empty: jnp.ndarray  # (3,) Omega_r empty
+    rate_interval: jnp.ndarray  # (2, 3) [lo; hi] of e_dot at step k + 1 from the period's 1 ms samples (A61; +-inf: none) [rad/s]
+    empty: jnp.ndarray  # (3,) Omega_r empty, or the e_dot cut of the prediction for k + 1 (A61): data contradicting the bounds
     finite: jnp.ndarray  # () the state finite and |q| < 1e3
     noise_in: jnp.ndarray  # () every noise value of the period inside its bound
     e_sub: jnp.ndarray  # (n_sub, 3) e at every substep [rad]

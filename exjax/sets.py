@@ -125,6 +125,18 @@ def intersect_strip(template: Template, h, lo, hi):
     return jnp.where(meets, h, jnp.where(f_lo > hi, line_h[1], line_h[0])), empty
 
 
+def intersect_rate_strip(template: Template, h, lo, hi, scale: float):
+    """Exact X AND {lo <= e_dot <= hi}: supports (M,) and an emptiness flag.
+
+    The template's directions are evenly spaced in (e, e_dot / scale) (``make_template``),
+    so a quarter turn there, (e, e_dot) -> (e_dot / scale, -scale e), maps template direction
+    i + M/4 onto direction i: the turned set's supports are h rolled by M/4, its e is e_dot /
+    scale, and ``intersect_strip`` cuts it. Rolling back turns it back."""
+    q = template.normals.shape[0] // 4
+    cut, empty = intersect_strip(template, jnp.roll(h, -q), lo / scale, hi / scale)
+    return jnp.roll(cut, q), empty
+
+
 def rfunction(template: Template, h, x):
     """R-function of the template polygon at points x (..., 2): >0 inside, <0 outside."""
     return rf.convex_polygon(x, template.normals, h)

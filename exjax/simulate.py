@@ -51,6 +51,7 @@ class LoopSpec:
     soil_ff: SoilFeedforward = SoilFeedforward.ESTIMATED  # direction of the CTC's soil-force estimate
     payload_model: PayloadModel = PayloadModel.FRONT  # how soil enters the bucket (plant and estimate, A55)
     soil_contact: SoilContact = SoilContact.FADE  # how the plant's cutting force follows the teeth (A58)
+    rate_strip: bool = False  # cut each prediction by the e_dot interval of the period's 1 ms samples (A61)
 
 
 @pytree_dataclass
@@ -164,7 +165,8 @@ def spec_of(cfg: Config) -> LoopSpec:
                     n_steps=cfg.n_steps, n_sub=cfg.n_sub, ts=cfg.ts,
                     payload_estimate=PayloadEstimate(cfg.payload_estimate), integrator=Integrator(cfg.integrator),
                     plant_steps=cfg.plant_steps, soil_ff=SoilFeedforward(cfg.soil_ff),
-                    payload_model=PayloadModel(cfg.payload_model), soil_contact=SoilContact(cfg.soil_contact))
+                    payload_model=PayloadModel(cfg.payload_model), soil_contact=SoilContact(cfg.soil_contact),
+                    rate_strip=cfg.rate_strip)
 
 
 def arms_of(cfg: Config):

@@ -47,7 +47,9 @@ def test_numpy_two_rate_loop_agrees_with_jax_rollout():
     s = dataclasses.replace(s, contact_length=jnp.asarray(0.017))
     out = sim.as_arrays(jax.jit(sim.rollout, static_argnums=2)(model, s, spec))
     ref = numpy_rollout(model, np.asarray(s.kc), np.asarray(s.rho), np.asarray(s.noise), np.asarray(s.x0),
-                        n_steps=n, n_sub=cfg.n_sub, ts=cfg.ts, two_rate=True, elastic=True, contact_length=0.017)
+                        n_steps=n, n_sub=cfg.n_sub, ts=cfg.ts, two_rate=True, elastic=True, contact_length=0.017,
+                        rate_strip=cfg.rate_strip)
+    assert cfg.rate_strip  # the default cuts each prediction by its samples' e_dot interval (A61)
     assert np.abs(out["q"][-1] - out["q"][0]).max() > 1e-3  # the arm moved
     assert out["depth"].max() > 0.05 and out["payload"][-1] > 10  # it cut and filled the bucket
     np.testing.assert_allclose(ref["q"], out["q"], rtol=1e-7, atol=1e-9)

@@ -137,6 +137,32 @@ def test_strip_cut_matches_sutherland_hodgman():
     assert 0 < n_empty < 300  # both kinds of case were exercised
 
 
+def test_rate_strip_cut_matches_a_clip_in_e_dot():
+    """The e_dot strip cut (a quarter turn, then the e cut) against the Sutherland-Hodgman
+    clip of the polygon's vertices with the coordinates swapped (an independent route)."""
+    from benchmarks.numpy_baseline import clip_polygon, template_vertices
+
+    ts = 0.1
+    tmpl = sets.make_template(32, ts)
+    rng = np.random.default_rng(5)
+    normals = np.asarray(tmpl.normals)
+    n_empty = 0
+    for _ in range(300):
+        pts = rng.normal(size=(int(rng.integers(1, 9)), 2)) * [0.01, 0.2]
+        h = sets.support_of_points(tmpl, jnp.asarray(pts))
+        lo = float(rng.normal() * 0.2)
+        hi = lo + float(abs(rng.normal()) * 0.2)
+        got, empty = sets.intersect_rate_strip(tmpl, h, lo, hi, ts)
+        poly = clip_polygon(template_vertices(normals, np.asarray(h))[:, ::-1], lo, hi)[:, ::-1]
+        assert bool(empty) == (len(poly) == 0)
+        if len(poly) == 0:
+            n_empty += 1
+            continue
+        ref = (poly @ normals.T).max(axis=0)
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    assert 0 < n_empty < 300
+
+
 def test_template_tightness_on_a_box():
     tmpl = sets.make_template(32, 0.1)
     h = sets.box_supports(tmpl, jnp.array([-0.01, -0.1]), jnp.array([0.02, 0.3]))

@@ -1,0 +1,61 @@
+"""The estimator's e_dot interval from a period's 1 ms angle samples (A61,
+``estimator.rate_interval``): never exceeded, attained by the constructed worst case."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from exjax import estimator as est
+
+
+def _period(rng, n, dt, m_bound, noise, r_v=None, r_e=None, n_sub=None):
+    """A plan, commanded accelerations and the exact error recursion with chosen residuals:
+    e_{j+1} = e_j + dt ed_j + (plan's one-substep remainder) - dt^2/2 a_j + r_e,j,
+    ed_{j+1} = ed_j + (qd_d,j+1 - qd_d,j) - dt a_j + r_v,j."""
+    t = np.arange(n + 1)[:, None] * dt
+    w = rng.uniform(1, 6, 3)
+    q_plan = 0.3 * np.sin(w * t + rng.uniform(0, 6, 3))
+    qd_plan = 0.3 * w * np.cos(w * t + rng.uniform(0, 6, 3))  # any grid values: the recursion is exact
+    accel = rng.uniform(-50, 50, (n, 3))
+    r_v = rng.uniform(-1, 1, (n, 3)) * m_bound * dt if r_v is None else r_v
+    r_e = rng.uniform(-1, 1, (n, 3)) * m_bound * dt**2 / 2 if r_e is None else r_e
+    e, ed = np.zeros((n + 1, 3)), np.zeros((n + 1, 3))
+    e[0], ed[0] = rng.uniform(-0.01, 0.01, 3), rng.uniform(-0.2, 0.2, 3)
+    for j in range(n):
+        e[j + 1] = (e[j] + dt * ed[j] + (q_plan[j + 1] - q_plan[j] - dt * qd_plan[j]) - dt**2 / 2 * accel[j]
+                    + r_e[j])
+        ed[j + 1] = ed[j] + (qd_plan[j + 1] - qd_plan[j]) - dt * accel[j] + r_v[j]
+    n_sub = rng.uniform(-1, 1, (n, 3)) * noise if n_sub is None else n_sub
+    return e[:-1] - n_sub, accel, q_plan, qd_plan, ed[-1]
+
+
+def test_rate_interval_holds_the_true_rate_and_is_attained():
+    n, dt = 100, 1e-3
+    noise = np.full(3, np.deg2rad(0.5))
+    m_bound = np.array([30.0, 200.0, 1200.0])
+    f = jax.jit(lambda *a: est.rate_interval(*a, dt, jnp.asarray(noise), jnp.asarray(m_bound)))
+    rng = np.random.default_rng(0)
+    slack = []
+    for _ in range(300):  # random residuals and noise inside their bounds
+        e_meas, accel, q_plan, qd_plan, ed_true = _period(rng, n, dt, m_bound, noise)
+        lo, hi = (np.asarray(x) for x in f(e_meas, accel, q_plan, qd_plan))
+        assert np.all(lo <= ed_true) and np.all(ed_true <= hi)
+        slack.append(np.minimum(ed_true - lo, hi - ed_true) / (hi - lo))
+    assert np.min(slack) > 0
+    # the constructed worst case: every residual pushing e_dot up against the samples
+    # (r_v = +M dt, r_e = -M dt^2 / 2) and the noise at +N on the last sample, -N on the
+    # others: the true e_dot sits on every window's upper edge, so on the interval's
+    r_v = np.broadcast_to(m_bound * dt, (n, 3))
+    r_e = np.broadcast_to(-m_bound * dt**2 / 2, (n, 3))
+    n_sub = np.broadcast_to(-noise, (n, 3)).copy()
+    n_sub[-1] = noise
+    e_meas, accel, q_plan, qd_plan, ed_true = _period(rng, n, dt, m_bound, noise, r_v, r_e, n_sub)
+    lo, hi = (np.asarray(x) for x in f(e_meas, accel, q_plan, qd_plan))
+    assert np.all(lo < ed_true)
+    np.testing.assert_allclose(hi, ed_true, rtol=0, atol=1e-8)
+    assert np.all(hi >= ed_true)
+    # no wider than the best single window, 2 N / (L dt) + M dt (L + 4) / 2 (about 2 sqrt(N M)),
+    # and well inside the M Ts that the period's mismatch alone can move e_dot by
+    lags = np.asarray(est.RATE_WINDOWS, float)[:, None]
+    best = np.min(2 * noise / (lags * dt) + m_bound * dt * (lags + 4) / 2, axis=0)
+    half = 0.5 * (hi - lo)
+    assert np.all(half <= best * (1 + 1e-9)) and np.all(half < 0.4 * m_bound * 0.1)
