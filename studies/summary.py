@@ -96,8 +96,9 @@ def checked_premises(cfg, model, has_tube):
         pe = f"{min(cfg.payload_error, cap):g} kg" + (" (rho_max x the bucket's volume)" if cap < cfg.payload_error else "")
         pe += (f" and <= rho_max b {cfg.payload_speed_bound:g} m/s x the envelope depth's integral so far"
                if cfg.payload_speed_bound else "")
-        out.append(f"|a - qdd| <= M, payload error <= {pe}, |a| <= ({acc}) rad/s^2 "
-                   f"(every 1 ms substep)")
+        m_txt = "M' (the period's, from the |a| it commanded, A60)" if cfg.eta_method == "structured" else "M"
+        out.append(f"|a - qdd| <= {m_txt}, payload error <= {pe}, |a| <= ({acc}) rad/s^2 "
+                   f"(every 1 ms substep, at its start{'; A61 uses it at every integrator stage' if cfg.rate_strip else ''})")
         out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step; "
                    "the payload never decreases, so this covers the substeps)")
     if cfg.eta_method == "derived" and cfg.controller != "pd":
