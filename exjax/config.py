@@ -76,6 +76,7 @@ class Config:
     plant_steps: int = 1  # integrator steps per substep, torque held (> 1: a fine-step reference)
     n_dirs: int = 32  # template directions of the information sets
     rate_strip: bool = False  # two-rate: cut each prediction by the e_dot interval of the period's 1 ms samples (A61)
+    sample_slabs: bool = False  # with rate_strip: and by a slab in (e, e_dot) per chosen sample (A62)
     # kinematic control
     mode: str = "combined"
     ik_lambda: float = 1e-2
@@ -175,8 +176,6 @@ class Config:
                 raise ValueError("each P block [[p11, p12], [p12, p22]] must be positive definite")
         if not (0 <= self.psi < 10 and math.isfinite(self.psi)):
             raise ValueError(f"psi must be in [0, 10), got {self.psi!r}")
-        if self.friction_scale < 0 or not math.isfinite(self.friction_scale):
-            raise ValueError("friction_scale must be finite and >= 0")
         if self.init_e_deg < 0 or self.init_edot_deg < 0 or self.eta_margin < 0:
             raise ValueError("initial-set widths and eta margins must be >= 0")
         if not (math.isfinite(self.eta_floor) and self.eta_floor > 0):
@@ -209,8 +208,6 @@ class Config:
         if self.soil_contact == "elastic" and self.ts / self.n_sub / self.plant_steps > 1e-3 * (1 + 1e-9):
             raise ValueError(f"soil_contact = 'elastic' needs a plant step <= 1 ms (its spring and relaxation, A58); "
                              f"this one is {1e3 * self.ts / self.n_sub / self.plant_steps:g} ms: raise n_sub or plant_steps")
-        if not (math.isfinite(self.bucket_volume) and self.bucket_volume >= 0):
-            raise ValueError("bucket_volume must be finite and >= 0 (0: no capacity)")
         if self.soil_ff not in ("estimated", "plan"):
             raise ValueError(f"unknown soil_ff {self.soil_ff!r}; choose from estimated, plan")
         if self.payload_estimate == "estimated" and self.structure != "two_rate":
@@ -224,7 +221,7 @@ class Config:
         if not (0 < self.observer_alpha < 2 and 0 < self.observer_beta < 4 - 2 * self.observer_alpha):
             raise ValueError("the inner observer needs 0 < observer_alpha < 2 and 0 < observer_beta < 4 - 2 alpha "
                              "(stability of the alpha-beta filter)")
-        for name in ("payload_error", "payload_speed_bound", "eta_depth_margin"):
+        for name in ("payload_error", "payload_speed_bound", "eta_depth_margin", "friction_scale", "bucket_volume"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be finite and >= 0")
         if len(self.accel_bound) != 3 or not all(v > 0 for v in self.accel_bound):
@@ -238,6 +235,8 @@ class Config:
                                 == "symplectic_euler" or self.eta_method not in ("derived", "structured")):
             raise ValueError("rate_strip needs two_rate, sets (paper, ctc), the derived or structured Omega_eta "
                              "(|a - qdd| <= M checked) and an integrator other than symplectic_euler (A61)")
+        if self.sample_slabs and not self.rate_strip:
+            raise ValueError("sample_slabs needs rate_strip (A62 rests on A61's premise)")
         k = list(self.knots_x)
         if len(k) < 2 or any(b <= a for a, b in zip(k, k[1:])):
             raise ValueError("knots_x must be at least two increasing positions")
@@ -261,6 +260,7 @@ FIELD_INFO = dict(
     plant_steps=(LOOP, "", "integrator steps per substep under the held torque (> 1: a fine-step reference)"),
     n_dirs=(LOOP, "", "template directions of the information sets"),
     rate_strip=(LOOP, "", "two-rate: also cut each prediction by the e_dot interval of the period's 1 ms angle samples (A61)"),
+    sample_slabs=(LOOP, "", "with rate_strip: also by one slab in (e, e_dot) per chosen 1 ms sample (A62)"),
     mode=(KIN, "", "digging mode of the dig path"),
     ik_lambda=(KIN, "", "Tikhonov regularisation of the inverse kinematics"),
     kp=(GAINS, "1/s^2", "K_p per joint (boom, stick, bucket)"),
@@ -350,7 +350,8 @@ observer velocity-error bound; insufficient (README, docs/estimator.md), kept to
 LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_excess_bound": [0.0, 0.0, 0.0],
               "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0,
               "soil_contact": "fade", "speed_eps": 0.01, "contact_length": 0.01,
-              "contact_length_spread": 1.0, "rate_strip": False}
+              "contact_length_spread": 1.0, "rate_strip": False,
+              "sample_slabs": False}
 
 
 def comparable(d: dict) -> dict:

@@ -86,6 +86,20 @@ def replay(tmpl: sets.Template, init, phi, gam, w_seq, lo_seq, hi_seq, da_seq, c
     return Replay(post, h_next, h_cost)
 
 
+def _known_terms(accel, q_plan, qd_plan, dt, idx):
+    """(P at the substeps ``idx`` (K, 3), V_n (3,)): the sums of the known terms of the error
+    recursion from the period's start (``rate_interval``), in closed form,
+    P_j = sum_{l<j} (q_d,l+1 - q_d,l - dt qd_d,l - dt^2/2 a_l + dt (j - 1 - l) dv_l) and
+    V_n = sum_l dv_l, dv_l = qd_d,l+1 - qd_d,l - dt a_l: two products with constant (K, n)
+    weights (a cumulative sum is a quadratic reduce-window on CPU)."""
+    n = accel.shape[0]
+    dv = qd_plan[1:] - qd_plan[:-1] - dt * accel
+    c = q_plan[1:] - q_plan[:-1] - dt * qd_plan[:-1] - 0.5 * dt**2 * accel
+    j, l = np.asarray(idx)[:, None], np.arange(n)[None, :]
+    w1, w2 = (l < j).astype(float), np.where(l < j, j - 1 - l, 0).astype(float) * dt
+    return jnp.asarray(w1) @ c + jnp.asarray(w2) @ dv, jnp.sum(dv, axis=0)
+
+
 RATE_WINDOWS = (2, 3, 5, 8, 12, 18, 27, 40, 60, 99)
 """[substeps] the windows of ``rate_interval``, back from the period's last angle sample: the
 best is about 2 sqrt(N / M) (5 to 40 ms here); every one is sound, and their intersection is used."""
@@ -109,17 +123,14 @@ def rate_interval(e_meas_sub, accel, q_plan, qd_plan, dt, noise, m_bound, round_
     commanded a; q_plan, qd_plan (n + 1, 3) the plan on the period's grid; noise (3,) N;
     m_bound (3,) M over the period."""
     n = accel.shape[0]
-    dv = qd_plan[1:] - qd_plan[:-1] - dt * accel
-    v = jnp.concatenate([jnp.zeros((1, 3), dv.dtype), jnp.cumsum(dv, axis=0)])  # V_0 .. V_n
-    dp = dt * v[:-1] + q_plan[1:] - q_plan[:-1] - dt * qd_plan[:-1] - 0.5 * dt**2 * accel
-    p = jnp.concatenate([jnp.zeros((1, 3), dp.dtype), jnp.cumsum(dp, axis=0)[:-1]])  # P_0 .. P_{n-1}
-    zm = e_meas_sub - p
-    lags = np.asarray([w for w in RATE_WINDOWS if w < n], float)[:, None]  # (W, 1)
-    last = zm[n - 1]
-    first = zm[(n - 1 - lags[:, 0]).astype(int)]  # (W, 3)
-    mid = (last - first) / (lags * dt)
-    half = (2 * noise + 2 * round_out) / (lags * dt) + m_bound * dt * (lags + 4) / 2
-    return jnp.max(mid - half, axis=0) + v[n], jnp.min(mid + half, axis=0) + v[n]
+    lags = np.asarray([w for w in RATE_WINDOWS if w < n])
+    idx = np.concatenate([[n - 1], n - 1 - lags])
+    p, v_n = _known_terms(accel, q_plan, qd_plan, dt, idx)
+    zm = e_meas_sub[idx] - p  # (1 + W, 3): the last sample, then the windows' first
+    tau = lags[:, None] * dt
+    mid = (zm[0] - zm[1:]) / tau
+    half = (2 * noise + 2 * round_out) / tau + m_bound * dt * (lags[:, None] + 4) / 2
+    return jnp.max(mid - half, axis=0) + v_n, jnp.min(mid + half, axis=0) + v_n
 
 
 def cut_rate(tmpl: sets.Template, h, lo, hi, scale: float):
@@ -131,3 +142,34 @@ def cut_rate(tmpl: sets.Template, h, lo, hi, scale: float):
     cut, empty = jax.vmap(sets.intersect_rate_strip, (None, 0, 0, 0, None))(tmpl, h, lo_s, hi_s, scale)
     use = ok & ~empty
     return jnp.where(use[:, None], cut, h), ok & empty
+
+
+SAMPLE_LAGS = (1, 2, 3, 4, 6, 9, 14, 22)
+"""[substeps] which of the period's samples ``sample_slabs`` turns into slabs: L substeps before its end."""
+
+
+def sample_slabs(e_meas_sub, accel, q_plan, qd_plan, dt, noise, m_bound, round_out=1e-12):
+    """(c (K, 2), lo (K, 3), hi (K, 3)): slabs lo <= c . (e, e_dot) <= hi at the period's end,
+    one per sample L substeps before it (A62). From the exact recursion of ``rate_interval``,
+    z_j = z_n - L dt zd_n + R with |R| <= M dt^2 L (L + 2) / 2, and the sample holds z_j to
+    +- N, so e_n - L dt ed_n lies in zm_j + P_n - L dt V_n +- (N + M dt^2 L (L + 2) / 2)."""
+    n = accel.shape[0]
+    lags = np.asarray([w for w in SAMPLE_LAGS if w <= n])
+    tau = lags[:, None] * dt  # (K, 1)
+    p, v_n = _known_terms(accel, q_plan, qd_plan, dt, np.concatenate([[n], n - lags]))
+    mid = e_meas_sub[n - lags] - p[1:] + p[0] - tau * v_n
+    half = noise + round_out + m_bound * dt**2 * lags[:, None] * (lags[:, None] + 2) / 2
+    return np.stack([np.ones_like(tau[:, 0]), -tau[:, 0]], axis=-1), mid - half, mid + half
+
+
+def cut_slabs(tmpl: sets.Template, h, c, lo, hi):
+    """(supports (3, M), empty (3,)): each joint's set cut by every slab in turn
+    (``sets.intersect_slab``); a cut that is empty or not finite is skipped (empty flagged)."""
+    flag = jnp.zeros(h.shape[0], bool)
+    for k in range(c.shape[0]):
+        ok = jnp.isfinite(lo[k]) & jnp.isfinite(hi[k])
+        lo_s, hi_s = jnp.where(ok, lo[k], -1.0), jnp.where(ok, hi[k], 1.0)
+        cut, empty = jax.vmap(sets.intersect_slab, (None, 0, None, 0, 0))(tmpl, h, jnp.asarray(c[k]), lo_s, hi_s)
+        h = jnp.where((ok & ~empty)[:, None], cut, h)
+        flag = flag | (ok & empty)
+    return h, flag

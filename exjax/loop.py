@@ -348,6 +348,11 @@ def rollout(model, sample, spec):
                                            model.ctrl.noise, dis.mismatch, ROUND_OUT)
             h_next, cut_empty = est.cut_rate(tmpl, h_next, lo_v, hi_v, spec.ts)
             rate = jnp.stack([lo_v, hi_v])
+            if spec.sample_slabs:
+                h_next, e2 = est.cut_slabs(tmpl, h_next, *est.sample_slabs(subs.e - noise, subs.accel, plan_q, plan_qd,
+                                                                        spec.ts / spec.n_sub, model.ctrl.noise,
+                                                                        dis.mismatch, ROUND_OUT))
+                cut_empty = cut_empty | e2
         out = record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs,
                      dis, cut_empty, rate)
         return (y1, h_next, meas.q_meas, obs1), out

@@ -125,6 +125,37 @@ def intersect_strip(template: Template, h, lo, hi):
     return jnp.where(meets, h, jnp.where(f_lo > hi, line_h[1], line_h[0])), empty
 
 
+def intersect_slab(template: Template, h, c, lo, hi):
+    """Exact X AND {lo <= c . x <= hi} for any direction c (2,): supports (M,) and an
+    emptiness flag. ``intersect_strip``'s argument in c's coordinate: a face that meets the
+    slab keeps its support; otherwise the maximiser lies on the slab line beyond which the
+    face lies, at one of the two points where X's boundary crosses it (both coordinates of
+    the crossing are found by masked sums, O(M))."""
+    hn = jnp.roll(h, -1)
+    vm = template.vertex_maps
+    vx = vm[:, 0, 0] * h + vm[:, 0, 1] * hn
+    vy = vm[:, 1, 0] * h + vm[:, 1, 1] * hn
+    p = c[0] * vx + c[1] * vy  # vertex i's coordinate along c
+    pw, wx, wy = jnp.roll(p, -1), jnp.roll(vx, -1), jnp.roll(vy, -1)
+    n = template.normals
+    line_h, found = [], [jnp.any((p >= lo) & (p <= hi))]
+    for line in (lo, hi):
+        t = (line - p) / jnp.where(pw != p, pw - p, 1.0)
+        cx, cy = vx + t * (wx - vx), vy + t * (wy - vy)
+        best = None
+        for cross in ((p < line) & (pw >= line), (p > line) & (pw <= line)):
+            x, y, hit = jnp.sum(jnp.where(cross, cx, 0.0)), jnp.sum(jnp.where(cross, cy, 0.0)), jnp.any(cross)
+            val = jnp.where(hit, n[:, 0] * x + n[:, 1] * y, -jnp.inf)
+            best = val if best is None else jnp.maximum(best, val)
+            found.append(hit)
+        line_h.append(best)
+    p_prev = jnp.roll(p, 1)  # face i runs from vertex i-1 to vertex i
+    f_lo, f_hi = jnp.minimum(p_prev, p), jnp.maximum(p_prev, p)
+    meets = (f_hi >= lo) & (f_lo <= hi)
+    empty = ~(found[0] | found[1] | found[2] | found[3] | found[4])
+    return jnp.where(meets, h, jnp.where(f_lo > hi, line_h[1], line_h[0])), empty
+
+
 def intersect_rate_strip(template: Template, h, lo, hi, scale: float):
     """Exact X AND {lo <= e_dot <= hi}: supports (M,) and an emptiness flag.
 

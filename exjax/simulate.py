@@ -52,6 +52,7 @@ class LoopSpec:
     payload_model: PayloadModel = PayloadModel.FRONT  # how soil enters the bucket (plant and estimate, A55)
     soil_contact: SoilContact = SoilContact.FADE  # how the plant's cutting force follows the teeth (A58)
     rate_strip: bool = False  # cut each prediction by the e_dot interval of the period's 1 ms samples (A61)
+    sample_slabs: bool = False  # and by one slab per chosen sample (A62)
 
 
 @pytree_dataclass
@@ -166,7 +167,7 @@ def spec_of(cfg: Config) -> LoopSpec:
                     payload_estimate=PayloadEstimate(cfg.payload_estimate), integrator=Integrator(cfg.integrator),
                     plant_steps=cfg.plant_steps, soil_ff=SoilFeedforward(cfg.soil_ff),
                     payload_model=PayloadModel(cfg.payload_model), soil_contact=SoilContact(cfg.soil_contact),
-                    rate_strip=cfg.rate_strip)
+                    rate_strip=cfg.rate_strip, sample_slabs=cfg.sample_slabs)
 
 
 def arms_of(cfg: Config):

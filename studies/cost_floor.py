@@ -160,6 +160,8 @@ def main(argv=None):
     cfg = load_config(args.config, base=None if args.config else TWO_RATE)
     if cfg.controller == "pd":
         raise CliError("the pd controller has no information sets and no cost bound")
+    if cfg.sample_slabs:
+        raise CliError("sample_slabs (A62) is not replayed by the estimator floor: run it with sample_slabs = false")
     out_dir = output_dir(args, "cost_floor", f"{args.config.stem if args.config else 'two_rate'}-n{args.samples}-s{args.seed}")
     t0 = time.perf_counter()
     model = sim.build_model(cfg)

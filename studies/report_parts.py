@@ -83,6 +83,10 @@ def apriori_section(s, st):
                "acceleration the controller commanded (A60), the widest of any sample; both the median over control "
                "steps of the half-width over the largest |eta| of any sample in that period.</p>"
                if "eta_halfwidth_ratio_sets" in t else "")
+            + ("<p>The sets also take each period's 1 ms angle samples: every prediction is cut by the interval of "
+               "e_dot that they and the commanded accelerations give (A61"
+               + (", and by one slab in (e, e_dot) per chosen sample, A62" if s.get("config", {}).get("sample_slabs") else "")
+               + "; docs/estimator.md, the period's angle samples).</p>" if s.get("config", {}).get("rate_strip") else "")
             + f"<p>Realised cost over its guaranteed bound: median {c.get('median_realised_over_bound', float('nan')):.2g}, "
               f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1)."
             + (f" An oracle's floor: realised cost over the least bound a set of this form could give if its "

@@ -7,7 +7,7 @@ import numpy as np
 from exjax import estimator as est
 
 
-def _period(rng, n, dt, m_bound, noise, r_v=None, r_e=None, n_sub=None):
+def _period(rng, n, dt, m_bound, noise, r_v=None, r_e=None, n_sub=None, end_state=False):
     """A plan, commanded accelerations and the exact error recursion with chosen residuals:
     e_{j+1} = e_j + dt ed_j + (plan's one-substep remainder) - dt^2/2 a_j + r_e,j,
     ed_{j+1} = ed_j + (qd_d,j+1 - qd_d,j) - dt a_j + r_v,j."""
@@ -25,7 +25,8 @@ def _period(rng, n, dt, m_bound, noise, r_v=None, r_e=None, n_sub=None):
                     + r_e[j])
         ed[j + 1] = ed[j] + (qd_plan[j + 1] - qd_plan[j]) - dt * accel[j] + r_v[j]
     n_sub = rng.uniform(-1, 1, (n, 3)) * noise if n_sub is None else n_sub
-    return e[:-1] - n_sub, accel, q_plan, qd_plan, ed[-1]
+    out = (e[:-1] - n_sub, accel, q_plan, qd_plan, ed[-1])
+    return out + (e[-1],) if end_state else out
 
 
 def test_rate_interval_holds_the_true_rate_and_is_attained():
@@ -59,3 +60,28 @@ def test_rate_interval_holds_the_true_rate_and_is_attained():
     best = np.min(2 * noise / (lags * dt) + m_bound * dt * (lags + 4) / 2, axis=0)
     half = 0.5 * (hi - lo)
     assert np.all(half <= best * (1 + 1e-9)) and np.all(half < 0.4 * m_bound * 0.1)
+
+
+def test_sample_slabs_hold_the_true_state_and_are_attained():
+    """Each slab lo <= e_n - L dt ed_n <= hi of ``estimator.sample_slabs`` (A62) holds the true
+    end state for random residuals and noise inside their bounds; the constructed worst case
+    (every residual pushing e_dot up, the noise at -N) puts it on every slab's lower edge."""
+    n, dt = 100, 1e-3
+    noise = np.full(3, np.deg2rad(0.5))
+    m_bound = np.array([30.0, 200.0, 1200.0])
+    f = jax.jit(lambda *a: est.sample_slabs(*a, dt, jnp.asarray(noise), jnp.asarray(m_bound))[1:])
+    rng = np.random.default_rng(1)
+    lags = np.asarray([w for w in est.SAMPLE_LAGS if w <= n])
+    for _ in range(200):
+        e_meas, accel, q_plan, qd_plan, ed_true, e_true = _period(rng, n, dt, m_bound, noise, end_state=True)
+        lo, hi = (np.asarray(x) for x in f(e_meas, accel, q_plan, qd_plan))
+        val = e_true[None] - lags[:, None] * dt * ed_true[None]
+        assert np.all(lo <= val) and np.all(val <= hi)
+    r_v = np.broadcast_to(m_bound * dt, (n, 3))
+    r_e = np.broadcast_to(-m_bound * dt**2 / 2, (n, 3))
+    e_meas, accel, q_plan, qd_plan, ed_true, e_true = _period(rng, n, dt, m_bound, noise, r_v, r_e,
+                                                              np.broadcast_to(-noise, (n, 3)), end_state=True)
+    lo, hi = (np.asarray(x) for x in f(e_meas, accel, q_plan, qd_plan))
+    val = e_true[None] - lags[:, None] * dt * ed_true[None]
+    np.testing.assert_allclose(lo, val, rtol=0, atol=1e-10)
+    assert np.all(hi > val)

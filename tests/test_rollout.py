@@ -151,6 +151,19 @@ def test_estimator_replay_reproduces_the_loop_and_the_floor_can_fail(two_rate, b
     assert (~small).sum() > 0
 
 
+def test_sample_slabs_keep_the_state_and_narrow_the_posterior(two_rate, batched_rollout):
+    """A62 (opt-in): the prediction also cut by one slab per chosen 1 ms sample. The true state
+    stays in every set, no cut comes out empty, and the posterior's e-extent (the set bound)
+    falls below the measurement strip's +- N that it equals without them."""
+    model, spec = two_rate
+    batch = make_batch(model, 4, seed=5, spec=spec)
+    base = as_np(batched_rollout(model, batch, spec))
+    out = as_np(batched_rollout(model, batch, dataclasses.replace(spec, sample_slabs=True)))
+    assert spec.rate_strip and out["contained"].all() and not out["empty"].any() and out["w_in"].all()
+    assert np.median(out["track_bound"][:, 1:, 0]) < 0.7 * np.median(base["track_bound"][:, 1:, 0])
+    assert np.median(out["edot_halfwidth"][:, 1:]) <= np.median(base["edot_halfwidth"][:, 1:])
+
+
 def test_cost_floor_is_the_reach_of_the_half_interval_class():
     """loop.cost_floor against an independent reference: for eta = 2h held constant, the
     point of the reach {int b u : |u| <= h} extreme in e has e = h int_0^Ts |[expm(A s) B]_e| ds

@@ -163,6 +163,35 @@ def test_rate_strip_cut_matches_a_clip_in_e_dot():
     assert 0 < n_empty < 300
 
 
+def test_slab_cut_in_any_direction_matches_a_clip():
+    """The cut by lo <= c . x <= hi against the Sutherland-Hodgman clip in coordinates whose
+    first axis is c (an independent route), for random directions, sets and slabs."""
+    from benchmarks.numpy_baseline import clip_polygon, template_vertices
+
+    tmpl = sets.make_template(32, 0.1)
+    rng = np.random.default_rng(6)
+    normals = np.asarray(tmpl.normals)
+    n_empty = 0
+    for _ in range(300):
+        pts = rng.normal(size=(int(rng.integers(1, 9)), 2)) * [0.01, 0.2]
+        h = sets.support_of_points(tmpl, jnp.asarray(pts))
+        c = np.array([1.0, -rng.uniform(0, 0.1)]) if rng.random() < 0.7 else rng.normal(size=2)
+        rot = np.array([[c[0], c[1]], [-c[1], c[0]]])  # first row c: the clip's e is c . x
+        proj = pts @ c
+        lo = float(rng.uniform(proj.min(), proj.max()) + rng.normal() * 0.3 * np.ptp(proj) - 0.01 * abs(c[0]))
+        hi = lo + float(abs(rng.normal()) * (np.ptp(proj) + 0.01))
+        got, empty = sets.intersect_slab(tmpl, h, jnp.asarray(c), lo, hi)
+        verts = template_vertices(normals, np.asarray(h))
+        poly = clip_polygon(verts @ rot.T, lo, hi)
+        assert bool(empty) == (len(poly) == 0)
+        if len(poly) == 0:
+            n_empty += 1
+            continue
+        ref = (np.linalg.solve(rot, poly.T).T @ normals.T).max(axis=0)
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+    assert 0 < n_empty < 300
+
+
 def test_template_tightness_on_a_box():
     tmpl = sets.make_template(32, 0.1)
     h = sets.box_supports(tmpl, jnp.array([-0.01, -0.1]), jnp.array([0.02, 0.3]))
