@@ -231,10 +231,10 @@ class Config:
             raise ValueError("eta_method = 'derived' with a payload_error needs a finite accel_bound")
         if not (math.isfinite(self.payload_factor) and self.payload_factor >= 1):
             raise ValueError("payload_factor must be finite and >= 1")
-        if self.rate_strip and (self.structure != "two_rate" or self.controller == "pd" or self.integrator
-                                == "symplectic_euler" or self.eta_method not in ("derived", "structured")):
-            raise ValueError("rate_strip needs two_rate, sets (paper, ctc), the derived or structured Omega_eta "
-                             "(|a - qdd| <= M checked) and an integrator other than symplectic_euler (A61)")
+        if self.rate_strip and (self.structure != "two_rate" or self.integrator == "symplectic_euler"
+                                or self.eta_method not in ("derived", "structured")):
+            raise ValueError("rate_strip needs two_rate, the derived or structured Omega_eta (|a - qdd| <= M "
+                             "checked) and an integrator other than symplectic_euler (A61; pd has no sets to cut)")
         if self.sample_slabs and not self.rate_strip:
             raise ValueError("sample_slabs needs rate_strip (A62 rests on A61's premise)")
         k = list(self.knots_x)

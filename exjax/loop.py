@@ -342,7 +342,7 @@ def rollout(model, sample, spec):
         dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums)
         h_next = cmd.h_next + (dis.w_support - w_prior) if ctrl.uses_sets else cmd.h_next
         cut_empty, rate = jnp.zeros(3, bool), jnp.stack([jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf)])
-        if spec.rate_strip:  # and by the e_dot interval of the period's 1 ms samples (A61)
+        if spec.rate_strip and ctrl.uses_sets:  # and by the e_dot interval of the period's 1 ms samples (A61)
             plan_q, plan_qd = (jax.lax.dynamic_slice_in_dim(x, i0, spec.n_sub + 1) for x in (model.ref.q, model.ref.qd))
             lo_v, hi_v = est.rate_interval(subs.e - noise, subs.accel, plan_q, plan_qd, spec.ts / spec.n_sub,
                                            model.ctrl.noise, dis.mismatch, ROUND_OUT)

@@ -335,9 +335,9 @@ def test_config_hash_keeps_older_runs_resumable():
     from exjax.config import LATER_KEYS, comparable, two_rate_config
 
     args = types.SimpleNamespace(seed=0, dtype="float64", chunk=250)
-    # the default before A54, A55, A58 and A59
+    # the default before A54, A55, A58, A59 and A61
     cfg = dataclasses.replace(two_rate_config(), payload_speed_bound=0.0, payload_model="speed", bucket_volume=0.0,
-                              soil_contact="fade", contact_length_spread=1.0)
+                              soil_contact="fade", contact_length_spread=1.0, rate_strip=False)
     old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in LATER_KEYS}
     assert comparable(dataclasses.asdict(cfg)) == old
     assert comparable(dataclasses.asdict(two_rate_config())) != old  # today's plant is another configuration
@@ -350,7 +350,8 @@ def test_config_hash_keeps_older_runs_resumable():
     # one saved in session 14 (the elastic contact at one length for every sample) is spread 1 (A59)
     saved = json.loads((pathlib.Path(__file__).parents[1] / "docs/results/wc_default_1e4_s0_s14.json").read_text())["config"]
     assert saved["soil_contact"] == "elastic" and "contact_length_spread" not in saved
-    before_a52_raise = dict(observer_rate_bound_deg=(60.0, 75.0, 300.0))  # session 16 raised the stick's to 100
+    before_a52_raise = dict(observer_rate_bound_deg=(60.0, 75.0, 300.0),  # session 16 raised the stick's to 100
+                            rate_strip=False)  # and session 18 added A61
     assert same_as_saved(saved, two_rate_config(contact_length_spread=1.0, **before_a52_raise))
     assert not same_as_saved(saved, two_rate_config(**before_a52_raise))
     assert not same_as_saved(saved, two_rate_config(contact_length_spread=1.0))
