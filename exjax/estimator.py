@@ -61,16 +61,15 @@ class Replay(NamedTuple):
     h_cost: jnp.ndarray  # (n, 3, M) the same before the e_dot cut: what the step's cost bound is taken over
 
 
-def replay(tmpl: sets.Template, init, phi, gam, w_seq, lo_seq, hi_seq, da_seq, c0_seq=None, rate_seq=None,
-           scale: float = 1.0) -> Replay:
+def replay(tmpl: sets.Template, init, phi, gam, w_seq, lo_seq, hi_seq, da_seq, c0_seq=None, rate_seq=None) -> Replay:
     """The estimator's recursion on recorded inputs, with any Omega_eta: per step k, ``update``
     on the strip [lo_k, hi_k], then ``predict`` with B_d Omega_eta's supports w_k (3, M) and
     ``shift`` by the applied delta_a_k (known inputs, recorded by the loop). The loop's own
     recursion (``loop.rollout``) with w_k = the supports it used reproduces its sets
     (tested); with another Omega_eta it gives the sets that bound would have given on the same
     measurements and corrections (``studies.cost_floor``: the best an interval class can do).
-    rate_seq (n, 2, 3): the e_dot intervals the loop cut each prediction by (A61, ``cut_rate``
-    with the template's ``scale``; +-inf where none)."""
+    rate_seq (n, 2, 3): the e_dot intervals the loop cut each prediction by (A61, ``cut_rate``;
+    +-inf where none)."""
     n = lo_seq.shape[0]
     c0_seq = jnp.zeros((n, 3, 2)) if c0_seq is None else c0_seq
     rate_seq = jnp.broadcast_to(jnp.asarray([[-jnp.inf], [jnp.inf]]), (n, 2, 3)) if rate_seq is None else rate_seq
@@ -79,7 +78,7 @@ def replay(tmpl: sets.Template, init, phi, gam, w_seq, lo_seq, hi_seq, da_seq, c
         w, lo, hi, da, c0, rate = xs
         post = update(tmpl, h_pred, lo, hi)
         h_cost = shift(tmpl, predict(tmpl, post.h, phi, c0, w), gam, da)
-        h_next, _ = cut_rate(tmpl, h_cost, rate[0], rate[1], scale)
+        h_next, _ = cut_rate(tmpl, h_cost, rate[0], rate[1])
         return h_next, (post, h_next, h_cost)
 
     _, (post, h_next, h_cost) = jax.lax.scan(step, init, (w_seq, lo_seq, hi_seq, da_seq, c0_seq, rate_seq))
@@ -133,13 +132,13 @@ def rate_interval(e_meas_sub, accel, q_plan, qd_plan, dt, noise, m_bound, round_
     return jnp.max(mid - half, axis=0) + v_n, jnp.min(mid + half, axis=0) + v_n
 
 
-def cut_rate(tmpl: sets.Template, h, lo, hi, scale: float):
+def cut_rate(tmpl: sets.Template, h, lo, hi):
     """(supports (3, M), empty (3,)): each joint's set cut by lo <= e_dot <= hi
     (``sets.intersect_rate_strip``); where the cut is empty (data contradicting the bounds,
     flagged) or the interval is not finite, the set is left as it was."""
     ok = jnp.isfinite(lo) & jnp.isfinite(hi)
     lo_s, hi_s = jnp.where(ok, lo, -1.0), jnp.where(ok, hi, 1.0)  # finite stand-ins: no NaN in either branch
-    cut, empty = jax.vmap(sets.intersect_rate_strip, (None, 0, 0, 0, None))(tmpl, h, lo_s, hi_s, scale)
+    cut, empty = jax.vmap(sets.intersect_rate_strip, (None, 0, 0, 0))(tmpl, h, lo_s, hi_s)
     use = ok & ~empty
     return jnp.where(use[:, None], cut, h), ok & empty
 

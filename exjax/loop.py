@@ -346,7 +346,7 @@ def rollout(model, sample, spec):
             plan_q, plan_qd = (jax.lax.dynamic_slice_in_dim(x, i0, spec.n_sub + 1) for x in (model.ref.q, model.ref.qd))
             lo_v, hi_v = est.rate_interval(subs.e - noise, subs.accel, plan_q, plan_qd, spec.ts / spec.n_sub,
                                            model.ctrl.noise, dis.mismatch, ROUND_OUT)
-            h_next, cut_empty = est.cut_rate(tmpl, h_next, lo_v, hi_v, spec.ts)
+            h_next, cut_empty = est.cut_rate(tmpl, h_next, lo_v, hi_v)
             rate = jnp.stack([lo_v, hi_v])
             if spec.sample_slabs:
                 h_next, e2 = est.cut_slabs(tmpl, h_next, *est.sample_slabs(subs.e - noise, subs.accel, plan_q, plan_qd,

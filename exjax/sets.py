@@ -86,54 +86,22 @@ def linear_map(template: Template, h, a, shift):
     return support_of_points(template, mapped + shift)
 
 
-def intersect_strip(template: Template, h, lo, hi):
-    """Exact X AND {lo <= e <= hi}, paper (20): supports (M,) and an emptiness flag.
+def intersect_slab(template: Template, h, c, lo, hi):
+    """Exact X AND {lo <= c . x <= hi} for a direction c (2,): supports (M,) and an
+    emptiness flag (paper (20) for c = (1, 0): ``intersect_strip``).
 
     The largest n_i . x over the cut polygon is h_i if face i (the edge between
-    vertices i-1 and i, where n_i . x = h_i) meets the strip; otherwise the maximiser
-    over X lies beyond one of the strip's lines, and by convexity the maximiser over the
+    vertices i-1 and i, where n_i . x = h_i) meets the slab; otherwise the maximiser
+    over X lies beyond one of the slab's lines, and by convexity the maximiser over the
     cut lies on that line, at one of the two points where X's boundary crosses it (a
-    line crosses a convex polygon's boundary at most twice, once going up in e, once
+    line crosses a convex polygon's boundary at most twice, once going up in c . x, once
     going down). So each support is h_i or the better of two crossing points: O(M),
     where the hull of all candidate points costs O(M^2). ``tests/test_sets.py`` holds
     it against a Sutherland-Hodgman clip.
     """
     hn = jnp.roll(h, -1)
-    vm = template.vertex_maps  # vertex i (on lines i and i+1), its e and e_dot apart:
-    ev = vm[:, 0, 0] * h + vm[:, 0, 1] * hn  # reductions then run along the last axis
-    vv = vm[:, 1, 0] * h + vm[:, 1, 1] * hn
-    ew, vw = jnp.roll(ev, -1), jnp.roll(vv, -1)
-    inside = (ev >= lo) & (ev <= hi)
-    n = template.normals
-    line_h, found = [], [jnp.any(inside)]
-    for line in (lo, hi):
-        t = (line - ev) / jnp.where(ew != ev, ew - ev, 1.0)
-        cross_v = vv + t * (vw - vv)  # e_dot of the crossing on edge i (its e is the line's)
-        best = None
-        for cross in ((ev < line) & (ew >= line), (ev > line) & (ew <= line)):
-            # at most one edge is selected: a masked sum instead of a (slow) gather
-            y = jnp.sum(jnp.where(cross, cross_v, 0.0))
-            hit = jnp.any(cross)
-            val = jnp.where(hit, n[:, 0] * line + n[:, 1] * y, -jnp.inf)
-            best = val if best is None else jnp.maximum(best, val)
-            found.append(hit)
-        line_h.append(best)
-    e_prev = jnp.roll(ev, 1)  # face i runs from vertex i-1 to vertex i
-    f_lo, f_hi = jnp.minimum(e_prev, ev), jnp.maximum(e_prev, ev)
-    meets = (f_hi >= lo) & (f_lo <= hi)
-    empty = ~(found[0] | found[1] | found[2] | found[3] | found[4])
-    return jnp.where(meets, h, jnp.where(f_lo > hi, line_h[1], line_h[0])), empty
-
-
-def intersect_slab(template: Template, h, c, lo, hi):
-    """Exact X AND {lo <= c . x <= hi} for any direction c (2,): supports (M,) and an
-    emptiness flag. ``intersect_strip``'s argument in c's coordinate: a face that meets the
-    slab keeps its support; otherwise the maximiser lies on the slab line beyond which the
-    face lies, at one of the two points where X's boundary crosses it (both coordinates of
-    the crossing are found by masked sums, O(M))."""
-    hn = jnp.roll(h, -1)
-    vm = template.vertex_maps
-    vx = vm[:, 0, 0] * h + vm[:, 0, 1] * hn
+    vm = template.vertex_maps  # vertex i (on lines i and i+1), its coordinates apart:
+    vx = vm[:, 0, 0] * h + vm[:, 0, 1] * hn  # reductions then run along the last axis
     vy = vm[:, 1, 0] * h + vm[:, 1, 1] * hn
     p = c[0] * vx + c[1] * vy  # vertex i's coordinate along c
     pw, wx, wy = jnp.roll(p, -1), jnp.roll(vx, -1), jnp.roll(vy, -1)
@@ -141,9 +109,10 @@ def intersect_slab(template: Template, h, c, lo, hi):
     line_h, found = [], [jnp.any((p >= lo) & (p <= hi))]
     for line in (lo, hi):
         t = (line - p) / jnp.where(pw != p, pw - p, 1.0)
-        cx, cy = vx + t * (wx - vx), vy + t * (wy - vy)
+        cx, cy = vx + t * (wx - vx), vy + t * (wy - vy)  # the crossing on edge i
         best = None
         for cross in ((p < line) & (pw >= line), (p > line) & (pw <= line)):
+            # at most one edge is selected: masked sums instead of a (slow) gather
             x, y, hit = jnp.sum(jnp.where(cross, cx, 0.0)), jnp.sum(jnp.where(cross, cy, 0.0)), jnp.any(cross)
             val = jnp.where(hit, n[:, 0] * x + n[:, 1] * y, -jnp.inf)
             best = val if best is None else jnp.maximum(best, val)
@@ -156,16 +125,14 @@ def intersect_slab(template: Template, h, c, lo, hi):
     return jnp.where(meets, h, jnp.where(f_lo > hi, line_h[1], line_h[0])), empty
 
 
-def intersect_rate_strip(template: Template, h, lo, hi, scale: float):
-    """Exact X AND {lo <= e_dot <= hi}: supports (M,) and an emptiness flag.
+def intersect_strip(template: Template, h, lo, hi):
+    """X AND {lo <= e <= hi}, the measurement strip (``intersect_slab``, c = (1, 0))."""
+    return intersect_slab(template, h, (1.0, 0.0), lo, hi)
 
-    The template's directions are evenly spaced in (e, e_dot / scale) (``make_template``),
-    so a quarter turn there, (e, e_dot) -> (e_dot / scale, -scale e), maps template direction
-    i + M/4 onto direction i: the turned set's supports are h rolled by M/4, its e is e_dot /
-    scale, and ``intersect_strip`` cuts it. Rolling back turns it back."""
-    q = template.normals.shape[0] // 4
-    cut, empty = intersect_strip(template, jnp.roll(h, -q), lo / scale, hi / scale)
-    return jnp.roll(cut, q), empty
+
+def intersect_rate_strip(template: Template, h, lo, hi):
+    """X AND {lo <= e_dot <= hi}, A61's cut (``intersect_slab``, c = (0, 1))."""
+    return intersect_slab(template, h, (0.0, 1.0), lo, hi)
 
 
 def rfunction(template: Template, h, x):

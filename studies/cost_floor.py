@@ -25,6 +25,7 @@ bounds from above the median realised / bound any such set can reach.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import pathlib
 import sys
@@ -116,22 +117,22 @@ def substep_intervals(lo, hi):
     return np.minimum(flat_lo, nxt_lo).reshape(lo.shape), np.maximum(flat_hi, nxt_hi).reshape(hi.shape)
 
 
-def estimator_floor(model, spec, tmpl, w, rec):
-    """The information sets re-run (``estimator.replay``) on every sample's own measurements
-    and applied delta_a with B_d Omega_eta's supports ``w`` (K, 3, M), and the loop's own e_dot
-    cuts (A61): (contained (N, K, 3), e_dot half-width (N, K, 3), cost bound (N, K, 3) at the
-    applied delta_a). rec: the loop's per-step outputs (q_des, q_meas, delta_a, e, e_dot,
-    x_hat, rate_interval), each (N, K, ...)."""
+REC_KEYS = ("q_des", "q_meas", "delta_a", "e", "e_dot", "x_hat", "rate_interval")
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _replay_batch(model, spec, tmpl, w, *rec):
+    """``estimator_floor`` on one batch: one program per spec and batch shape, w an argument
+    (each Omega_eta class reuses it)."""
     p, g = ctl.p_blocks(model.ctrl.gains), model.ctrl.gains
     noise = model.ctrl.noise
-    k_idx = jnp.arange(rec["q_des"].shape[1])
+    k_idx = jnp.arange(rec[0].shape[1])
 
     def one(q_des, q_meas, da, e, e_dot, x_hat, rate):
         e_meas = q_des - q_meas
         lo, hi = e_meas - noise - ROUND_OUT, e_meas + noise + ROUND_OUT
         c0 = jax.vmap(lambda xh, k: _feedback(model, spec, est.Posterior(None, None, xh, None, None), k)[1])(x_hat, k_idx)
-        r = est.replay(tmpl, model.est.init_support, model.est.phi, model.est.gam, jnp.asarray(w), lo, hi, da, c0, rate,
-                       spec.ts)
+        r = est.replay(tmpl, model.est.init_support, model.est.phi, model.est.gam, w, lo, hi, da, c0, rate)
         h_pred = jnp.concatenate([model.est.init_support[None], r.h_next[:-1]])
         x_true = jnp.stack([e, e_dot], axis=-1)
         contained, _ = jax.vmap(mon.containment, (None, 0, 0, 0, 0, None, None))(tmpl, h_pred, x_true, lo, hi, noise,
@@ -140,9 +141,17 @@ def estimator_floor(model, spec, tmpl, w, rec):
         bound = jnp.max(jnp.einsum("kjma,jab,kjmb->kjm", verts, p, verts), axis=-1) + g.r * da**2
         return contained, r.post.edot_halfwidth, bound
 
-    f = jax.jit(jax.vmap(one))
-    keys = ("q_des", "q_meas", "delta_a", "e", "e_dot", "x_hat", "rate_interval")
-    parts = [f(*(jnp.asarray(rec[k][s0:s0 + 500]) for k in keys)) for s0 in range(0, rec["q_des"].shape[0], 500)]
+    return jax.vmap(one)(*rec)
+
+
+def estimator_floor(model, spec, tmpl, w, rec):
+    """The information sets re-run (``estimator.replay``) on every sample's own measurements
+    and applied delta_a with B_d Omega_eta's supports ``w`` (K, 3, M), and the loop's own e_dot
+    cuts (A61): (contained (N, K, 3), e_dot half-width (N, K, 3), cost bound (N, K, 3) at the
+    applied delta_a). rec: the loop's per-step outputs (``REC_KEYS``), each (N, K, ...)."""
+    n = rec["q_des"].shape[0]
+    parts = [_replay_batch(model, spec, tmpl, jnp.asarray(w), *(jnp.asarray(rec[k][s0:s0 + 500]) for k in REC_KEYS))
+             for s0 in range(0, n, 500)]
     return tuple(np.concatenate([np.asarray(x[i]) for x in parts]) for i in range(3))
 
 
@@ -230,7 +239,7 @@ def main(argv=None):
     # the estimator's floor: the information sets re-run on the same measurements and delta_a
     # with Omega_eta the envelope of these samples' eta, per substep and per period
     tmpl = sets.Template(model.est.normals, model.est.vertex_maps)
-    rec = {k: a[k][ok] for k in ("q_des", "q_meas", "delta_a", "e", "e_dot", "x_hat", "rate_interval")}
+    rec = {k: a[k][ok] for k in REC_KEYS}
     s_lo, s_hi = substep_intervals(lo, hi)
     sym = np.broadcast_to(np.maximum(-s_lo, s_hi).max(axis=1, keepdims=True), s_lo.shape)  # (K, n_sub, 3)
     classes = dict(per_substep=(s_lo, s_hi),

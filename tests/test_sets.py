@@ -137,58 +137,43 @@ def test_strip_cut_matches_sutherland_hodgman():
     assert 0 < n_empty < 300  # both kinds of case were exercised
 
 
-def test_rate_strip_cut_matches_a_clip_in_e_dot():
-    """The e_dot strip cut (a quarter turn, then the e cut) against the Sutherland-Hodgman
-    clip of the polygon's vertices with the coordinates swapped (an independent route)."""
-    from benchmarks.numpy_baseline import clip_polygon, template_vertices
-
-    ts = 0.1
-    tmpl = sets.make_template(32, ts)
-    rng = np.random.default_rng(5)
-    normals = np.asarray(tmpl.normals)
-    n_empty = 0
-    for _ in range(300):
-        pts = rng.normal(size=(int(rng.integers(1, 9)), 2)) * [0.01, 0.2]
-        h = sets.support_of_points(tmpl, jnp.asarray(pts))
-        lo = float(rng.normal() * 0.2)
-        hi = lo + float(abs(rng.normal()) * 0.2)
-        got, empty = sets.intersect_rate_strip(tmpl, h, lo, hi, ts)
-        poly = clip_polygon(template_vertices(normals, np.asarray(h))[:, ::-1], lo, hi)[:, ::-1]
-        assert bool(empty) == (len(poly) == 0)
-        if len(poly) == 0:
-            n_empty += 1
-            continue
-        ref = (poly @ normals.T).max(axis=0)
-        np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
-    assert 0 < n_empty < 300
+def _e_dot_slab(rng, pts):
+    lo = float(rng.normal() * 0.2)
+    return np.array([0.0, 1.0]), lo, lo + float(abs(rng.normal()) * 0.2)
 
 
-def test_slab_cut_in_any_direction_matches_a_clip():
-    """The cut by lo <= c . x <= hi against the Sutherland-Hodgman clip in coordinates whose
-    first axis is c (an independent route), for random directions, sets and slabs."""
+def _any_slab(rng, pts):
+    c = np.array([1.0, -rng.uniform(0, 0.1)]) if rng.random() < 0.7 else rng.normal(size=2)
+    proj = pts @ c
+    lo = float(rng.uniform(proj.min(), proj.max()) + rng.normal() * 0.3 * np.ptp(proj) - 0.01 * abs(c[0]))
+    return c, lo, lo + float(abs(rng.normal()) * (np.ptp(proj) + 0.01))
+
+
+@pytest.mark.parametrize("seed, draw, cut, tol", [
+    (5, _e_dot_slab, lambda t, h, c, lo, hi: sets.intersect_rate_strip(t, h, lo, hi), 1e-12),  # A61's e_dot cut
+    (6, _any_slab, lambda t, h, c, lo, hi: sets.intersect_slab(t, h, jnp.asarray(c), lo, hi), 1e-11)])
+def test_slab_cut_matches_a_clip(seed, draw, cut, tol):
+    """The cut by lo <= c . x <= hi (the e_dot strip; any direction) against the
+    Sutherland-Hodgman clip in coordinates whose first axis is c (an independent route)."""
     from benchmarks.numpy_baseline import clip_polygon, template_vertices
 
     tmpl = sets.make_template(32, 0.1)
-    rng = np.random.default_rng(6)
+    rng = np.random.default_rng(seed)
     normals = np.asarray(tmpl.normals)
     n_empty = 0
     for _ in range(300):
         pts = rng.normal(size=(int(rng.integers(1, 9)), 2)) * [0.01, 0.2]
         h = sets.support_of_points(tmpl, jnp.asarray(pts))
-        c = np.array([1.0, -rng.uniform(0, 0.1)]) if rng.random() < 0.7 else rng.normal(size=2)
+        c, lo, hi = draw(rng, pts)
         rot = np.array([[c[0], c[1]], [-c[1], c[0]]])  # first row c: the clip's e is c . x
-        proj = pts @ c
-        lo = float(rng.uniform(proj.min(), proj.max()) + rng.normal() * 0.3 * np.ptp(proj) - 0.01 * abs(c[0]))
-        hi = lo + float(abs(rng.normal()) * (np.ptp(proj) + 0.01))
-        got, empty = sets.intersect_slab(tmpl, h, jnp.asarray(c), lo, hi)
-        verts = template_vertices(normals, np.asarray(h))
-        poly = clip_polygon(verts @ rot.T, lo, hi)
+        got, empty = cut(tmpl, h, c, lo, hi)
+        poly = clip_polygon(template_vertices(normals, np.asarray(h)) @ rot.T, lo, hi)
         assert bool(empty) == (len(poly) == 0)
         if len(poly) == 0:
             n_empty += 1
             continue
         ref = (np.linalg.solve(rot, poly.T).T @ normals.T).max(axis=0)
-        np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=0, atol=tol * np.abs(ref).max())
     assert 0 < n_empty < 300
 
 
