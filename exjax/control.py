@@ -147,9 +147,15 @@ def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     lo, hi = jax.lax.stop_gradient(lo), jax.lax.stop_gradient(hi)
     e_lo, s_lo = active(lo, True)
     e_hi, s_hi = active(hi, False)
+    # One line active at both ends: the minimiser is its vertex. A polygon cut by a strip has
+    # vertices repeated to round-off (every face the strip passes through the crossing
+    # point), so "the same line" is a slope equal to round-off, not bit for bit: the kink of
+    # two such copies is 0 / 0, and the guard below then returned the midpoint, whose
+    # gradient is zero (tests/test_control.py; it moved the tuner's gradient 20 %).
     ds = s_hi - s_lo
-    kink = (e_hi + 2 * s_hi * hi - e_lo - 2 * s_lo * lo) / (2 * jnp.where(ds != 0, ds, 1.0))
-    da = jnp.where(ds == 0, s_hi / a, kink)
+    same = jnp.abs(ds) <= 1e-9 * jnp.maximum(jnp.abs(s_lo), jnp.abs(s_hi))
+    kink = (e_hi + 2 * s_hi * hi - e_lo - 2 * s_lo * lo) / (2 * jnp.where(same, 1.0, ds))
+    da = jnp.where(same, s_hi / a, kink)
     # guard: fall back to the bracket midpoint if round-off put the formula outside it
     mid = 0.5 * (lo + hi)
     da = jnp.where((da >= lo - 1e-12 * (1 + jnp.abs(lo))) & (da <= hi + 1e-12 * (1 + jnp.abs(hi))), da, mid)

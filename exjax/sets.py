@@ -126,47 +126,8 @@ def intersect_slab(template: Template, h, c, lo, hi):
 
 
 def intersect_strip(template: Template, h, lo, hi):
-    """Exact X AND {lo <= e <= hi}, paper (20): supports (M,) and an emptiness flag.
-
-    ``intersect_slab`` with c = (1, 0), written for the e axis on its own: the crossing's e is
-    the line itself. The general form differs from it in the last bit, and that bit moved the
-    literal loop's finite-difference gradient check across a kink of the min-max
-    (tests/test_tuning.py), so the measurement strip keeps these exact bits.
-
-    The largest n_i . x over the cut polygon is h_i if face i (the edge between
-    vertices i-1 and i, where n_i . x = h_i) meets the strip; otherwise the maximiser
-    over X lies beyond one of the strip's lines, and by convexity the maximiser over the
-    cut lies on that line, at one of the two points where X's boundary crosses it (a
-    line crosses a convex polygon's boundary at most twice, once going up in e, once
-    going down). So each support is h_i or the better of two crossing points: O(M),
-    where the hull of all candidate points costs O(M^2). ``tests/test_sets.py`` holds
-    it against a Sutherland-Hodgman clip.
-    """
-    hn = jnp.roll(h, -1)
-    vm = template.vertex_maps  # vertex i (on lines i and i+1), its e and e_dot apart:
-    ev = vm[:, 0, 0] * h + vm[:, 0, 1] * hn  # reductions then run along the last axis
-    vv = vm[:, 1, 0] * h + vm[:, 1, 1] * hn
-    ew, vw = jnp.roll(ev, -1), jnp.roll(vv, -1)
-    inside = (ev >= lo) & (ev <= hi)
-    n = template.normals
-    line_h, found = [], [jnp.any(inside)]
-    for line in (lo, hi):
-        t = (line - ev) / jnp.where(ew != ev, ew - ev, 1.0)
-        cross_v = vv + t * (vw - vv)  # e_dot of the crossing on edge i (its e is the line's)
-        best = None
-        for cross in ((ev < line) & (ew >= line), (ev > line) & (ew <= line)):
-            # at most one edge is selected: a masked sum instead of a (slow) gather
-            y = jnp.sum(jnp.where(cross, cross_v, 0.0))
-            hit = jnp.any(cross)
-            val = jnp.where(hit, n[:, 0] * line + n[:, 1] * y, -jnp.inf)
-            best = val if best is None else jnp.maximum(best, val)
-            found.append(hit)
-        line_h.append(best)
-    e_prev = jnp.roll(ev, 1)  # face i runs from vertex i-1 to vertex i
-    f_lo, f_hi = jnp.minimum(e_prev, ev), jnp.maximum(e_prev, ev)
-    meets = (f_hi >= lo) & (f_lo <= hi)
-    empty = ~(found[0] | found[1] | found[2] | found[3] | found[4])
-    return jnp.where(meets, h, jnp.where(f_lo > hi, line_h[1], line_h[0])), empty
+    """X AND {lo <= e <= hi}, the measurement strip of paper (20) (``intersect_slab``, c = (1, 0))."""
+    return intersect_slab(template, h, (1.0, 0.0), lo, hi)
 
 
 def intersect_rate_strip(template: Template, h, lo, hi):

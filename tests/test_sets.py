@@ -223,6 +223,31 @@ def test_min_max_bisection_attains_the_dual_optimum():
     np.testing.assert_allclose(primal, np.asarray(best), rtol=1e-12)
 
 
+def test_min_max_gradient_with_repeated_vertices():
+    """A polygon cut by a strip repeats vertices to round-off (every face the strip crosses
+    passes through the crossing point). Where one vertex's line is active at the optimum,
+    da = s / a; until session 19 two copies of that vertex, told apart by a slope difference
+    of round-off, gave a kink of 0 / 0, the guard returned the bracket's midpoint, and da's
+    gradient was 0 (found as the literal loop's tuning gradient off by 20 %). The reference is
+    exact: scaling Z by lambda scales the minimiser by lambda, so d da / d lambda at 1 is da."""
+    rng = np.random.default_rng(0)
+    p = jnp.array([[3.2, 1.12], [1.12, 1.86]])
+    g = jnp.array([0.005, 0.1])
+    n = 300
+    box = rng.uniform(0.5, 1.5, size=(n, 4)) * [0.0167, -0.0228, 0.108, -0.128]
+    corners = np.stack([box[:, [0, 2]], box[:, [1, 2]], box[:, [1, 3]], box[:, [0, 3]]], axis=1)  # (n, 4, 2)
+    # 8 copies of each corner, a few ulps apart: lines whose c may agree to the bit while
+    # their slopes s do not (the rollout's case)
+    ulps = rng.integers(-4, 5, size=(n, 4, 8, 2))
+    verts = jnp.asarray((corners[:, :, None, :] * (1 + ulps * np.finfo(float).eps)).reshape(n, 32, 2))
+
+    def da(v, sc):
+        return ctl.min_max_correction(v * sc, g, p, 0.5)[0]
+
+    ad = jax.jit(jax.vmap(jax.grad(da, argnums=1), (0, None)))(verts, 1.0)
+    val = np.asarray(jax.jit(jax.vmap(da, (0, None)))(verts, 1.0))
+    assert np.median(np.abs(val)) > 1e-2  # da moves with the scale: a zero gradient is wrong
+    np.testing.assert_allclose(np.asarray(ad), val, rtol=1e-6, atol=1e-12)
 def test_disturbance_set_contains_bang_bang_responses():
     """W = {int b(s) u(s) ds}: extreme (bang-bang) and random inputs land inside its supports."""
     tmpl = sets.make_template(32, 0.1)

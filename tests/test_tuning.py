@@ -37,8 +37,11 @@ def test_gradient_matches_finite_differences(cfg, model, short):
     spec, batch = short
     p = tu.params_from_gains(model.ctrl.gains)
     loss = jax.jit(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"])
-    # jitted, as the tuner runs it and as the loss below: the min-max's active lines can
-    # differ in the last bit between eager and compiled code, and its gradient with them
+    # jitted, as the tuner runs it. Until session 19 the min-max's gradient depended on the
+    # last bit of its repeated vertices (tests/test_sets.py::test_min_max_gradient_with_
+    # repeated_vertices): eager and compiled code, or two forms of the strip cut, gave 0.947
+    # and 0.768 for the first direction here, where the loss is smooth (central, forward and
+    # backward differences agree to 1e-6 for steps of 1e-4 to 1e-6)
     g = jax.jit(jax.grad(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"]))(p)
     rng = np.random.default_rng(0)
     leaves, tree = jax.tree_util.tree_flatten(p)
