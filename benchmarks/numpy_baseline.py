@@ -152,7 +152,11 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     ``contact_length``: the sample's (A59; default the model's). ``rate_strip`` (A61): after each
     period the prediction is clipped to the e_dot interval that the period's angle samples give,
     re-derived here as a running recursion of the known terms along the substeps and a
-    Sutherland-Hodgman clip with the coordinates swapped.
+    Sutherland-Hodgman clip with the coordinates swapped. With it (A63, as the loop's
+    ``depth_samples``) the soil part of the period's M takes the largest depth the samples
+    allow (each sample's teeth height less |dz/dq| delta + delta' R delta / 2, R the reaches
+    from joint max(i, k) to the teeth) and the largest depth the observer's estimate had, in
+    place of the envelope's.
 
     Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
     """
@@ -171,7 +175,10 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     alpha, beta, rho_nom = g(model.ctrl.obs_alpha), g(model.ctrl.obs_beta), float(model.ctrl.rho_nom)
     kc_nom = float(model.ctrl.kc_nom)
     b = model.bounds
-    mis, post_c, post_g = g(b.mismatch_bound), g(b.post_const), g(b.post_gain)
+    mis, post_c, post_g, post_s = g(b.mismatch_bound), g(b.post_const), g(b.post_gain), g(b.post_soil)
+    depth_env, e1_stated = g(b.depth_bound), g(b.premise_scale)[1]
+    reach = np.array([true.l[m:].sum() for m in range(3)])  # from joint m to the teeth
+    r_mat = reach[np.maximum.outer(np.arange(3), np.arange(3))]
     eta_lo, eta_hi = g(b.eta_lo), g(b.eta_hi)
     # the design model's input response b(s) = expm(A (Ts - s)) B at 400 midpoints, by scipy
     mids = (np.arange(400) + 0.5) * ts / 400
@@ -221,6 +228,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
         sups.append(np.stack(h_r))
         a_peak = np.zeros(3)  # the period's largest commanded |a| (A60)
         pv, pp, zms = np.zeros(3), np.zeros(3), []  # A61: sum of the known velocity and position terms
+        dep = np.zeros(2)  # A63: the period's largest true-depth bound and estimated depth
         for j in range(n_sub):
             i = i0 + j
             if two_rate:
@@ -236,6 +244,11 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 h_h = true.hw * np.logaddexp(0.0, (true.zg - joints[3][1]) / true.hw)
                 tau = np.clip(ctc(nom, th, thd, a_prev, m_hat, kc_nom, kc_k, rho_k), -lim, lim)
                 dm_h, df_h = true.intake(joints[3], v_h, h_h, rho_nom, front_hat, m_hat)
+                if rate_strip:  # A63, re-derived: the sample's box and the teeth's height
+                    delta = nz + dt * (np.abs(thd) + e1_stated) + 0.5 * dt**2 * (np.abs(a_prev) + mis[k])
+                    _, jm, _, _, jt_m = true.geometry(q + noise[k, j])
+                    z_low = jm[3][1] - np.abs(jt_m[1]) @ delta - 0.5 * delta @ r_mat @ delta
+                    dep = np.maximum(dep, [true.hw * np.logaddexp(0.0, (true.zg - z_low) / true.hw), h_h])
                 m_hat, front_hat = m_hat + dt * dm_h, front_hat + dt * df_h
                 pp = pp + dt * pv + (ref_q[i + 1] - ref_q[i] - dt * ref_qd[i]) - dt**2 / 2 * a_prev
                 pv = pv + (ref_qd[i + 1] - ref_qd[i]) - dt * a_prev
@@ -253,7 +266,10 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
         if two_rate:  # the estimator's Omega_eta for the period from the a it commanded (A60)
             for j in range(3):
                 m_a = mis[k, j]
-                m_p = min(m_a, post_c[k, j] + post_g[k, j] @ a_peak) if np.isfinite(m_a) else m_a
+                cand = post_c[k, j] + post_g[k, j] @ a_peak
+                if rate_strip and np.isfinite(depth_env[k]):
+                    cand -= np.maximum(depth_env[k] - dep, 0.0) @ post_s[k, :, j]
+                m_p = min(m_a, cand) if np.isfinite(m_a) else m_a
                 if m_p < m_a:
                     lo, hi = eta_lo[k, j] + (m_a - m_p), eta_hi[k, j] - (m_a - m_p)
                     proj = b_mid[j] @ normals.T  # (Q, M)

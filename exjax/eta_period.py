@@ -60,8 +60,9 @@ def _state_mats(arm: Arm, q, qd, m, grid, e0, e1):
 
 
 def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
-    """(gain (n, 3, 3), const (n, 3)): the structured M as an affine bound in the period's
-    largest commanded |a| per joint, alpha: M(alpha) = const + gain @ alpha (A60).
+    """(gain (n, 3, 3), const (n, 3), soil (n, 2, 3)): the structured M as an affine bound in
+    the period's largest commanded |a| per joint, alpha: M(alpha) = const + gain @ alpha (A60),
+    and the soil part's coefficients of the true and the estimated depth (A63).
 
     The payload and rigid-body parts are linear in a; with the stated box |a| <= accel_bound
     they are maximised over it (``payload_mismatch_bound``, ``state_mismatch_bound``). The
@@ -99,7 +100,12 @@ def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
     k = 1 + cfg.eta_margin
     gain = k * (scale[:, None, None] * g_pay + g_st)
     const = k * (rest + scale[:, None] * n_pay + n_st) + cfg.eta_floor
-    return gain, const
+    # the soil part per metre of the true and of the estimated depth (A63): it is
+    # g (kc_hi h + kc_nom h^) with g the unit-depth row gain over kc_hi + kc_nom
+    kc_hi, kc_nom = cfg.kc_range[1], 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])
+    unit = soil_mismatch_bound(arm, soil, q, m_nom, np.ones(n), cfg) / (kc_hi + kc_nom)
+    soil_coef = k * np.stack([kc_hi * unit, kc_nom * unit], axis=1)  # (n, 2, 3)
+    return gain, const, soil_coef
 
 
 class PeriodBound(NamedTuple):
@@ -121,14 +127,22 @@ def input_response_sums(tmpl, b_s, ts: float):
                       jnp.sum(jnp.abs(proj), axis=1)], axis=1)
 
 
-def period_bound(bounds, w_prior, k, alpha, sums) -> PeriodBound:
+def period_bound(bounds, w_prior, k, alpha, sums, depths=None) -> PeriodBound:
     """The estimator's Omega_eta for period k once the period has run (A60): M replaced by
     min(M, post_const + post_gain @ alpha), alpha the largest |a| per joint the controller
     commanded over the period, and B_d of it (``input_response_sums``); the a-priori one
-    (``w_prior``) where that is not tighter, or the method has no such bound."""
+    (``w_prior``) where that is not tighter, or the method has no such bound.
+
+    depths (2,) (A63): bounds on the true and on the estimated cut depth over the period
+    (``depth_from_samples``); the soil part then takes them for the envelope's depth where
+    they are smaller."""
     m = bounds.mismatch_bound[k]
     m_fin = jnp.where(jnp.isfinite(m), m, 0.0)
     cand = bounds.post_const[k] + bounds.post_gain[k] @ alpha
+    if depths is not None:
+        hb = bounds.depth_bound[k]
+        short = jnp.where(jnp.isfinite(hb), jnp.maximum(hb - depths, 0.0), 0.0)  # (2,) [m] below the envelope
+        cand = cand - short @ bounds.post_soil[k]
     tighter = jnp.isfinite(m) & (cand < m_fin)
     d = jnp.where(tighter, m_fin - jnp.where(tighter, cand, m_fin), 0.0)  # no NaN in either branch's gradient
     lo, hi = bounds.eta_lo[k] + d, bounds.eta_hi[k] - d

@@ -147,6 +147,7 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
     g, soil, dt = model.ctrl.gains, model.soil, spec.ts / spec.n_sub
     soil_true = true_soil(model, sample)
     inner = spec.two_rate and inner_loop
+    m_k = model.bounds.mismatch_bound[i0 // spec.n_sub]
 
     def sub(sc, j):
         y, obs = sc
@@ -169,18 +170,39 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
             tau_cmd = _ctc(model, spec, i, th, thd, a, m_use)
             tau = saturate(model, tau_cmd)
             obs = (th, thd, a, m_hat, front_hat)
+            depths = sample_depths(model, y.q + noise[j], th, thd, a, m_k, dt) if spec.depth_samples else jnp.full(2, jnp.inf)
         else:
             a, tau, tau_cmd = cmd.acc, cmd.tau0, cmd.tau0_cmd
             m_use = model.ref.payload[i]
+            depths = jnp.full(2, jnp.inf)
         y_next, (qdd, tl, tip_i) = plant.step(arm, soil_true, model.knots_x, sample.kc, sample.rho, y, tau, dt,
                                                  spec.integrator, spec.plant_steps, spec.payload_model,
                                                  spec.soil_contact)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
         rec = _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
-        return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i])  # the tip error vector: contour in record
+        depths = jnp.append(depths, soil_mod.cut_depth(soil, tip_i))  # and the true depth, for the monitor
+        return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i], depths)  # the tip error vector: contour in record
 
     (y1, obs), subs = jax.lax.scan(sub, (y, obs), jnp.arange(spec.n_sub))
     return y1, obs, Substeps(*subs)
+
+
+def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
+    """(2,) A63: a bound on the true cut depth over the substep from its angle sample, and the
+    controller's own estimated depth (its soil force's). |q - q_meas| <= N + dt (|thd| + E1)
+    + dt^2 / 2 (|a| + M) =: delta over the substep (the noise bound, the stated observer-rate
+    error, |a - qdd| <= M); the teeth's height then falls at most |dz/dq| delta + delta' R delta / 2
+    below the sample's, R_ik = the reach from joint max(i, k) to the teeth (d2 tip / dq_i dq_k
+    = -(tip - joint_max(i,k))). The depth is monotone in it (docs/estimator.md, A63)."""
+    arm = model.arm_nom
+    reach = jnp.cumsum(arm.length[::-1])[::-1]  # (3,) links from joint m to the teeth, end to end
+    r = reach[jnp.maximum(jnp.arange(3)[:, None], jnp.arange(3)[None, :])]
+    delta = model.ctrl.noise + dt * (jnp.abs(thd) + model.bounds.premise_scale[1]) + 0.5 * dt**2 * (jnp.abs(a) + m_bound)
+    tip_z = kin.tip_position(arm, q_meas)[1]
+    rise = jnp.abs(kin.tip_jacobian(arm, q_meas)[1]) @ delta + 0.5 * delta @ r @ delta
+    soil = model.soil
+    h_true = soil_mod.smooth_relu(soil.ground_z - tip_z + rise, soil.depth_smoothing)
+    return jnp.stack([h_true, soil_mod.cut_depth(model.ctrl.soil, kin.tip_position(arm, th))])
 
 
 def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, da):
@@ -275,7 +297,8 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
         eta_ratio=eta_ratio, tube_ratio=jnp.max(s.tube, axis=0), eps_peak=prem_peak[:2],
         payload_err_peak=prem_peak[2, 0], payload_err_ratio=prem_peak[2, 0] / b.payload_error[k],
         depth_peak=prem_peak[3, 0],
-        depth_in=~(prem_peak[3, 0] > b.depth_bound[k]),
+        # within the envelope, and (A63) the true depth at every substep within its sample's bound
+        depth_in=~(prem_peak[3, 0] > b.depth_bound[k]) & ~jnp.any(s.depths[:, 2] > s.depths[:, 0] + 1e-12),
         contact_in=~(prem_peak[4, 0] > 1.0 + 1e-9),  # the cutting force within k_c b h (A58)
         payload_in=~(y1.payload > b.payload_cap),  # NaN (a failed sample) is counted as failed, not here
         # the largest realised value over its stated premise (above 1: the premise broke). Not the
@@ -339,7 +362,8 @@ def rollout(model, sample, spec):
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
         # the period's Omega_eta from the |a| it commanded (A60), and the prediction with it
         w_prior = model.est.w_support[k]
-        dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums)
+        depths = jnp.max(subs.depths[:, :2], axis=0) if spec.depth_samples and ctrl.uses_sets else None  # (A63)
+        dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths)
         h_next = cmd.h_next + (dis.w_support - w_prior) if ctrl.uses_sets else cmd.h_next
         cut_empty, rate = jnp.zeros(3, bool), jnp.stack([jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf)])
         if spec.rate_strip and ctrl.uses_sets:  # and by the e_dot interval of the period's 1 ms samples (A61)

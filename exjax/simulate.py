@@ -53,6 +53,7 @@ class LoopSpec:
     soil_contact: SoilContact = SoilContact.FADE  # how the plant's cutting force follows the teeth (A58)
     rate_strip: bool = False  # cut each prediction by the e_dot interval of the period's 1 ms samples (A61)
     sample_slabs: bool = False  # and by one slab per chosen sample (A62)
+    depth_samples: bool = False  # the period's soil part from its samples' and estimate's depths (A63; = rate_strip)
 
 
 @pytree_dataclass
@@ -124,6 +125,7 @@ class Bounds:
     # the estimator's M from the period's commanded |a| (A60): min(M, post_const + post_gain @ alpha)
     post_gain: jnp.ndarray  # (n_steps, 3, 3) [1] (0 where the method has none)
     post_const: jnp.ndarray  # (n_steps, 3) [rad/s^2] (inf where the method has none)
+    post_soil: jnp.ndarray  # (n_steps, 2, 3) the soil part per metre of true, estimated depth (A63; 0: none)
 
 
 @pytree_dataclass
@@ -167,7 +169,7 @@ def spec_of(cfg: Config) -> LoopSpec:
                     payload_estimate=PayloadEstimate(cfg.payload_estimate), integrator=Integrator(cfg.integrator),
                     plant_steps=cfg.plant_steps, soil_ff=SoilFeedforward(cfg.soil_ff),
                     payload_model=PayloadModel(cfg.payload_model), soil_contact=SoilContact(cfg.soil_contact),
-                    rate_strip=cfg.rate_strip, sample_slabs=cfg.sample_slabs)
+                    rate_strip=cfg.rate_strip, sample_slabs=cfg.sample_slabs, depth_samples=cfg.rate_strip)
 
 
 def arms_of(cfg: Config):
@@ -320,9 +322,9 @@ def build_model(cfg: Config) -> Model:
         d_v = qdk[1:] - qdk[:-1] - ts * qddk[:-1]
         d_shift = np.stack([d_e, d_v], axis=-1)
     lo, hi, dinv = dist.METHODS[cfg.eta_method].base(arm, soil, (q, qd, qdd, m_nom), cfg)
-    post_gain, post_const = (eta_period.posterior_affine(arm, soil, (q, qd, qdd, m_nom), cfg, dinv)
-                             if cfg.eta_method == "structured"
-                             else (np.zeros((n, 3, 3)), np.full((n, 3), np.inf)))
+    post_gain, post_const, post_soil = (eta_period.posterior_affine(arm, soil, (q, qd, qdd, m_nom), cfg, dinv)
+                                        if cfg.eta_method == "structured"
+                                        else (np.zeros((n, 3, 3)), np.full((n, 3), np.inf), np.zeros((n, 2, 3))))
     lim = dist.premise_limits(arm, soil, q, m_nom, cfg)
     resp = obs_mod.responses(cfg.observer_alpha, cfg.observer_beta, ts / ns)
     dt_sub = ts / ns
@@ -360,7 +362,7 @@ def build_model(cfg: Config) -> Model:
                                      else np.full(n, np.inf)),
             accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3,
                                    float),
-            post_gain=post_gain, post_const=post_const),
+            post_gain=post_gain, post_const=post_const, post_soil=post_soil),
     )
     model = _with_gains_jit(model, GainsKey.of(cfg), gains)
     try:

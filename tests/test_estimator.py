@@ -85,3 +85,45 @@ def test_sample_slabs_hold_the_true_state_and_are_attained():
     val = e_true[None] - lags[:, None] * dt * ed_true[None]
     np.testing.assert_allclose(lo, val, rtol=0, atol=1e-10)
     assert np.all(hi > val)
+
+
+def test_sample_depth_bound_holds_the_true_depth_and_is_attained():
+    """A63 (``loop.sample_depths``): around dig poses of the plan, with the angle noise, the
+    observer's rate error and |a - qdd| inside their bounds, the true depth at any instant of
+    the substep never exceeds the bound; the noise box's corner that lowers the teeth most
+    comes within the second-order term of it."""
+    from exjax import kinematics as kin
+    from exjax import simulate as sim
+    from exjax import soil as soil_mod
+    from exjax.config import two_rate_config
+    from exjax.loop import sample_depths
+
+    model = sim.build_model(two_rate_config())
+    dt = 1e-3
+    n_b, e1 = np.asarray(model.ctrl.noise), np.asarray(model.bounds.premise_scale[1])
+    rng = np.random.default_rng(4)
+    idx = rng.integers(2000, 9000, 40)  # substeps in the cut
+    q_meas = np.asarray(model.ref.q)[idx] + rng.uniform(-1, 1, (40, 3)) * np.deg2rad(1.0)
+    thd = np.asarray(model.ref.qd)[idx] + rng.uniform(-1, 1, (40, 3)) * 0.3
+    acc = rng.uniform(-1, 1, (40, 3)) * np.array([20.0, 30.0, 150.0])
+    m_b = np.asarray(model.bounds.mismatch_bound)[idx // 100]
+    bound = np.asarray(jax.vmap(lambda *a: sample_depths(model, *a, dt))(q_meas, q_meas, thd, acc, m_b))[:, 0]
+    depth = jax.jit(jax.vmap(lambda q: soil_mod.cut_depth(model.soil, kin.tip_position(model.arm_nom, q))))
+    worst = np.zeros(40)
+    for _ in range(200):  # random realisations inside the premises, over the substep
+        q0 = q_meas - rng.uniform(-1, 1, (40, 3)) * n_b
+        qd = thd - rng.uniform(-1, 1, (40, 3)) * e1
+        qdd = acc - rng.uniform(-1, 1, (40, 3)) * m_b
+        for t in (0.0, 0.5 * dt, dt):
+            worst = np.maximum(worst, np.asarray(depth(q0 + qd * t + 0.5 * qdd * t**2)))
+    assert np.all(worst <= bound)
+    # the corner: every joint at its noise bound in the direction that lowers the teeth
+    jz = np.asarray(jax.vmap(lambda q: kin.tip_jacobian(model.arm_nom, q))(q_meas))[:, 1]
+    delta = n_b + dt * (np.abs(thd) + e1) + 0.5 * dt**2 * (np.abs(acc) + m_b)
+    corner = np.asarray(depth(q_meas - np.sign(jz) * delta))
+    assert np.all(corner <= bound)
+    base = np.asarray(depth(q_meas))
+    in_soil = base > 0.05
+    assert in_soil.sum() >= 20
+    rise_bound, rise_corner = (bound - base)[in_soil], (corner - base)[in_soil]
+    assert np.all(rise_corner > 0.9 * rise_bound), np.min(rise_corner / rise_bound)
