@@ -47,6 +47,7 @@ from exjax import montecarlo as mc  # noqa: E402
 from exjax import sets  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
 from exjax.loop import ROUND_OUT, _feedback, cost_floor  # noqa: E402
+from studies.summary import edot_ratio  # noqa: E402
 
 
 def parse(argv):
@@ -155,13 +156,6 @@ def estimator_floor(model, spec, tmpl, w, rec):
     return tuple(np.concatenate([np.asarray(x[i]) for x in parts]) for i in range(3))
 
 
-def edot_ratio(halfwidth, e_dot):
-    """{joint: the median over control steps (from step 1) of the largest e_dot half-width over
-    the largest true |e_dot| of any sample at the step}: summary.json's edot_halfwidth_ratio."""
-    r = halfwidth.max(axis=0) / np.abs(e_dot).max(axis=0)
-    return {j: float(np.nanmedian(r[1:, i])) for i, j in enumerate(JOINTS)}
-
-
 def main(argv=None):
     from exjax.config import TWO_RATE
 
@@ -246,11 +240,11 @@ def main(argv=None):
                    per_period=(np.broadcast_to(s_lo.min(axis=1, keepdims=True), s_lo.shape),
                                np.broadcast_to(s_hi.max(axis=1, keepdims=True), s_hi.shape)),
                    **{f"per_period_symmetric_x{x:g}": (-x * sym, x * sym) for x in (1, 2, 3, 4, 6)})
-    est_facts = dict(ours=dict(edot_halfwidth_ratio=edot_ratio(a["edot_halfwidth"][ok], rec["e_dot"]),
+    est_facts = dict(ours=dict(edot_halfwidth_ratio=edot_ratio(a["edot_halfwidth"][ok].max(axis=0), np.abs(rec["e_dot"]).max(axis=0)),
                                median_realised_over_bound=med(cost / bound)))
     for name, (c_lo, c_hi) in classes.items():
         contained, hw, bnd = estimator_floor(model, spec, tmpl, interval_supports(tmpl, b_dt, c_lo, c_hi), rec)
-        est_facts[name] = dict(edot_halfwidth_ratio=edot_ratio(hw, rec["e_dot"]),
+        est_facts[name] = dict(edot_halfwidth_ratio=edot_ratio(hw.max(axis=0), np.abs(rec["e_dot"]).max(axis=0)),
                                median_realised_over_bound=med(cost / bnd),
                                lost_steps=int((~contained).sum()), sample_steps=int(contained.size),
                                edot_halfwidth_median_deg_s=dict(zip(JOINTS, np.rad2deg(np.median(hw[:, 1:], axis=(0, 1))).tolist())))

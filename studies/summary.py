@@ -87,7 +87,8 @@ def checked_premises(cfg, model, has_tube):
               and cfg.controller != "pd" else "the stated Omega_eta)")]
     if cfg.eta_method in ("envelope", "derived", "structured") and cfg.controller != "pd":
         out.append(f"cut depth of the true and the estimated state within the envelope's (the plan's +- {cfg.eta_window} periods + "
-                   f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)")
+                   f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)" + (", the true one within its angle sample's bound "
+                   "(A63, every 1 ms substep)" if cfg.rate_strip else ""))
         if cfg.soil_contact == "elastic":
             out.append("the elastic contact's cutting force within k_c b h, |shear| <= 1 (every 1 ms substep)")
     if cfg.eta_method in ("derived", "structured") and cfg.controller != "pd":
@@ -96,7 +97,8 @@ def checked_premises(cfg, model, has_tube):
         pe = f"{min(cfg.payload_error, cap):g} kg" + (" (rho_max x the bucket's volume)" if cap < cfg.payload_error else "")
         pe += (f" and <= rho_max b {cfg.payload_speed_bound:g} m/s x the envelope depth's integral so far"
                if cfg.payload_speed_bound else "")
-        m_txt = "M' (the period's, from the |a| it commanded, A60)" if cfg.eta_method == "structured" else "M"
+        m_txt = ("M' (the period's, from the |a| it commanded, A60" + (", and the depths its samples allow, A63)" if
+                 cfg.rate_strip else ")")) if cfg.eta_method == "structured" else "M"
         out.append(f"|a - qdd| <= {m_txt}, payload error <= {pe}, |a| <= ({acc}) rad/s^2 "
                    f"(every 1 ms substep, at its start{'; A61 uses it at every integrator stage' if cfg.rate_strip else ''})")
         out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step; "
@@ -156,19 +158,24 @@ def _has_tube(model):
     return bool(np.all(np.isfinite(tube)) and np.any(tube > 0))
 
 
+def edot_ratio(halfwidth_max, edot_max):
+    """{joint: edot_halfwidth_ratio} from the per-step maxima (n_steps, 3) (``tightness``); step 0 is the initial set."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return {j: float(np.nanmedian((halfwidth_max / edot_max)[1:, i])) for i, j in enumerate(JOINTS)}
+
+
 def tightness(arrays, model, sources="random", stepmax=None):
     """Each bound over the worst found, per joint (MODEL.md: targets <= 3, <= 5, <= 3).
 
     arrays: one dict of per-sample reductions, or several (random, adversarial) whose
     finite samples are pooled; stepmax: their per-step maxima (``montecarlo.step_maxima``),
-    one dict or a list, where the per-step arrays are not kept per sample. eta_halfwidth_ratio: median over control steps of Omega_eta's
+    one dict or a list. eta_halfwidth_ratio: median over control steps of Omega_eta's
     half-width over the largest |eta| of any sample in that period (and its peak version:
     largest half-width over largest |eta|); edot_halfwidth_ratio: median over control
     steps of the largest e_dot half-width of any sample's Omega_r over the largest true
     |e_dot| of any sample at that step; apriori_ratio: the a-priori tube's largest |e|
     bound over the largest |e| at any substep. None where no tube exists. eta_halfwidth_ratio_sets
-    (runs since session 17): the same as eta_halfwidth_ratio for the Omega_eta the estimator
-    used in each period (A60), the largest of any sample at the step.
+    (since session 17): the same for the estimator's Omega_eta per period (A60, A63), any sample's largest.
     """
     parts = arrays if isinstance(arrays, (list, tuple)) else [arrays]
     ok = [p["finite"].astype(bool) for p in parts]
@@ -183,7 +190,6 @@ def tightness(arrays, model, sources="random", stepmax=None):
     with np.errstate(divide="ignore", invalid="ignore"):
         eta_step = hw / cat["step_eta"].max(axis=0)
         sets_step = np.max(sets_hw, axis=0) / cat["step_eta"].max(axis=0) if len(sets_hw) == len(sm) else None
-        edot_step = cat["step_edot_halfwidth"].max(axis=0) / cat["step_edot"].max(axis=0)
     tube = np.asarray(model.bounds.tube_e)
     has_tube = _has_tube(model)
     worst_e = cat["peak_e_sub"].max(axis=0)
@@ -193,8 +199,8 @@ def tightness(arrays, model, sources="random", stepmax=None):
     for i, j in enumerate(JOINTS):
         out["eta_halfwidth_ratio"][j] = float(np.nanmedian(eta_step[:, i]))
         out["eta_halfwidth_ratio_peak"][j] = float(hw[:, i].max() / cat["step_eta"][:, :, i].max())
-        out["edot_halfwidth_ratio"][j] = float(np.nanmedian(edot_step[1:, i]))  # step 0: the initial set
         out["apriori_ratio"][j] = float(tube[:, i].max() / worst_e[i]) if has_tube else None
+    out["edot_halfwidth_ratio"] = edot_ratio(cat["step_edot_halfwidth"].max(axis=0), cat["step_edot"].max(axis=0))
     if sets_step is not None:  # the estimator's Omega_eta per period (A60): the largest of any sample at the step
         out["eta_halfwidth_ratio_sets"] = {j: float(np.nanmedian(sets_step[:, i])) for i, j in enumerate(JOINTS)}
     return out
