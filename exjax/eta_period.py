@@ -134,7 +134,7 @@ def period_bound(bounds, w_prior, k, alpha, sums, depths=None) -> PeriodBound:
     (``w_prior``) where that is not tighter, or the method has no such bound.
 
     depths (2,) (A63): bounds on the true and on the estimated cut depth over the period
-    (``depth_from_samples``); the soil part then takes them for the envelope's depth where
+    (``loop.sample_depths``); the soil part then takes them for the envelope's depth where
     they are smaller."""
     m = bounds.mismatch_bound[k]
     m_fin = jnp.where(jnp.isfinite(m), m, 0.0)

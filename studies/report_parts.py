@@ -86,6 +86,8 @@ def apriori_section(s, st):
             + ("<p>The sets also take each period's 1 ms angle samples: every prediction is cut by the interval of "
                "e_dot that they and the commanded accelerations give (A61"
                + (", and by one slab in (e, e_dot) per chosen sample, A62" if s.get("config", {}).get("sample_slabs") else "")
+               + ("; and the period's Omega_eta takes its soil part at the depths the samples allow, A63"
+                  if "A63" in str(s.get("checked", "")) else "")  # runs since session 19
                + "; docs/estimator.md, the period's angle samples).</p>" if s.get("config", {}).get("rate_strip") else "")
             + f"<p>Realised cost over its guaranteed bound: median {c.get('median_realised_over_bound', float('nan')):.2g}, "
               f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1)."
