@@ -142,7 +142,7 @@ def write_report(out_dir: pathlib.Path):
               ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
               ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]],
               *([["|a - qdd| within the mismatch bound M (premise of the structured and derived Omega_eta; since "
-                  "session 18 the period's M' of A60, which A61's e_dot cut rests on)",
+                  "session 18 the period's M' of A60, which A61's e_dot cut rests on; since session 19 narrowed by A63)",
                   s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
                 if s["eta_bound"].get("method") in ("derived", "structured") else []),
               *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}" + (

@@ -130,7 +130,7 @@ def describe_broken(x):
                  samples_payload_error_above_stated="payload error above the stated bound",
                  samples_accel_above_stated="|a| above the stated bound",
                  samples_mismatch_premise_failed="|a - qdd| above its bound",
-                 samples_deeper_than_envelope="cut deeper than the envelope assumed",
+                 samples_deeper_than_envelope="cut deeper than the envelope assumed (since session 19 also: than A63's sample bound)",
                  samples_contact_above_failure="the elastic contact's cutting force above k_c b h",
                  samples_payload_above_cap="payload above the |D^-1| grid's cap",
                  samples_delta_a_above_bound="|delta_a| above the a-priori tube's bound",
