@@ -1,6 +1,7 @@
-"""Probe (session 18): samples/s of the default two-rate loop without the period's 1 ms samples
-in the estimator, with A61's e_dot cut, and with A62's slabs as well; compile apart, the
-variants alternating in one sitting, the analyser's sharded batch (``montecarlo.BatchRunner``).
+"""Probe (sessions 18, 19): samples/s of the default two-rate loop without the period's 1 ms
+samples in the estimator, with A61's e_dot cut alone, with A63's depths as well (the default
+since session 19), and with A62's slabs too; compile apart, the variants alternating in one
+sitting, the analyser's sharded batch (``montecarlo.BatchRunner``).
 
     python -m benchmarks.rate_strip_ab [--samples 500] [--chunk 250] [--repeats 3] [--out FILE.json]
 """
@@ -32,14 +33,17 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    variants = {"none": dict(rate_strip=False, sample_slabs=False), "A61": dict(rate_strip=True, sample_slabs=False),
-                "A61+A62": dict(rate_strip=True, sample_slabs=True)}
+    variants = {"none": (dict(rate_strip=False, sample_slabs=False), {}),  # (Config, LoopSpec changes)
+                "A61": (dict(rate_strip=True, sample_slabs=False), dict(depth_samples=False)),
+                "A61+A63": (dict(rate_strip=True, sample_slabs=False), {}),
+                "A61+A62+A63": (dict(rate_strip=True, sample_slabs=True), {})}
     key = jax.random.key(0)
     runners, res = {}, dict(device=f"{len(jax.devices())} x {jax.devices()[0].device_kind}", samples=args.samples,
                             chunk=args.chunk, compile_s={}, samples_per_s={})
-    for name, kw in variants.items():
+    for name, (kw, spec_kw) in variants.items():
         cfg = dataclasses.replace(Config(**TWO_RATE), **kw).validate()
-        runners[name] = mc.BatchRunner(sim.build_model(cfg), cfg, sim.spec_of(cfg), key, args.chunk)
+        spec = dataclasses.replace(sim.spec_of(cfg), **spec_kw)
+        runners[name] = mc.BatchRunner(sim.build_model(cfg), cfg, spec, key, args.chunk)
         res["compile_s"][name] = runners[name].compile_s
     for _ in range(args.repeats):
         for name, run in runners.items():

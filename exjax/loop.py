@@ -180,7 +180,7 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
                                                  spec.soil_contact)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
         rec = _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
-        depths = jnp.append(depths, soil_mod.cut_depth(soil, tip_i))  # and the true depth, for the monitor
+        depths = jnp.append(depths, soil.ground_z - tip_i[1])  # and the true one, for the monitor
         return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i], depths)  # the tip error vector: contour in record
 
     (y1, obs), subs = jax.lax.scan(sub, (y, obs), jnp.arange(spec.n_sub))
@@ -188,21 +188,27 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
 
 
 def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
-    """(2,) A63: a bound on the true cut depth over the substep from its angle sample, and the
-    controller's own estimated depth (its soil force's). |q - q_meas| <= N + dt (|thd| + E1)
-    + dt^2 / 2 (|a| + M) =: delta over the substep (the noise bound, the stated observer-rate
-    error, |a - qdd| <= M); the teeth's height then falls at most |dz/dq| delta + delta' R delta / 2
-    below the sample's, R_ik = the reach from joint max(i, k) to the teeth (d2 tip / dq_i dq_k
-    = -(tip - joint_max(i,k))). The depth is monotone in it (docs/estimator.md, A63)."""
+    """(2,) A63, before the depth's softplus (monotone, so taken once per period on the max):
+    a bound on ground - teeth height over the substep from its angle sample, and the same for
+    the controller's own estimated state (its soil force's depth). |q - q_meas| <= N + dt (|thd|
+    + E1) + dt^2 / 2 (|a| + M) =: delta over the substep (the noise bound, the stated
+    observer-rate error, |a - qdd| <= M); the teeth then lie at most |dz/dq| delta + delta' R delta
+    / 2 below the sample's, R_ik the reach from joint max(i, k) to the teeth (d2 tip / dq_i dq_k
+    = -(tip - joint_max(i,k))) (docs/estimator.md, A63)."""
     arm = model.arm_nom
     reach = jnp.cumsum(arm.length[::-1])[::-1]  # (3,) links from joint m to the teeth, end to end
     r = reach[jnp.maximum(jnp.arange(3)[:, None], jnp.arange(3)[None, :])]
     delta = model.ctrl.noise + dt * (jnp.abs(thd) + model.bounds.premise_scale[1]) + 0.5 * dt**2 * (jnp.abs(a) + m_bound)
-    tip_z = kin.tip_position(arm, q_meas)[1]
-    rise = jnp.abs(kin.tip_jacobian(arm, q_meas)[1]) @ delta + 0.5 * delta @ r @ delta
-    soil = model.soil
-    h_true = soil_mod.smooth_relu(soil.ground_z - tip_z + rise, soil.depth_smoothing)
-    return jnp.stack([h_true, soil_mod.cut_depth(model.ctrl.soil, kin.tip_position(arm, th))])
+    joints = kin.joint_positions(arm, q_meas)
+    dz_dq = joints[-1, 0] - joints[:3, 0]  # the teeth's height per joint angle (tip_jacobian's second row)
+    rise = jnp.abs(dz_dq) @ delta + 0.5 * delta @ r @ delta
+    return jnp.stack([model.soil.ground_z - joints[-1, 1] + rise,
+                      model.ctrl.soil.ground_z - kin.tip_position(arm, th)[1]])
+
+
+def depth_of(soil, height):
+    """The cut depth for ground - teeth height (``soil.cut_depth`` without the kinematics)."""
+    return soil_mod.smooth_relu(height, soil.depth_smoothing)
 
 
 def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, da):
@@ -362,7 +368,8 @@ def rollout(model, sample, spec):
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
         # the period's Omega_eta from the |a| it commanded (A60), and the prediction with it
         w_prior = model.est.w_support[k]
-        depths = jnp.max(subs.depths[:, :2], axis=0) if spec.depth_samples and ctrl.uses_sets else None  # (A63)
+        depths = (jnp.stack([depth_of(model.soil, jnp.max(subs.depths[:, 0])), depth_of(model.ctrl.soil, jnp.max(
+            subs.depths[:, 1]))]) if spec.depth_samples and ctrl.uses_sets else None)  # the period's (A63)
         dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths)
         h_next = cmd.h_next + (dis.w_support - w_prior) if ctrl.uses_sets else cmd.h_next
         cut_empty, rate = jnp.zeros(3, bool), jnp.stack([jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf)])

@@ -39,7 +39,7 @@ class Substeps(NamedTuple):
     premise: jnp.ndarray  # (n_sub, P, 3) the premises' realised values (and diagnostics)
     tau_cmd: jnp.ndarray  # (n_sub, 3) the commanded torque before saturation
     tip_vec: jnp.ndarray  # (n_sub, 2) the tip error tip - tip_des [m]
-    depths: jnp.ndarray  # (n_sub, 3) A63's bound on the true depth, the estimated depth, the true depth [m] (inf: none)
+    depths: jnp.ndarray  # (n_sub, 3) ground - teeth height [m]: A63's bound for the true state, the estimate's, the true (inf: none)
 
 
 class Step(NamedTuple):
