@@ -151,7 +151,8 @@ def min_max_correction(verts, g_vec, p, r, iters: int = 24, limit=jnp.inf):
     # vertices repeated to round-off (every face the strip passes through the crossing
     # point), so "the same line" is a slope equal to round-off, not bit for bit: the kink of
     # two such copies is 0 / 0, and the guard below then returned the midpoint, whose
-    # gradient is zero (tests/test_control.py; it moved the tuner's gradient 20 %).
+    # gradient is zero (tests/test_sets.py::test_min_max_gradient_with_repeated_vertices; it moved
+    # the literal loop's tuning gradient 20 %).
     ds = s_hi - s_lo
     same = jnp.abs(ds) <= 1e-9 * jnp.maximum(jnp.abs(s_lo), jnp.abs(s_hi))
     kink = (e_hi + 2 * s_hi * hi - e_lo - 2 * s_lo * lo) / (2 * jnp.where(same, 1.0, ds))

@@ -133,14 +133,9 @@ def rate_interval(e_meas_sub, accel, q_plan, qd_plan, dt, noise, m_bound, round_
 
 
 def cut_rate(tmpl: sets.Template, h, lo, hi):
-    """(supports (3, M), empty (3,)): each joint's set cut by lo <= e_dot <= hi
-    (``sets.intersect_rate_strip``); where the cut is empty (data contradicting the bounds,
-    flagged) or the interval is not finite, the set is left as it was."""
-    ok = jnp.isfinite(lo) & jnp.isfinite(hi)
-    lo_s, hi_s = jnp.where(ok, lo, -1.0), jnp.where(ok, hi, 1.0)  # finite stand-ins: no NaN in either branch
-    cut, empty = jax.vmap(sets.intersect_rate_strip, (None, 0, 0, 0))(tmpl, h, lo_s, hi_s)
-    use = ok & ~empty
-    return jnp.where(use[:, None], cut, h), ok & empty
+    """(supports (3, M), empty (3,)): each joint's set cut by lo <= e_dot <= hi, the one slab
+    c = (0, 1) of ``cut_slabs`` (an empty or not finite cut leaves the set as it was)."""
+    return cut_slabs(tmpl, h, np.array([[0.0, 1.0]]), lo[None], hi[None])
 
 
 SAMPLE_LAGS = (1, 2, 3, 4, 6, 9, 14, 22)
@@ -167,7 +162,7 @@ def cut_slabs(tmpl: sets.Template, h, c, lo, hi):
     flag = jnp.zeros(h.shape[0], bool)
     for k in range(c.shape[0]):
         ok = jnp.isfinite(lo[k]) & jnp.isfinite(hi[k])
-        lo_s, hi_s = jnp.where(ok, lo[k], -1.0), jnp.where(ok, hi[k], 1.0)
+        lo_s, hi_s = jnp.where(ok, lo[k], -1.0), jnp.where(ok, hi[k], 1.0)  # finite stand-ins: no NaN in either branch
         cut, empty = jax.vmap(sets.intersect_slab, (None, 0, None, 0, 0))(tmpl, h, jnp.asarray(c[k]), lo_s, hi_s)
         h = jnp.where((ok & ~empty)[:, None], cut, h)
         flag = flag | (ok & empty)

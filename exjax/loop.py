@@ -206,11 +206,6 @@ def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
                       model.ctrl.soil.ground_z - kin.tip_position(arm, th)[1]])
 
 
-def depth_of(soil, height):
-    """The cut depth for ground - teeth height (``soil.cut_depth`` without the kinematics)."""
-    return soil_mod.smooth_relu(height, soil.depth_smoothing)
-
-
 def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, da):
     """The monitor at one substep: eta, the mismatch, the tube and the premises."""
     g, soil = model.ctrl.gains, model.soil
@@ -368,7 +363,7 @@ def rollout(model, sample, spec):
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
         # the period's Omega_eta from the |a| it commanded (A60), and the prediction with it
         w_prior = model.est.w_support[k]
-        depths = (jnp.stack([depth_of(model.soil, jnp.max(subs.depths[:, 0])), depth_of(model.ctrl.soil, jnp.max(
+        depths = (jnp.stack([soil_mod.depth_below(model.soil, jnp.max(subs.depths[:, 0])), soil_mod.depth_below(model.ctrl.soil, jnp.max(
             subs.depths[:, 1]))]) if spec.depth_samples and ctrl.uses_sets else None)  # the period's (A63)
         dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths)
         h_next = cmd.h_next + (dis.w_support - w_prior) if ctrl.uses_sets else cmd.h_next

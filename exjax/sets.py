@@ -130,11 +130,6 @@ def intersect_strip(template: Template, h, lo, hi):
     return intersect_slab(template, h, (1.0, 0.0), lo, hi)
 
 
-def intersect_rate_strip(template: Template, h, lo, hi):
-    """X AND {lo <= e_dot <= hi}, A61's cut (``intersect_slab``, c = (0, 1))."""
-    return intersect_slab(template, h, (0.0, 1.0), lo, hi)
-
-
 def rfunction(template: Template, h, x):
     """R-function of the template polygon at points x (..., 2): >0 inside, <0 outside."""
     return rf.convex_polygon(x, template.normals, h)

@@ -28,7 +28,12 @@ def smooth_relu(x, width):
 
 def cut_depth(soil: Soil, tip):
     """() cut thickness h [m]: depth of the teeth below the flat ground, smoothly zero above."""
-    return smooth_relu(soil.ground_z - tip[1], soil.depth_smoothing)
+    return depth_below(soil, soil.ground_z - tip[1])
+
+
+def depth_below(soil: Soil, height):
+    """The cut depth for ground - teeth height [m] (``cut_depth`` without the kinematics; monotone)."""
+    return smooth_relu(height, soil.depth_smoothing)
 
 
 def soil_profile_value(knots_x, values, x):

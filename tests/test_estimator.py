@@ -96,7 +96,7 @@ def test_sample_depth_bound_holds_the_true_depth_and_is_attained():
     from exjax import simulate as sim
     from exjax import soil as soil_mod
     from exjax.config import two_rate_config
-    from exjax.loop import depth_of, sample_depths
+    from exjax.loop import sample_depths
 
     model = sim.build_model(two_rate_config())
     dt = 1e-3
@@ -108,7 +108,7 @@ def test_sample_depth_bound_holds_the_true_depth_and_is_attained():
     acc = rng.uniform(-1, 1, (40, 3)) * np.array([20.0, 30.0, 150.0])
     m_b = np.asarray(model.bounds.mismatch_bound)[idx // 100]
     heights = jax.vmap(lambda *a: sample_depths(model, *a, dt))(q_meas, q_meas, thd, acc, m_b)
-    bound = np.asarray(depth_of(model.soil, heights[:, 0]))
+    bound = np.asarray(soil_mod.depth_below(model.soil, heights[:, 0]))
     depth = jax.jit(jax.vmap(lambda q: soil_mod.cut_depth(model.soil, kin.tip_position(model.arm_nom, q))))
     worst = np.zeros(40)
     for _ in range(200):  # random realisations inside the premises, over the substep

@@ -150,7 +150,7 @@ def _any_slab(rng, pts):
 
 
 @pytest.mark.parametrize("seed, draw, cut, tol", [
-    (5, _e_dot_slab, lambda t, h, c, lo, hi: sets.intersect_rate_strip(t, h, lo, hi), 1e-12),  # A61's e_dot cut
+    (5, _e_dot_slab, lambda t, h, c, lo, hi: sets.intersect_slab(t, h, (0.0, 1.0), lo, hi), 1e-12),  # A61's e_dot cut
     (6, _any_slab, lambda t, h, c, lo, hi: sets.intersect_slab(t, h, jnp.asarray(c), lo, hi), 1e-11)])
 def test_slab_cut_matches_a_clip(seed, draw, cut, tol):
     """The cut by lo <= c . x <= hi (the e_dot strip; any direction) against the
