@@ -67,6 +67,13 @@ def step_maxima(red):
     return {k: np.max(np.where(ok, np.asarray(red[k], float), -np.inf), axis=0) for k in STEP_KEYS if k in red}
 
 
+def step_argmax(red, keys=("step_eta", "step_edot")):
+    """{key: (n, 3)} the index in the batch of the finite sample attaining each per-step
+    maximum (``step_maxima``), for the keys the constructed noise aims at."""
+    ok = np.asarray(red["finite"]).astype(bool)[:, None, None]
+    return {k: np.argmax(np.where(ok, np.asarray(red[k], float), -np.inf), axis=0) for k in keys if k in red}
+
+
 def reduce_rollout(out):
     """Per-sample worst figures (all (...,) or (..., 3)) from a rollout's per-step arrays."""
     finite = jnp.all(out.finite, axis=-1)

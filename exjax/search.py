@@ -239,3 +239,103 @@ def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
         facts["warning"] = (f"no gradient step fitted the budget ({budget} < {cost:.1f} x {ev.starts} starts): "
                             f"these are the {n} worst random samples, not searched ones")
     return red, best, facts
+
+
+def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, red_random,
+                     stepmax=None, extra=None, top_e: int = 4, batch: int = 32):
+    """Constructed noise (``exjax.worst_noise``) on the samples worst at each target, their
+    soil, initial error and the rest of their noise kept:
+    - eta: at every control step k >= 1 and joint j, the sample with the largest |eta_j| in
+      period k, every joint's noise pattern aimed at its own largest |eta| in that period;
+    - edot: the same with the true |e_dot| at step k (the edot ratio's quantity);
+    - e: the ``top_e`` samples with the largest peak |e_j| per joint, aimed at each joint's peak.
+    Each pattern takes the sign the quantity had there. The samples are the random ones
+    (seed_key, their reductions ``red_random``) and ``extra`` = (reductions, realisations),
+    say the searched ones, where one of those is worse. ``stepmax``: {step_eta, step_edot and
+    argmax_ of each: (n_steps, 3)} the random samples' per-step maxima and the samples
+    attaining them, where ``red_random`` holds the per-step arrays no longer (a worst-case
+    run keeps only their maxima). Returns (reductions, realisations, facts) as ``adversarial_from``."""
+    from exjax import worst_noise as wn
+
+    if not spec.two_rate:
+        raise ValueError("the constructed noise needs the two-rate loop (its inner observer)")
+    t0 = time.perf_counter()
+    ns, dt = spec.n_sub, spec.ts / spec.n_sub
+    g = model.ctrl.gains
+    taps = wn.responses(cfg.observer_alpha, cfg.observer_beta, np.asarray(g.kp), np.asarray(g.kv), dt,
+                        spec.n_steps * ns)
+
+    def worst_of(red):  # {key: (value, index)} each (n_steps, 3), and the peak |e| (N, 3)
+        ok = np.asarray(red["finite"]).astype(bool)
+        out = {k: (np.max(np.where(ok[:, None, None], np.asarray(red[k], float), -np.inf), axis=0), i)
+               for k, i in mc.step_argmax(red).items()}
+        return out, np.where(ok[:, None], np.asarray(red["peak_e_sub"], float), -np.inf)
+
+    rand, pe = worst_of(red_random)
+    for key in ("step_eta", "step_edot"):
+        if key not in rand:
+            if not stepmax or f"argmax_{key}" not in stepmax:
+                raise ValueError(f"worst_noise needs the samples attaining each step's {key} (per-step arrays "
+                                 "or stepmax)")
+            rand[key] = (np.asarray(stepmax[key], float), np.asarray(stepmax[f"argmax_{key}"]))
+    ids = [("random", i) for i in range(pe.shape[0])]
+    if extra is not None:  # base ids: ("random", sample index) or ("extra", row)
+        xw, xpe = worst_of(extra[0])
+        for key, (v, i) in xw.items():
+            rv, ri = rand[key]
+            rand[key] = (np.maximum(v, rv), np.where(v > rv, i + pe.shape[0], ri))
+        pe = np.concatenate([pe, xpe])
+        ids += [("extra", i) for i in range(xpe.shape[0])]
+    plan = []  # (base id, quantity, control step or None)
+    for key, q in (("step_eta", "eta"), ("step_edot", "edot")):
+        best = rand[key][1]
+        plan += [(ids[int(best[k, j])], q, k) for k in range(1, spec.n_steps) for j in range(3)]
+    plan += [(ids[int(i)], "e", None) for j in range(3) for i in np.argsort(-pe[:, j], kind="stable")[:top_e]]
+    plan = list(dict.fromkeys(plan))
+    bases = sorted({b for b, _, _ in plan})
+    spec_d = dataclasses.replace(spec, diagnostics=True)
+
+    def per_substep(s):
+        o = sim.rollout(model, s, spec_d)
+        return dict(eta=o.eta_sub, e=o.e_sub, edot=o.edot_sub)
+
+    replay_fn = jax.jit(jax.vmap(per_substep))
+    sample = jax.jit(jax.vmap(lambda i: mc.sample_one(model, cfg, seed_key, i, spec)))
+    rand_ids = [i for src, i in bases if src == "random"]
+    drawn = (jax.tree_util.tree_map(np.asarray, sample(jnp.asarray(rand_ids))) if rand_ids else None)
+    base_s = {("random", i): jax.tree_util.tree_map(lambda a: a[n], drawn) for n, i in enumerate(rand_ids)}
+    base_s.update({b: jax.tree_util.tree_map(lambda a: np.asarray(a[b[1]]), extra[1]) for b in bases
+                   if b[0] == "extra"})
+    chunks = [bases[i:i + batch] for i in range(0, len(bases), batch)]
+    base_q = {}
+    for c in chunks:
+        s = jax.tree_util.tree_map(lambda *a: jnp.asarray(np.stack(a)), *[base_s[b] for b in c + [c[-1]] * (batch - len(c))])
+        q = {k: np.asarray(v) for k, v in replay_fn(s).items()}
+        for n, b in enumerate(c):
+            base_q[b] = {k: v[n] for k, v in q.items()}
+    realisations = []
+    for b, q, k in plan:
+        if q == "edot":  # e_dot at step k: the state at the start of period k's first substep
+            t = np.full(3, k * ns)
+            sgn = np.sign(base_q[b]["edot"].reshape(-1, 3)[k * ns])
+            sgn = np.where(sgn == 0, 1.0, sgn)
+        else:
+            t, sgn = wn.targets(base_q[b][q], k)
+        noise = wn.construct(base_s[b].noise, taps[q], t, sgn, np.asarray(model.noise_true))
+        realisations.append(dataclasses.replace(base_s[b], noise=noise))
+    stack = jax.tree_util.tree_map(lambda *a: np.stack(a), *realisations)
+    ev = Evaluator(model, cfg, spec, batch=batch, starts=1)
+    reds = []
+    for i in range(0, len(realisations), ev.batch):
+        part = jax.tree_util.tree_map(lambda a: jnp.asarray(a[i:i + ev.batch]), stack)
+        reds.append(ev.forward(part))
+    red = {key: np.concatenate([r[key] for r in reds]) for key in reds[0]}
+    facts = dict(objective="worst_noise", k=len(plan), budget=float(len(plan) + len(chunks) * batch),
+                 sims_used=float(len(plan) + len(chunks) * batch), grad_cost_sims=0.0,
+                 start_indices=[b[1] if b[0] == "random" else -1 - b[1] for b, _, _ in plan], steps=1,
+                 starts_searched=len(bases), bases_searched=sum(1 for b in bases if b[0] == "extra"),
+                 targets={q: sum(1 for _, p, _ in plan if p == q) for q in wn.QUANTITIES},
+                 gain_per_unit_noise={q: [float(x) for x in np.abs(h).sum(axis=0)] for q, h in taps.items()},
+                 window_s={q: float(h.shape[0] * dt) for q, h in taps.items()},
+                 wall_s=time.perf_counter() - t0)
+    return red, stack, facts

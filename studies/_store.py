@@ -19,6 +19,7 @@ import numpy as np
 
 FOLDER = "samples"
 STEPMAX = "stepmax_"  # per-chunk maxima over samples at each control step: reduced, not stored per sample
+STEPARG = "stepargmax_"  # and the index of the sample that attains each (for the constructed noise)
 
 
 class ChunkError(ValueError):
@@ -78,9 +79,10 @@ def merge_chunks(chunk_files, out_dir, n: int, require=()):
 
 
 def _fill(tmp, spans, layout, n):
-    """Write every chunk's rows into ``tmp``/KEY.npy; the step maxima reduced over chunks."""
+    """Write every chunk's rows into ``tmp``/KEY.npy; the step maxima reduced over chunks,
+    with the index of the sample attaining each under ``argmax_KEY`` where the chunks hold it."""
     outs = {k: np.lib.format.open_memmap(tmp / f"{k}.npy", mode="w+", dtype=dt, shape=(n, *shape))
-            for k, (dt, shape) in layout.items() if not k.startswith(STEPMAX)}
+            for k, (dt, shape) in layout.items() if not k.startswith((STEPMAX, STEPARG))}
     stepmax = {}
     for s0, s1, f in spans:
         with np.load(f) as z:
@@ -88,10 +90,16 @@ def _fill(tmp, spans, layout, n):
                 raise ChunkError(f"{f.name} holds other arrays than {spans[0][2].name}")
             for k in z.files:
                 v = z[k]
+                if k.startswith(STEPARG):
+                    continue  # with its maxima
                 if k.startswith(STEPMAX):
                     m = v.max(axis=0)
                     key = k[len(STEPMAX):]
-                    stepmax[key] = m if key not in stepmax else np.maximum(stepmax[key], m)
+                    new = np.ones(m.shape, bool) if key not in stepmax else m > stepmax[key]
+                    if STEPARG + key in z.files:
+                        arg = np.take_along_axis(z[STEPARG + key], np.argmax(v, axis=0)[None], 0)[0]
+                        stepmax[f"argmax_{key}"] = np.where(new, arg, stepmax.get(f"argmax_{key}", arg))
+                    stepmax[key] = np.where(new, m, stepmax[key]) if key in stepmax else m
                 elif v.shape != (s1 - s0, *layout[k][1]):
                     raise ChunkError(f"{f.name}: {k} has shape {v.shape}, not ({s1 - s0}, ...) as its span")
                 else:

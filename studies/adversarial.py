@@ -12,18 +12,27 @@ import numpy as np
 from studies.summary import assumption_masks, broken_assumptions, describe_broken, intersample_counts, tightness
 
 
-def search_objectives(model, cfg, spec, seed_key, arrays, k, objectives, budget):
+def search_objectives(model, cfg, spec, seed_key, arrays, k, objectives, budget, stepmax=None):
     """K realisations searched for each objective (each from the K worst random samples of
     that objective, within ``budget``), pooled: (reductions, realisations, facts), the facts
-    summed over the objectives with each one's own under ``per_objective``."""
+    summed over the objectives with each one's own under ``per_objective``. ``stepmax``: the
+    run's per-step maxima with the samples attaining them (worst_noise aims at those)."""
     import jax
 
     from exjax import search
 
     reds, bests, per = [], [], {}
-    for o in objectives:
+    # worst_noise last: it also aims its noise at the searched realisations where they are worse
+    for o in sorted(objectives, key=lambda o: o == "worst_noise"):
         t0 = time.perf_counter()
-        red, best, f = search.adversarial_from(model, cfg, spec, seed_key, arrays, k, o, budget)
+        if o == "worst_noise":  # constructed, not searched: its own count of realisations
+            extra = None
+            if reds:
+                extra = ({key: np.concatenate([r[key] for r in reds]) for key in reds[0]},
+                         jax.tree_util.tree_map(lambda *a: np.concatenate(a), *bests))
+            red, best, f = search.worst_noise_from(model, cfg, spec, seed_key, arrays, stepmax, extra)
+        else:
+            red, best, f = search.adversarial_from(model, cfg, spec, seed_key, arrays, k, o, budget)
         f["wall_s"] = time.perf_counter() - t0
         reds.append(red), bests.append(best)
         per[o] = f
@@ -56,7 +65,7 @@ def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, 
     print(f"[worst_case] adversarial search: {args.adversarial} starts on each of {', '.join(objectives)}, "
           f"{args.adversarial_budget} simulation-equivalents each", file=sys.stderr, flush=True)
     red, best, facts = search_objectives(model, cfg, spec, seed_key, arrays, args.adversarial, objectives,
-                                         args.adversarial_budget)
+                                         args.adversarial_budget, stepmax)
     np.savez(out_dir / "adversarial.npz", **red)
     np.savez(out_dir / "adversarial_realisations.npz", **{f: np.asarray(getattr(best, f)) for f in fz.FIELDS})
     facts.update(
@@ -82,7 +91,7 @@ def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, 
         adversarial_verdict(summary, facts, broken, bad, facts["k"])
     if "warning" in facts:
         print(f"[worst_case] warning: {facts['warning']}", file=sys.stderr, flush=True)
-    for o in objectives:
+    for o in (o for o in objectives if o in facts["worst"]):  # worst_noise has no objective of its own
         print(f"[worst_case] adversarial worst {o}: {fmt(facts['worst'][o])} against the random "
               f"{fmt(summary['objectives_random'][o])}", file=sys.stderr, flush=True)
     print(f"[worst_case] adversarial search done ({facts['wall_s']:.0f} s)", file=sys.stderr, flush=True)

@@ -36,9 +36,19 @@ def objectives_table(s):
                  + "".join(inter) + "</ul>")
     if adv is not None:
         head += [f"worst of {adv['k']} adversarial", "adversarial / random"]
-        text += (f"<p>The {adv['k']} adversarial realisations were searched by gradient ascent on "
-                 f"<b>{adv['objective']}</b> from the {adv.get('k_per_objective', adv['k'])} worst random samples "
-                 f"of {'each' if len(adv.get('objectives', [0])) > 1 else 'it'} ({adv['sims_used']:.0f} "
+        objs = adv.get("objectives", [adv["objective"]])
+        wn = adv.get("per_objective", {}).get("worst_noise")
+        searched = [o for o in objs if o != "worst_noise"]
+        how = (f"{adv['k'] - (wn['k'] if wn else 0)} were searched by gradient ascent on <b>{', '.join(searched)}</b> "
+               f"from the {adv.get('k_per_objective', adv['k'])} worst random samples of "
+               f"{'each' if len(searched) > 1 else 'it'}" if searched else "")
+        if wn:
+            how += ((", and " if how else "") + f"{wn['k']} were <b>constructed</b> (worst_noise, exjax.worst_noise): on "
+                    f"the sample worst at each control step's |eta| and |e_dot| and at the largest |e| ({wn['targets']}), "
+                    f"the angle noise replaced over the {max(wn.get('window_s', {'': float('nan')}).values()):.1f} s before the "
+                    "target by the +-N sign pattern of the quantity's "
+                    "impulse response, the most any noise inside its bound can add there")
+        text += (f"<p>Of the {adv['k']} adversarial realisations, {how} ({adv['sims_used']:.0f} "
                  f"simulation-equivalents, a gradient counting {adv['grad_cost_sims']:.1f}). They are not "
                  f"independent draws: the scenario epsilon below covers the random samples only. Among them: "
                  f"{adv['containment_violations']} containment, {adv['cost_violations']} cost and "

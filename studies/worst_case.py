@@ -32,7 +32,7 @@ import pathlib
 import sys
 import time
 
-from studies import _dist
+from studies import _dist, _store
 from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, enable_compile_cache,  # noqa: F401
                           load_config, mark_latest, nonneg_int, output_dir, positive_int, run_cli, setup_host_devices)
 from studies.integration import integration_check  # noqa: F401  (the run's integration check)
@@ -66,10 +66,13 @@ def parse(argv):
     ap.add_argument("--adversarial", type=nonneg_int, default=0, metavar="K",
                     help="append K realisations searched by gradient ascent from the K worst random samples "
                          "(exjax.falsify), reported apart from the random ones")
-    ap.add_argument("--adversarial-objective", nargs="+", default=["bucket"], choices=OBJ_NAMES, metavar="OBJ",
+    ap.add_argument("--adversarial-objective", nargs="+", default=["bucket"], choices=OBJ_NAMES + ("worst_noise",),
+                    metavar="OBJ",
                     help="what the adversarial search maximises (containment: minimises the margin); several: K "
                          "searched realisations for each, pooled (eta_profile and edot_profile push every control "
-                         f"step at once, for the tightness ratios); one of {', '.join(OBJ_NAMES)}")
+                         "step at once, for the tightness ratios; worst_noise: no search, the two-rate noise "
+                         "pattern that drives eta, e_dot and e hardest at each step, exjax.worst_noise); one of "
+                         f"{', '.join(OBJ_NAMES + ('worst_noise',))}")
     ap.add_argument("--adversarial-budget", type=positive_int, default=2000,
                     help="simulation-equivalents for the search of each objective")
     ap.add_argument("--shard", type=shard_spec, default=None, metavar="I/P",
@@ -157,6 +160,10 @@ def main(argv=None):
             args.adversarial_objective):
         raise CliError("the pd controller has no information sets: no containment, cost or eta_profile objective "
                        "to search")
+    if args.adversarial and "worst_noise" in args.adversarial_objective and (
+            cfg.structure != "two_rate" or cfg.controller == "pd"):
+        raise CliError("worst_noise aims the noise at the two-rate inner observer: it needs structure = two_rate "
+                       "and the paper or ctc controller")
     out_dir = output_dir(args, "worst_case", run_tag(args, cfg))
     proc, n_proc = _dist.start(args)
     # every process has checked --out above; only then does process 0 clear it
@@ -227,6 +234,7 @@ def main(argv=None):
         res = runner.fetch(handle, s0, s1)
         # per-step figures are kept as this chunk's maxima, not per sample (memory flat in N)
         res.update({f"stepmax_{k}": v[None] for k, v in mc.step_maxima(res).items()})
+        res.update({f"{_store.STEPARG}{k}": s0 + v[None] for k, v in mc.step_argmax(res).items()})
         for k in mc.STEP_KEYS:
             del res[k]
         tmp = path.with_suffix(".part")  # renamed when complete: an interrupt leaves no torn chunk
@@ -303,8 +311,6 @@ def main(argv=None):
         print(f"[worst_case] shard {args.shard[0]}/{args.shard[1]}: {len(mine)} chunks in {out_dir}; "
               f"python -m studies.merge DIR... --out DIR makes the summary", file=sys.stderr)
         return 0
-
-    from studies import _store
 
     t_merge = time.perf_counter()
     try:  # one chunk in memory at a time: the merge's memory does not grow with N

@@ -8,7 +8,8 @@ from studies import _store
 def write_chunk(d, s0, s1, rng):
     idx = np.arange(s0, s1)
     np.savez(d / f"chunk_{s0:08d}_{s1:08d}.npz", index=idx, max_e=np.stack([idx * 1.0] * 3, 1),
-             finite=idx % 2 == 0, stepmax_step_eta=rng.random((1, 5, 3)))
+             finite=idx % 2 == 0, stepmax_step_eta=rng.random((1, 5, 3)),
+             stepargmax_step_eta=rng.integers(s0, s1, (1, 5, 3)))
 
 
 def test_chunks_merge_in_index_order_into_mapped_files(tmp_path):
@@ -25,6 +26,11 @@ def test_chunks_merge_in_index_order_into_mapped_files(tmp_path):
     np.testing.assert_array_equal(a["max_e"][:, 1], np.arange(7.0))
     np.testing.assert_array_equal(a["finite"], np.arange(7) % 2 == 0)
     np.testing.assert_array_equal(step["step_eta"], expect_step)
+    # the sample attaining each maximum: that of the chunk whose maximum it is
+    which = np.argmax([np.load(f)["stepmax_step_eta"][0] for f in files], axis=0)
+    args = np.stack([np.load(f)["stepargmax_step_eta"][0] for f in files])
+    np.testing.assert_array_equal(step["argmax_step_eta"], np.take_along_axis(args, which[None], 0)[0])
+    assert "stepargmax_step_eta" not in a
     assert not (tmp_path / "samples.partial").exists()
     b = _store.load_samples(tmp_path, mmap=False)
     assert not isinstance(b["max_e"], np.memmap) and b["max_e"].dtype == np.float64
@@ -53,7 +59,8 @@ def test_a_refused_chunk_leaves_no_folder(tmp_path):
     rng = np.random.default_rng(2)
     write_chunk(tmp_path, 0, 3, rng)
     np.savez(tmp_path / "chunk_00000003_00000005.npz", index=np.arange(3, 5), max_e=np.zeros((3, 3)),
-             finite=np.ones(2, bool), stepmax_step_eta=rng.random((1, 5, 3)))  # 3 rows for 2 samples
+             finite=np.ones(2, bool), stepmax_step_eta=rng.random((1, 5, 3)),
+             stepargmax_step_eta=np.full((1, 5, 3), 3))  # 3 rows for 2 samples
     files = sorted(tmp_path.glob("chunk_*.npz"))
     with pytest.raises(_store.ChunkError, match="shape"):
         _store.merge_chunks(files, tmp_path, 5)

@@ -115,6 +115,7 @@ def test_resume_recomputes_only_missing_chunks(tmp_path):
     ["--config", "/nonexistent.toml"], ["--dtype", "float16"], ["--chunk", "0"],
     ["--coordinator", "127.0.0.1:1"], ["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
     ["--distributed", "--shard", "0/2"], ["--num-processes", "0"],
+    ["--config", "configs/literal.toml", "--adversarial", "1", "--adversarial-objective", "worst_noise"],
 ])
 def test_bad_input_one_line_exit_2(args, capsys, tmp_path):
     assert run(args + ["--out", tmp_path]) == 2
