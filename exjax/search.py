@@ -248,8 +248,9 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     - eta: at every control step k >= 1 and joint j, the sample with the largest |eta_j| in
       period k, every joint's noise pattern aimed at its own largest |eta| in that period;
     - edot: the same with the true |e_dot| at step k (the edot ratio's quantity);
-    - e: the ``top_e`` samples with the largest peak |e_j| per joint, aimed at each joint's peak.
-    Each pattern takes the sign the quantity had there. The samples are the random ones
+    - e: the ``top_e`` samples with the largest peak |e_j| per joint, the pattern on joint j
+      alone, aimed where |e_j| plus what the pattern can add is largest, with either sign.
+    The eta and e_dot patterns take the sign the quantity had at the target. The samples are the random ones
     (seed_key, their reductions ``red_random``) and ``extra`` = (reductions, realisations),
     say the searched ones, where one of those is worse. ``stepmax``: {step_eta, step_edot and
     argmax_ of each: (n_steps, 3)} the random samples' per-step maxima and the samples
@@ -286,13 +287,16 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
             rand[key] = (np.maximum(v, rv), np.where(v > rv, i + pe.shape[0], ri))
         pe = np.concatenate([pe, xpe])
         ids += [("extra", i) for i in range(xpe.shape[0])]
-    plan = []  # (base id, quantity, control step or None)
+    plan = []  # (base id, quantity, control step or None, the one joint aimed at and its sign, or None)
     for key, q in (("step_eta", "eta"), ("step_edot", "edot")):
         best = rand[key][1]
-        plan += [(ids[int(best[k, j])], q, k) for k in range(1, spec.n_steps) for j in range(3)]
-    plan += [(ids[int(i)], "e", None) for j in range(3) for i in np.argsort(-pe[:, j], kind="stable")[:top_e]]
+        plan += [(ids[int(best[k, j])], q, k, None) for k in range(1, spec.n_steps) for j in range(3)]
+    # e: one joint at a time and both signs (through the arm's coupling and the soil, a pattern
+    # on every joint at once, or the sign e had at the target, added less in trials)
+    plan += [(ids[int(i)], "e", None, (j, sg)) for j in range(3) for i in np.argsort(-pe[:, j], kind="stable")[:top_e]
+             for sg in (1.0, -1.0)]
     plan = list(dict.fromkeys(plan))
-    bases = sorted({b for b, _, _ in plan})
+    bases = sorted({p[0] for p in plan})
     spec_d = dataclasses.replace(spec, diagnostics=True)
 
     def per_substep(s):
@@ -314,14 +318,18 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
         for n, b in enumerate(c):
             base_q[b] = {k: v[n] for k, v in q.items()}
     realisations = []
-    for b, q, k in plan:
+    for b, q, k, one in plan:
         if q == "edot":  # e_dot at step k: the state at the start of period k's first substep
             t = np.full(3, k * ns)
             sgn = np.sign(base_q[b]["edot"].reshape(-1, 3)[k * ns])
             sgn = np.where(sgn == 0, 1.0, sgn)
+        elif q == "e":  # over the dig: where the base's |e| and what the pattern can add are largest together
+            t, sgn = wn.targets(base_q[b][q], None, wn.reach(taps[q], spec.n_steps * ns, model.noise_true))
+            sgn = np.full(3, one[1])
         else:
             t, sgn = wn.targets(base_q[b][q], k)
-        noise = wn.construct(base_s[b].noise, taps[q], t, sgn, np.asarray(model.noise_true))
+        noise = wn.construct(base_s[b].noise, taps[q], t, sgn, np.asarray(model.noise_true),
+                             (0, 1, 2) if one is None else (one[0],))
         realisations.append(dataclasses.replace(base_s[b], noise=noise))
     stack = jax.tree_util.tree_map(lambda *a: np.stack(a), *realisations)
     ev = Evaluator(model, cfg, spec, batch=batch, starts=1)
@@ -332,9 +340,9 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     red = {key: np.concatenate([r[key] for r in reds]) for key in reds[0]}
     facts = dict(objective="worst_noise", k=len(plan), budget=float(len(plan) + len(chunks) * batch),
                  sims_used=float(len(plan) + len(chunks) * batch), grad_cost_sims=0.0,
-                 start_indices=[b[1] if b[0] == "random" else -1 - b[1] for b, _, _ in plan], steps=1,
+                 start_indices=[p[0][1] if p[0][0] == "random" else -1 - p[0][1] for p in plan], steps=1,
                  starts_searched=len(bases), bases_searched=sum(1 for b in bases if b[0] == "extra"),
-                 targets={q: sum(1 for _, p, _ in plan if p == q) for q in wn.QUANTITIES},
+                 targets={q: sum(1 for p in plan if p[1] == q) for q in wn.QUANTITIES},
                  gain_per_unit_noise={q: [float(x) for x in np.abs(h).sum(axis=0)] for q, h in taps.items()},
                  window_s={q: float(h.shape[0] * dt) for q, h in taps.items()},
                  wall_s=time.perf_counter() - t0)

@@ -53,16 +53,16 @@ def gain(taps, t_star):
     return np.array([np.abs(taps[: int(t[j]) + 1, j]).sum() for j in range(3)])
 
 
-def construct(noise, taps, t_star, sign, bound):
+def construct(noise, taps, t_star, sign, bound, joints=(0, 1, 2)):
     """A copy of the realisation's noise (n_steps, n_sub, 3) with joint j's values at the
     substeps t*_j - l (0 <= l < L) set to sign_j bound_j sgn(h_l) (+ where h_l = 0), so its
-    quantity at substep t*_j is driven by sign_j bound_j sum_l |h_l|; the rest is kept.
-    t_star, sign: (3,) global substep indices (k n_sub + j) and +-1."""
+    quantity at substep t*_j is driven by sign_j bound_j sum_l |h_l|; the rest, and the
+    joints not in ``joints``, kept. t_star, sign: (3,) global substep indices (k n_sub + j) and +-1."""
     out = np.array(noise, dtype=float)
     n_steps, n_sub, _ = out.shape
     flat = out.reshape(n_steps * n_sub, 3)
     bound = np.broadcast_to(np.asarray(bound, float), (3,))
-    for j in range(3):
+    for j in joints:
         t = int(t_star[j])
         if not 0 <= t < flat.shape[0]:
             raise ValueError(f"target substep {t} outside the dig's 0..{flat.shape[0] - 1}")
@@ -71,13 +71,23 @@ def construct(noise, taps, t_star, sign, bound):
     return flat.reshape(out.shape)
 
 
-def targets(q_sub, period=None):
+def reach(taps, n_total, bound):
+    """(n_total, 3) the most the pattern can add at each substep: bound sum_{l <= t} |h_l|
+    (less near the dig's start, where the window is cut short)."""
+    c = np.cumsum(np.abs(taps), axis=0)
+    return np.broadcast_to(np.asarray(bound, float), (3,)) * c[np.minimum(np.arange(n_total), c.shape[0] - 1)]
+
+
+def targets(q_sub, period=None, boost=None):
     """(t*, sign), each (3,), from one realisation's per-substep quantity q_sub (n_steps,
     n_sub, 3): per joint the substep of its largest |q| (within control period ``period``,
-    or over the dig) and the sign it has there (to push it further the same way)."""
+    or over the dig), with ``boost`` (n_steps n_sub, 3) added before the largest is taken
+    (``reach``: where the pattern can add most), and the sign q has there (to push it
+    further the same way)."""
     n_steps, n_sub, _ = q_sub.shape
     flat = np.asarray(q_sub, float).reshape(n_steps * n_sub, 3)
     lo, hi = (0, flat.shape[0]) if period is None else (period * n_sub, (period + 1) * n_sub)
-    t = lo + np.argmax(np.abs(flat[lo:hi]), axis=0)
+    score = np.abs(flat) + (0.0 if boost is None else np.asarray(boost, float))
+    t = lo + np.argmax(score[lo:hi], axis=0)
     s = np.sign(flat[t, np.arange(3)])
     return t, np.where(s == 0, 1.0, s)

@@ -21,7 +21,9 @@ so the run can serve as the random baseline of ``studies.falsify``. With
 ``--adversarial K``, K realisations searched by gradient ascent from the K worst random
 samples are added as DIR/adversarial.npz (their reductions) and
 DIR/adversarial_realisations.npz, and reported apart: the scenario epsilon covers the
-random samples only.
+random samples only. ``--adversarial-objective ... worst_noise`` adds the constructed
+noise of exjax.worst_noise (two-rate): no search, about 600 realisations whose angle noise
+drives each control step's eta and e_dot, and the worst e, as hard as the noise bound allows.
 """
 from __future__ import annotations
 
