@@ -84,6 +84,11 @@ def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, 
     if cfg.controller != "pd":
         summary["tightness"] = tightness([arrays, red], model, sources="random and adversarial",
                                          stepmax=[stepmax, mc.step_maxima(red)])
+        n_wn = facts["per_objective"].get("worst_noise", {}).get("k", 0)
+        if n_wn and n_wn < facts["k"]:  # the constructed noise's rows come last: what the searches alone found
+            srch = {key: v[:-n_wn] for key, v in red.items()}
+            summary["tightness_without_worst_noise"] = tightness(
+                [arrays, srch], model, sources="random and searched", stepmax=[stepmax, mc.step_maxima(srch)])
     if cfg.controller != "pd":
         facts["assumptions"], broken, bad = searched_masks(red, best, cfg)
         facts["violating_with_premises_held"] = int((bad & ~broken).sum())

@@ -71,7 +71,14 @@ def apriori_section(s, st):
                      bound_cell(s["tracking_bound_deg"][j], st["set"]), PAPER_DEG[j]])
     t = s.get("tightness") or {}
     targets = {**t.get("targets", {}), "eta_halfwidth_ratio_sets": t.get("targets", {}).get("eta_halfwidth_ratio", "-")}
-    trows = [[k, *(f'{t[k][j]:.1f}' if t.get(k, {}).get(j) is not None else "-" for j in JOINTS), targets.get(k, "-")]
+    t0 = s.get("tightness_without_worst_noise") or {}  # in brackets: the searched realisations alone
+
+    def cell(k, j):
+        if t.get(k, {}).get(j) is None:
+            return "-"
+        return f"{t[k][j]:.2f}" + (f" ({t0[k][j]:.2f})" if t0.get(k, {}).get(j) is not None else "")
+
+    trows = [[k, *(cell(k, j) for j in JOINTS), targets.get(k, "-")]
              for k in ("eta_halfwidth_ratio", "eta_halfwidth_ratio_peak", "eta_halfwidth_ratio_sets",
                        "edot_halfwidth_ratio", "apriori_ratio")
              if k in t]
@@ -86,7 +93,9 @@ def apriori_section(s, st):
               "The posterior set bound is the e-extent of the information set after each measurement, at the "
               "control steps only.</p>"
             + f"<p>Tightness ({t.get('sources', 'random')} samples): each bound over the worst found; a large ratio "
-              "is a defect, whatever the verdict.</p>"
+              "is a defect, whatever the verdict."
+            + (" In brackets: without the constructed noise (worst_noise), random and searched only." if t0 else "")
+            + "</p>"
             + table(trows, ["ratio", *JOINTS, "target"])
             + ("<p>eta_halfwidth_ratio: the a-priori Omega_eta (delta_a's min-max, the cost bound and the tube use "
                "it); eta_halfwidth_ratio_sets: the Omega_eta the estimator's sets used in each period, narrowed by the "
