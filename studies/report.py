@@ -43,7 +43,9 @@ def page_verdict(s):
     if "; checked and inside their ranges: " in text:
         text = text.split("; checked and inside their ranges: ")[0] + "."
     worst = {j: s["tracking_error_deg"][j]["max"] for j in JOINTS}
-    searched = f" and {adv['k']} searched realisations" if adv else ""
+    n_wn = (adv or {}).get("per_objective", {}).get("worst_noise", {}).get("k", 0)
+    searched = ("" if not adv else f" and {adv['k'] - n_wn} searched realisations" if not n_wn
+                else f", {adv['k'] - n_wn} searched and {n_wn} constructed (worst_noise) realisations")
     details = [text,
                f"{s['samples']} random samples (seed {s['seed']}, controller {s['controller']}, structure "
                f"{s['structure']}){searched}; "
