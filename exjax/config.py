@@ -341,7 +341,7 @@ premises but 100-300 times the realised |eta| (docs/estimator.md); kept to compa
 TWO_RATE_CORNER = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_margin=3.0,
                        observer_vel_bound=0.2, soil_contact="elastic", contact_length_spread=2.0)
 """The earlier two-rate defaults (A17): the stated corner method with margin 3 and an assumed
-observer velocity-error bound; insufficient (README, docs/estimator.md), kept to show it."""
+observer velocity-error bound; insufficient (docs/findings.md, docs/estimator.md), kept to show it."""
 
 
 # Keys added after runs were saved, with the value those runs had: a saved configuration

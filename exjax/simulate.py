@@ -272,19 +272,21 @@ def tube_defined(cfg: Config) -> bool:
     return cfg.structure == "two_rate" and cfg.eta_method in ("derived", "structured") and cfg.controller != "pd"
 
 
-def apriori_tube(model: Model, cfg: Config):
+def apriori_tube(model: Model, cfg: Config, with_split: bool = False):
     """The a-priori tube of the two-rate loop under the derived Omega_eta (``exjax.tube``),
-    or None where it is not defined (single-rate, the PD baseline, the stated methods).
-    Raises ``tube.TubeDiverged`` where delta_a's bound has no fixed point."""
+    or None where it is not defined (single-rate, the PD baseline, the stated methods);
+    with_split: (tube, ``tube.split``: its parts at each joint's peak). Raises
+    ``tube.TubeDiverged`` where delta_a's bound has no fixed point."""
     if not tube_defined(cfg):
         return None
     g = model.ctrl.gains
     _, _, b_s = ctl.design_model(g.kp, g.kv, cfg.ts, True)
     eta = np.maximum(-np.asarray(model.bounds.eta_lo), np.asarray(model.bounds.eta_hi))
-    return tube_mod.compute(cfg, model.ref.q, model.ref.qd, model.ref.qdd, np.asarray(model.bounds.mismatch_bound), eta,
-                            np.asarray(model.bounds.eps0), *(np.asarray(a) for a in (g.kp, g.kv, g.r)),
-                            np.asarray(model.est.phi), np.asarray(model.est.gam), np.asarray(b_s),
-                            np.asarray(ctl.p_blocks(g)))
+    plan = (model.ref.q, model.ref.qd, model.ref.qdd, np.asarray(model.bounds.mismatch_bound), eta,
+            np.asarray(model.bounds.eps0), np.asarray(g.kp), np.asarray(g.kv))
+    tb = tube_mod.compute(cfg, *plan, np.asarray(g.r), np.asarray(model.est.phi), np.asarray(model.est.gam),
+                          np.asarray(b_s), np.asarray(ctl.p_blocks(g)))
+    return (tb, tube_mod.split(cfg, tb, *plan)) if with_split else tb
 
 
 @functools.partial(jax.jit, static_argnums=(0, 1))

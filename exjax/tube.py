@@ -219,3 +219,50 @@ def compute(cfg, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv, r, phi, gam, b_s, p
             return Tube(e=bounds[:, :, 0], edot=bounds[:, :, 1], da=da, set_box=box, iterations=it)
         da = np.maximum(da_n, da * 1.0001)
     raise TubeDiverged(f"the a-priori tube did not settle in {max_iter} passes (delta_a's bound keeps growing)")
+
+
+def split(cfg, tb: Tube, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv) -> list:
+    """Where the tube's width comes from: per joint, at the instant of its largest |e|, each
+    of the two bounds ``compute`` takes the smaller of, split into its inputs' parts. Both
+    bounds are sums of non-negative terms, one per input, so the parts add up to the bound
+    exactly. Arguments as ``compute``'s; tb its result. Also the l1 gains per unit input,
+    times Kp: the recursion's from m (the inner observer's lag amplifies it) and the design
+    model's from eta (critically damped at the defaults: its impulse response is >= 0, so a
+    constant eta at its bound attains the gain, 1/Kp)."""
+    n, ns = cfg.n_steps, cfg.n_sub
+    s_len, dt = n * ns, cfg.ts / ns
+    noise = np.full(3, np.deg2rad(cfg.noise_deg))
+    x0_box = np.tile([np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)], (3, 1))
+    q, qd, qdd = (np.asarray(a, float) for a in (q, qd, qdd))
+    d_sub = np.stack([q[1:] - q[:-1] - dt * qd[:-1] - dt**2 / 2 * qdd[:-1],
+                      qd[1:] - qd[:-1] - dt * qdd[:-1]], axis=-1)[:s_len]
+    m_sub, eta_sub, da_sub = (np.repeat(np.asarray(a, float), ns, axis=0) for a in (m_per, eta_per, tb.da))
+    eps_p0, zero = np.asarray(eps_p0, float), np.zeros_like(m_sub)
+
+    def rec(noise_=0 * noise, d_=0 * d_sub, x0_=0 * x0_box, e0_=0 * eps_p0, m_=zero, da_=zero):
+        taps = loop_taps(kp, kv, cfg.observer_alpha, cfg.observer_beta, dt, s_len, noise_, d_, x0_, e0_)
+        return loop_bounds(taps, m_, da_)[:, :, 0], taps
+
+    lumped = [lumped_taps(kp[j], kv[j], dt) for j in range(3)]
+
+    def design(x0_=0 * x0_box, u=zero):
+        return lumped_bounds([t[0] for t in lumped], [t[1] for t in lumped], x0_, u)[:, :, 0]
+
+    rec_parts = {"initial set and observer start": rec(x0_=x0_box, e0_=eps_p0)[0], "noise": rec(noise_=noise)[0],
+                 "plan's remainder": rec(d_=d_sub)[0], "mismatch M": rec(m_=m_sub)[0], "delta_a": rec(da_=da_sub)[0]}
+    des_parts = {"initial set": design(x0_=x0_box), "Omega_eta": design(u=eta_sub), "delta_a": design(u=da_sub)}
+    _, taps = rec()
+    out = []
+    for j in range(3):
+        i = int(np.argmax(tb.e[:, j]))
+        k = min(i // ns, n - 1)
+        r = {name: float(v[i, j]) for name, v in rec_parts.items()}
+        d = {name: float(v[i, j]) for name, v in des_parts.items()}
+        out.append(dict(t_peak_s=i * dt, tube_e=float(tb.e[i, j]), recursion=r, recursion_total=sum(r.values()),
+                        design=d, design_total=sum(d.values()),
+                        active="design model (8)" if sum(d.values()) <= sum(r.values()) else "exact recursion",
+                        m_bound=float(np.asarray(m_per)[k, j]), eta_halfwidth=float(np.asarray(eta_per)[k, j]),
+                        eta_halfwidth_max=float(np.asarray(eta_per)[:, j].max()),
+                        gain_m_to_e_x_kp=float(taps.g_u[j][:, 0].sum() * kp[j]),
+                        gain_eta_to_e_x_kp=float(lumped[j][0][:, 0].sum() * kp[j])))
+    return out

@@ -88,7 +88,7 @@ def validate(model, cfg, gains, n, seed, chunk=500, adversarial=0, budget=1000.0
 
 def main(argv=None):
     ap = Parser(prog="python -m studies.tune", description=__doc__.splitlines()[0]
-                + " The defaults take about 7 minutes on a 2-core CPU (README).")
+                + " The defaults take about 7 minutes on a 2-core CPU (docs/findings.md, Tuning).")
     ap.add_argument("--train-samples", type=positive_int, default=16, help="samples in the training batch")
     ap.add_argument("--iters", type=positive_int, default=60, help="optimiser iterations")
     ap.add_argument("--seed", type=int, default=0, help="seed of the training samples (validation: seed + 1000)")

@@ -47,7 +47,7 @@ import jax  # noqa: E402
 def parse(argv):
     ap = Parser(prog="python -m studies.worst_case", description=__doc__.splitlines()[0],
                 epilog="Run time here at the defaults (two-rate, N = 10000): about 2 minutes; with "
-                       "--config configs/literal.toml about 30 s (README, Timings).")
+                       "--config configs/literal.toml about 30 s (docs/findings.md, Timings).")
     ap.add_argument("--samples", type=positive_int, default=10000, help="number of Monte-Carlo samples N")
     ap.add_argument("--seed", type=int, default=0, help="sample i is a function of (seed, i) alone")
     ap.add_argument("--controller", choices=("paper", "ctc", "pd"), default=None,
@@ -58,7 +58,7 @@ def parse(argv):
                          "(= configs/two_rate.toml)")
     add_out_options(ap, "worst_case")
     ap.add_argument("--chunk", type=positive_int, default=250,
-                    help="samples per compiled batch (250: fastest here of 100-4000, measured; README)")
+                    help="samples per compiled batch (250: fastest here of 100-4000, measured; docs/findings.md)")
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64",
                     help="floating-point type of the whole loop")
     ap.add_argument("--gains", type=pathlib.Path, default=None,

@@ -68,7 +68,7 @@ def with_replace(obj, **kw):
 @pytest.fixture(scope="module", autouse=True)
 def _free_compiled_programs():
     """Drop every module's compiled XLA programs when it is done: the suite's peak memory is
-    then one module's programs, not all of them (README: under 2 GiB)."""
+    then one module's programs, not all of them (docs/findings.md: under 2 GiB)."""
     yield
     import gc
 

@@ -166,7 +166,7 @@ def test_gradient_attains_the_observer_l1_bound_and_beats_random():
 
 @pytest.mark.slow
 def test_saved_boundary_realisation_stays_within_round_off():
-    """A finding of the adversarial search (README): on configs/two_rate.toml the gradient
+    """A finding of the adversarial search (docs/findings.md): on configs/two_rate.toml the gradient
     drove the containment margin to -8.2e-13 at t = 0 (boom), with the angle noise at
     exactly its bound and the initial error at its edge: the true state sits on the
     boundary of the strip and the initial set, which are exact, and round-off puts it a

@@ -352,3 +352,39 @@ def test_period_omega_eta_from_the_commanded_accel(arm):
     for j in (0, 2):
         ref = sets.segment_integral_supports(tmpl, b_s[j], 0.1, float(got.lo[j]), float(got.hi[j]))
         np.testing.assert_allclose(np.asarray(got.w_support)[j], np.asarray(ref), rtol=1e-12)
+
+
+def test_tube_split_adds_up_and_its_design_step_is_attained(two_rate_diag, capsys):
+    """tube.split: at each joint's peak the parts of both bounds add up to the bound, the
+    smaller of the two is the tube itself, and the design model's l1 gain from eta is 1/Kp
+    to the quadrature's inflation, which a constant eta attains (e -> eta / Kp at rest);
+    an underdamped joint's gain exceeds 1/Kp (its response changes sign), so the check can
+    tell. The study's bad input is a one-line error (status 2) before any build."""
+    import scipy.linalg
+
+    from studies import tube_budget
+    from studies._cli import run_cli
+
+    cfg, model, _ = two_rate_diag
+    tb, rows = sim.apriori_tube(model, cfg, with_split=True)
+    for j, r in enumerate(rows):
+        i = int(round(r["t_peak_s"] / (cfg.ts / cfg.n_sub)))
+        assert r["tube_e"] == tb.e[i, j] == tb.e[:, j].max()
+        for kind in ("recursion", "design"):
+            np.testing.assert_allclose(sum(r[kind].values()), r[kind + "_total"], rtol=1e-12)
+            assert all(v >= 0 for v in r[kind].values())
+        np.testing.assert_allclose(min(r["recursion_total"], r["design_total"]), r["tube_e"], rtol=1e-9)
+        np.testing.assert_allclose(r["gain_eta_to_e_x_kp"], 1.0, rtol=1.1e-3)
+        assert r["gain_eta_to_e_x_kp"] >= 1.0
+    for kp, kv, more in ((900.0, 60.0, False), (900.0, 12.0, True)):
+        h, _ = tube.lumped_taps(kp, kv, 1e-3)
+        a = np.array([[0.0, 1.0], [-kp, -kv]])
+        steady = -np.linalg.solve(a, np.array([0.0, 1.0]))[0]  # e at rest under a unit constant eta
+        reached = (scipy.linalg.expm(a * 4.0) - np.eye(2)) @ np.linalg.solve(a, np.array([0.0, 1.0]))
+        np.testing.assert_allclose([steady, reached[0]], 1 / kp, rtol=1e-6)
+        assert (h[:, 0].sum() * kp > 1.2) == more and h[:, 0].sum() * kp >= 1.0
+    for bad in (["--run", "/nonexistent"], ["--config", "/nonexistent.toml"], ["--config", "configs/literal.toml"],
+                ["--no-such-option"], ["--run", "x", "--config", "y"]):
+        assert run_cli(tube_budget.main, bad) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "Traceback" not in err[0], err
