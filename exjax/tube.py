@@ -266,3 +266,13 @@ def split(cfg, tb: Tube, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv) -> list:
                         gain_m_to_e_x_kp=float(taps.g_u[j][:, 0].sum() * kp[j]),
                         gain_eta_to_e_x_kp=float(lumped[j][0][:, 0].sum() * kp[j])))
     return out
+
+
+def apriori_factors(tube_max, halfwidth_max, kp, apriori_ratio, eta_ratio_peak) -> dict:
+    """The a-priori ratio as three exact factors (``studies.tube_budget``): the tube's peak over
+    Omega_eta's largest half-width / Kp (what the tube's own step adds; 1.001 where the design
+    model's bound is the smaller and critically damped), Omega_eta's peak ratio, and the largest
+    |eta| found over Kp x the worst |e| found (the realised eta's peak not sustained)."""
+    step = tube_max * kp / halfwidth_max
+    return dict(tube_step=step, eta_halfwidth_ratio_peak=eta_ratio_peak,
+                realised_eta_over_kp_e=apriori_ratio / (step * eta_ratio_peak))

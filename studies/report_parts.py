@@ -57,6 +57,20 @@ def objectives_table(s):
     return text + table(rows, head)
 
 
+def _factors_text(t) -> str:
+    """The a-priori ratio's three exact factors (summary ``tightness.apriori_ratio_factors``)."""
+    f = t.get("apriori_ratio_factors")
+    if not f:
+        return ""
+    parts = "; ".join(f"{j} {t['apriori_ratio'][j]:.3g} = {f[j]['tube_step']:.4f} x {f[j]['eta_halfwidth_ratio_peak']:.3g}"
+                      f" x {f[j]['realised_eta_over_kp_e']:.3g}" for j in JOINTS)
+    return ("<p>Where the a-priori ratio comes from, exactly: the tube's peak over Omega_eta's largest half-width / Kp "
+            "(what the tube's own step adds) x Omega_eta's peak ratio x the largest |eta| found over Kp x the worst |e| "
+            f"found (the realised eta's peak not held long enough to make that error): {parts}. A first factor near 1 "
+            "means the tube is Omega_eta's peak over Kp; the tube is then as tight as Omega_eta and no tighter "
+            "(<code>python -m studies.tube_budget --run DIR</code> splits it into its inputs' parts).</p>")
+
+
 def apriori_section(s, st):
     from exjax.report import table
 
@@ -102,6 +116,7 @@ def apriori_section(s, st):
                "acceleration the controller commanded (A60), the widest of any sample; both the median over control "
                "steps of the half-width over the largest |eta| of any sample in that period.</p>"
                if "eta_halfwidth_ratio_sets" in t else "")
+            + _factors_text(t)
             + ("<p>The sets also take each period's 1 ms angle samples: every prediction is cut by the interval of "
                "e_dot that they and the commanded accelerations give (A61"
                + (", and by one slab in (e, e_dot) per chosen sample, A62" if s.get("config", {}).get("sample_slabs") else "")

@@ -10,6 +10,7 @@ import numpy as np
 
 from exjax import disturbance as dist
 from exjax.simulate import tube_defined as sim_tube_defined
+from exjax.tube import apriori_factors
 from studies._cli import JOINTS
 from studies.metrics import CUT_DEPTH_M, has_torque_limits, paper_metrics, torque_facts
 
@@ -165,18 +166,15 @@ def edot_ratio(halfwidth_max, edot_max):
 
 
 def tightness(arrays, model, sources="random", stepmax=None):
-    """Each bound over the worst found, per joint (MODEL.md: targets <= 3, <= 5, <= 3).
-
-    arrays: one dict of per-sample reductions, or several (random, adversarial) whose
-    finite samples are pooled; stepmax: their per-step maxima (``montecarlo.step_maxima``),
-    one dict or a list. eta_halfwidth_ratio: median over control steps of Omega_eta's
-    half-width over the largest |eta| of any sample in that period (and its peak version:
-    largest half-width over largest |eta|); edot_halfwidth_ratio: median over control
-    steps of the largest e_dot half-width of any sample's Omega_r over the largest true
-    |e_dot| of any sample at that step; apriori_ratio: the a-priori tube's largest |e|
-    bound over the largest |e| at any substep. None where no tube exists. eta_halfwidth_ratio_sets
-    (since session 17): the same for the estimator's Omega_eta per period (A60, A63), any sample's largest.
-    """
+    """Each bound over the worst found, per joint (MODEL.md: targets <= 3, <= 5, <= 3). arrays: one
+    dict of per-sample reductions, or several (random, adversarial) whose finite samples are pooled;
+    stepmax: their per-step maxima (``montecarlo.step_maxima``), one dict or a list.
+    eta_halfwidth_ratio: median over control steps of Omega_eta's half-width over the largest |eta|
+    of any sample in that period (_peak: largest half-width over largest |eta|); _sets (since
+    session 17): the same for the estimator's Omega_eta per period (A60, A63), any sample's largest;
+    edot_halfwidth_ratio: median over control steps of the largest e_dot half-width of any sample's
+    Omega_r over the largest true |e_dot| at that step; apriori_ratio: the tube's largest |e| bound
+    over the largest |e| at any substep (None without a tube), and its three exact factors."""
     parts = arrays if isinstance(arrays, (list, tuple)) else [arrays]
     ok = [p["finite"].astype(bool) for p in parts]
     from exjax.montecarlo import STEP_KEYS, step_maxima
@@ -190,9 +188,7 @@ def tightness(arrays, model, sources="random", stepmax=None):
     with np.errstate(divide="ignore", invalid="ignore"):
         eta_step = hw / cat["step_eta"].max(axis=0)
         sets_step = np.max(sets_hw, axis=0) / cat["step_eta"].max(axis=0) if len(sets_hw) == len(sm) else None
-    tube = np.asarray(model.bounds.tube_e)
-    has_tube = _has_tube(model)
-    worst_e = cat["peak_e_sub"].max(axis=0)
+    tube, has_tube, worst_e = np.asarray(model.bounds.tube_e), _has_tube(model), cat["peak_e_sub"].max(axis=0)
     out = dict(sources=sources, samples=int(sum(o.sum() for o in ok)),
                eta_halfwidth_ratio={}, eta_halfwidth_ratio_peak={}, edot_halfwidth_ratio={}, apriori_ratio={},
                targets=dict(eta_halfwidth_ratio=3, edot_halfwidth_ratio=5, apriori_ratio=3))
@@ -200,6 +196,9 @@ def tightness(arrays, model, sources="random", stepmax=None):
         out["eta_halfwidth_ratio"][j] = float(np.nanmedian(eta_step[:, i]))
         out["eta_halfwidth_ratio_peak"][j] = float(hw[:, i].max() / cat["step_eta"][:, :, i].max())
         out["apriori_ratio"][j] = float(tube[:, i].max() / worst_e[i]) if has_tube else None
+    if has_tube:  # the a-priori ratio's three exact factors (studies.tube_budget)
+        out["apriori_ratio_factors"] = {j: apriori_factors(float(tube[:, i].max()), float(hw[:, i].max()), float(
+            model.ctrl.gains.kp[i]), out["apriori_ratio"][j], out["eta_halfwidth_ratio_peak"][j]) for i, j in enumerate(JOINTS)}
     out["edot_halfwidth_ratio"] = edot_ratio(cat["step_edot_halfwidth"].max(axis=0), cat["step_edot"].max(axis=0))
     if sets_step is not None:  # the estimator's Omega_eta per period (A60): the largest of any sample at the step
         out["eta_halfwidth_ratio_sets"] = {j: float(np.nanmedian(sets_step[:, i])) for i, j in enumerate(JOINTS)}

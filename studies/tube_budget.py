@@ -46,13 +46,11 @@ def budget(cfg, model) -> dict:
 def factors(rows: dict, tightness: dict) -> dict:
     """{joint: the three factors of the a-priori ratio} (module docstring) from a run's
     summary ``tightness``; their product is the ratio itself."""
-    out = {}
-    for j, r in rows.items():
-        step = r["tube_e"] * r["kp"] / r["eta_halfwidth_max"]
-        ratio, peak = tightness["apriori_ratio"][j], tightness["eta_halfwidth_ratio_peak"][j]
-        out[j] = dict(tube_step=step, eta_halfwidth_ratio_peak=peak, realised_eta_over_kp_e=ratio / (step * peak),
-                      apriori_ratio=ratio)
-    return out
+    from exjax.tube import apriori_factors
+
+    return {j: dict(**apriori_factors(r["tube_e"], r["eta_halfwidth_max"], r["kp"], tightness["apriori_ratio"][j],
+                                      tightness["eta_halfwidth_ratio_peak"][j]), apriori_ratio=tightness["apriori_ratio"][j])
+            for j, r in rows.items()}
 
 
 def table(rows: dict, fac: dict | None) -> str:

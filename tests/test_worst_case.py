@@ -359,7 +359,7 @@ def test_config_hash_keeps_older_runs_resumable():
 
 
 @pytest.mark.parametrize("study", ["worst_case", "falsify", "falsify_report", "tune", "nominal", "reproduce_paper",
-                                   "ingredients", "tightness", "report", "screenshots", "merge", "tail_check",
+                                   "ingredients", "tightness", "report", "screenshots", "merge", "tail_check", "tube_budget",
                                    "zigzag", "zigzag_report"])
 def test_every_study_has_help_with_defaults(study, capsys):
     """--help names the study as it is run, shows every option's default, and states the
