@@ -228,7 +228,7 @@ def split(cfg, tb: Tube, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv) -> list:
     exactly. Arguments as ``compute``'s; tb its result. Also the l1 gains per unit input,
     times Kp: the recursion's from m (the inner observer's lag amplifies it) and the design
     model's from eta (critically damped at the defaults: its impulse response is >= 0, so a
-    constant eta at its bound attains the gain, 1/Kp)."""
+    constant eta at its bound attains the gain, 1/Kp; 1.001/Kp by the quadrature's inflation)."""
     n, ns = cfg.n_steps, cfg.n_sub
     s_len, dt = n * ns, cfg.ts / ns
     noise = np.full(3, np.deg2rad(cfg.noise_deg))
@@ -255,7 +255,7 @@ def split(cfg, tb: Tube, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv) -> list:
     out = []
     for j in range(3):
         i = int(np.argmax(tb.e[:, j]))
-        k = min(i // ns, n - 1)
+        k = min(max(i - 1, 0) // ns, n - 1)  # the period of the substep that reaches instant i
         r = {name: float(v[i, j]) for name, v in rec_parts.items()}
         d = {name: float(v[i, j]) for name, v in des_parts.items()}
         out.append(dict(t_peak_s=i * dt, tube_e=float(tb.e[i, j]), recursion=r, recursion_total=sum(r.values()),
@@ -270,8 +270,8 @@ def split(cfg, tb: Tube, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv) -> list:
 
 def apriori_factors(tube_max, halfwidth_max, kp, apriori_ratio, eta_ratio_peak) -> dict:
     """The a-priori ratio as three exact factors (``studies.tube_budget``): the tube's peak over
-    Omega_eta's largest half-width / Kp (what the tube's own step adds; 1.001 where the design
-    model's bound is the smaller and critically damped), Omega_eta's peak ratio, and the largest
+    Omega_eta's largest half-width / Kp (what the tube's own step adds: 1.001 and delta_a's share
+    where the design model's bound is the smaller and critically damped), Omega_eta's peak ratio, and the largest
     |eta| found over Kp x the worst |e| found (the realised eta's peak not sustained)."""
     step = tube_max * kp / halfwidth_max
     return dict(tube_step=step, eta_halfwidth_ratio_peak=eta_ratio_peak,

@@ -67,8 +67,9 @@ def _factors_text(t) -> str:
     return ("<p>Where the a-priori ratio comes from, exactly: the tube's peak over Omega_eta's largest half-width / Kp "
             "(what the tube's own step adds) x Omega_eta's peak ratio x the largest |eta| found over Kp x the worst |e| "
             f"found (the realised eta's peak not held long enough to make that error): {parts}. A first factor near 1 "
-            "means the tube is Omega_eta's peak over Kp; the tube is then as tight as Omega_eta and no tighter "
-            "(<code>python -m studies.tube_budget --run DIR</code> splits it into its inputs' parts).</p>")
+            "means the tube is Omega_eta's peak over Kp: it tightens only with Omega_eta's peak, or with an Omega_eta "
+            "shaped in time like the samples' envelope (<code>python -m studies.tube_budget --run DIR</code> splits "
+            "the tube into its inputs' parts; docs/estimator.md, the a-priori tube).</p>")
 
 
 def apriori_section(s, st):

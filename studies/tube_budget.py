@@ -93,10 +93,15 @@ def main(argv=None):
             raise CliError(f"{args.run}: no summary.json (not a worst_case output folder)")
         try:
             summary = json.loads(f.read_text())
-            d = summary["config"]
-            summary["tightness"]["apriori_ratio"]["bucket"], summary["tightness"]["eta_halfwidth_ratio_peak"]["bucket"]
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as e:
-            raise CliError(f"{f}: not a worst_case summary with an a-priori ratio ({e!r})") from None
+            d, t = summary["config"], summary["tightness"]
+            if not isinstance(d, dict):
+                raise TypeError("its config is not a table")
+            for key in ("apriori_ratio", "eta_halfwidth_ratio_peak"):
+                if not all(isinstance(t[key][j], (int, float)) for j in JOINTS):
+                    raise TypeError(f"tightness.{key} is not a number for every joint (a run with no tube?)")
+            float(summary["tracking_bound_apriori_deg"]["bucket"])
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, AttributeError) as e:
+            raise CliError(f"{f}: not a worst_case summary with an a-priori ratio ({e})") from None
         from exjax.config import from_dict
 
         try:
@@ -120,9 +125,12 @@ def main(argv=None):
     for j, r in zip(JOINTS, rows.values()):
         r["kp"] = float(model.ctrl.gains.kp[JOINTS.index(j)])
     fac = None
-    if summary is not None:
-        if summary["tightness"]["apriori_ratio"].get("bucket") is None:
-            raise CliError(f"{args.run}: the run has no a-priori ratio (no tube)")
+    if summary is not None:  # the factors need this code's tube to be the run's
+        saved = [summary["tracking_bound_apriori_deg"][j] for j in JOINTS]
+        built = [rows[j]["tube_e"] * 180 / 3.141592653589793 for j in JOINTS]
+        if any(abs(a - b) > 1e-6 * abs(a) for a, b in zip(saved, built)):
+            raise CliError(f"{args.run}: this code's a-priori tube ({' / '.join(f'{b:.4g}' for b in built)} deg) is not "
+                           f"the run's ({' / '.join(f'{a:.4g}' for a in saved)}): the run was made with other code")
         fac = factors(rows, summary["tightness"])
     print(table(rows, fac))
     if args.out is not None:

@@ -354,12 +354,15 @@ def test_period_omega_eta_from_the_commanded_accel(arm):
         np.testing.assert_allclose(np.asarray(got.w_support)[j], np.asarray(ref), rtol=1e-12)
 
 
-def test_tube_split_adds_up_and_its_design_step_is_attained(two_rate_diag, capsys):
-    """tube.split: at each joint's peak the parts of both bounds add up to the bound, the
-    smaller of the two is the tube itself, and the design model's l1 gain from eta is 1/Kp
-    to the quadrature's inflation, which a constant eta attains (e -> eta / Kp at rest);
-    an underdamped joint's gain exceeds 1/Kp (its response changes sign), so the check can
-    tell. The study's bad input is a one-line error (status 2) before any build."""
+def test_tube_split_adds_up_and_its_design_step_is_attained(two_rate_diag, capsys, monkeypatch, tmp_path):
+    """tube.split: at each joint's peak the recursion's parts, each computed alone, add up to
+    the recursion's bound computed with every input at once (the bound is linear in them),
+    the smaller of the two bounds is the tube itself, and the design model's l1 gain from eta
+    is 1/Kp to the quadrature's inflation, which a constant eta attains (e -> eta / Kp at
+    rest); an underdamped joint's gain exceeds 1/Kp (its response changes sign), so the check
+    can tell. The study's bad input is a one-line error (status 2) before any model is built."""
+    import pathlib
+
     import scipy.linalg
 
     from studies import tube_budget
@@ -367,24 +370,43 @@ def test_tube_split_adds_up_and_its_design_step_is_attained(two_rate_diag, capsy
 
     cfg, model, _ = two_rate_diag
     tb, rows = sim.apriori_tube(model, cfg, with_split=True)
+    ns, dt = cfg.n_sub, cfg.ts / cfg.n_sub
+    s_len = cfg.n_steps * ns
+    q, qd, qdd = (np.asarray(a) for a in (model.ref.q, model.ref.qd, model.ref.qdd))
+    d_sub = np.stack([q[1:] - q[:-1] - dt * qd[:-1] - dt**2 / 2 * qdd[:-1], qd[1:] - qd[:-1] - dt * qdd[:-1]], -1)[:s_len]
+    x0 = np.tile(np.deg2rad([cfg.init_e_deg, cfg.init_edot_deg]), (3, 1))
+    g = model.ctrl.gains
+    taps = tube.loop_taps(np.asarray(g.kp), np.asarray(g.kv), cfg.observer_alpha, cfg.observer_beta, dt, s_len,
+                          np.full(3, np.deg2rad(cfg.noise_deg)), d_sub, x0, np.asarray(model.bounds.eps0))
+    whole = tube.loop_bounds(taps, np.repeat(np.asarray(model.bounds.mismatch_bound), ns, 0), np.repeat(tb.da, ns, 0))
     for j, r in enumerate(rows):
-        i = int(round(r["t_peak_s"] / (cfg.ts / cfg.n_sub)))
-        assert r["tube_e"] == tb.e[i, j] == tb.e[:, j].max()
-        for kind in ("recursion", "design"):
-            np.testing.assert_allclose(sum(r[kind].values()), r[kind + "_total"], rtol=1e-12)
-            assert all(v >= 0 for v in r[kind].values())
-        np.testing.assert_allclose(min(r["recursion_total"], r["design_total"]), r["tube_e"], rtol=1e-9)
+        i = int(round(r["t_peak_s"] / dt))
+        assert tb.e[i, j] == tb.e[:, j].max()
+        np.testing.assert_allclose(r["recursion_total"], whole[i, j, 0], rtol=1e-9)
+        assert all(v >= 0 for v in (*r["recursion"].values(), *r["design"].values()))
+        np.testing.assert_allclose(min(r["recursion_total"], r["design_total"]), tb.e[i, j], rtol=1e-9)
         np.testing.assert_allclose(r["gain_eta_to_e_x_kp"], 1.0, rtol=1.1e-3)
         assert r["gain_eta_to_e_x_kp"] >= 1.0
     for kp, kv, more in ((900.0, 60.0, False), (900.0, 12.0, True)):
         h, _ = tube.lumped_taps(kp, kv, 1e-3)
         a = np.array([[0.0, 1.0], [-kp, -kv]])
-        steady = -np.linalg.solve(a, np.array([0.0, 1.0]))[0]  # e at rest under a unit constant eta
         reached = (scipy.linalg.expm(a * 4.0) - np.eye(2)) @ np.linalg.solve(a, np.array([0.0, 1.0]))
-        np.testing.assert_allclose([steady, reached[0]], 1 / kp, rtol=1e-6)
+        np.testing.assert_allclose(reached[0], 1 / kp, rtol=1e-6)  # a constant unit eta from rest: e -> 1/Kp
         assert (h[:, 0].sum() * kp > 1.2) == more and h[:, 0].sum() * kp >= 1.0
-    for bad in (["--run", "/nonexistent"], ["--config", "/nonexistent.toml"], ["--config", "configs/literal.toml"],
-                ["--no-such-option"], ["--run", "x", "--config", "y"]):
+
+    def no_build(*_a, **_k):
+        raise AssertionError("the model was built before the input was checked")
+
+    monkeypatch.setattr(sim, "build_model", no_build)
+    literal = str(pathlib.Path(__file__).resolve().parents[1] / "configs" / "literal.toml")
+    (tmp_path / "summary.json").write_text('{"config": [1], "tightness": {}}')
+    (tmp_path / "n").mkdir()
+    (tmp_path / "n" / "summary.json").write_text('{"config": {}, "tracking_bound_apriori_deg": {"bucket": 1}, "tightness": '
+                                                 '{"apriori_ratio": {"boom": null}, "eta_halfwidth_ratio_peak": {}}}')
+    for bad, says in ((["--run", str(tmp_path)], "not a worst_case summary"),
+                      (["--run", str(tmp_path / "n")], "not a worst_case summary"), (["--run", "/nonexistent"], "no summary.json"), (["--config", "/nonexistent.toml"], "not found"),
+                      (["--config", literal], "no a-priori tube"), (["--no-such-option"], "unrecognized"),
+                      (["--run", "x", "--config", "y"], "not allowed")):
         assert run_cli(tube_budget.main, bad) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "Traceback" not in err[0], err
+        assert len(err) == 1 and "Traceback" not in err[0] and says in err[0], err
