@@ -318,14 +318,14 @@ FIELD_INFO = dict(
 
 
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
-                eta_margin=0.1, eta_depth_margin=0.2, payload_estimate="estimated", payload_error=1200.0,
+                eta_margin=0.1, eta_depth_margin=0.3, payload_estimate="estimated", payload_error=1200.0,
                 payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
                 observer_rate_bound_deg=(60.0, 100.0, 300.0), soil_contact="elastic",
                 contact_length_spread=2.0, rate_strip=True)
 """The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
 on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
 along the observer's path, and the structured Omega_eta (docs/estimator.md): the soil torque's
-mismatch in any direction at the envelope's depth (plan + 20 cm), the payload error
+mismatch in any direction at the envelope's depth (plan + 30 cm since session 22, A64; 20 cm before), the payload error
 (at most 1200 kg, A56, and the bucket's capacity, A55; |D^-1| over payloads up to the smaller of the
 capacity and 6x the plan's) under |a| <= accel_bound, the rigid-body and friction terms at the stated
 observer error, margin 0.1, plus the observer's part; every premise checked at every

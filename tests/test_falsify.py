@@ -192,6 +192,46 @@ def test_saved_boundary_realisation_stays_within_round_off():
     assert fz.inside(mid, half, s)
 
 
+@pytest.mark.slow
+def test_saved_depth_premise_break_is_counted_and_voids_the_claim():
+    """A finding of session 22 (docs/findings.md, docs/estimator.md): on the default, a gradient
+    search of the premise objective (8000 simulation-equivalents) found a realisation inside
+    every stated range whose cut depth (the true or the estimated state's) reached 0.551 m at
+    t = 5.4-5.5 s against the envelope's 0.540 m (plan +- 5 periods + 20 cm): a premise of the
+    structured Omega_eta broken by admissible inputs. The analyser must count it and must not
+    call the guarantee held for it; nothing else broke (containment, eta, w_k held). With the
+    margin raised to 30 cm (A64, today's default) the same realisation keeps the premise."""
+    import pathlib
+
+    from studies.adversarial import searched_masks
+
+    cfg = two_rate_config(eta_depth_margin=0.2)  # the default it was found on (session 22, before A64)
+    model = sim.build_model(cfg)
+    spec = sim.spec_of(cfg)
+    s, meta = fz.load_realisation(pathlib.Path(__file__).parent / "data" / "depth_premise_broken_two_rate.npz")
+    assert meta["objective"] == "premise" and meta["value"] > 1
+    mid, half = fz.box(cfg, model, spec)
+    assert fz.inside(mid, half, s)  # inside the soil, noise, initial-error and contact ranges
+    out, red = fz.replay(model, spec, s)
+    depth_ratio = out["depth_peak"] / np.asarray(model.bounds.depth_bound)[: out["depth_peak"].shape[0]]
+    broke = np.flatnonzero(~out["depth_in"])
+    assert broke.size and np.all(depth_ratio[broke] > 1.0) and 1.01 < depth_ratio.max() < 1.03
+    assert 5.3 < float(out["t"][broke[-1]]) < 5.6
+    assert int(red["depth_violations"]) > 0
+    # the path the adversarial verdict takes: this realisation is counted as one that broke a premise
+    import jax
+
+    counts, broken, bad = searched_masks({k: np.asarray(v)[None] for k, v in red.items()},
+                                         jax.tree_util.tree_map(lambda x: np.asarray(x)[None], s), cfg)
+    assert counts["samples_deeper_than_envelope"] == 1 and counts["samples_any_broken"] == 1
+    assert bool(broken[0]) and not bool(bad[0])
+    assert bool(np.all(out["contained"])) and bool(np.all(out["eta_in"])) and bool(np.all(out["w_in"]))
+    today = two_rate_config()
+    assert today.eta_depth_margin == 0.3
+    out, red = fz.replay(sim.build_model(today), sim.spec_of(today), s)
+    assert bool(np.all(out["depth_in"])) and int(red["depth_violations"]) == 0 and float(red["max_premise_ratio"]) < 1
+
+
 def test_cli_lists_every_objective():
     """studies.falsify names its objectives without importing JAX (fast --help): the list
     must be the library's."""

@@ -352,7 +352,8 @@ def test_config_hash_keeps_older_runs_resumable():
     saved = json.loads((pathlib.Path(__file__).parents[1] / "docs/results/wc_default_1e4_s0_s14.json").read_text())["config"]
     assert saved["soil_contact"] == "elastic" and "contact_length_spread" not in saved
     before_a52_raise = dict(observer_rate_bound_deg=(60.0, 75.0, 300.0),  # session 16 raised the stick's to 100
-                            rate_strip=False)  # and session 18 added A61
+                            rate_strip=False,  # and session 18 added A61
+                            eta_depth_margin=0.2)  # and session 22 raised the envelope's depth margin (A64)
     assert same_as_saved(saved, two_rate_config(contact_length_spread=1.0, **before_a52_raise))
     assert not same_as_saved(saved, two_rate_config(**before_a52_raise))
     assert not same_as_saved(saved, two_rate_config(contact_length_spread=1.0))
