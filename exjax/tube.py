@@ -159,6 +159,19 @@ def lumped_bounds(taps, init, x0_box, u_sub):
     return out
 
 
+def _fixed_inputs(cfg, q, qd, qdd):
+    """(noise (3,), the initial set's half-widths x0_box (3, 2), the plan's known one-substep
+    remainder d_sub (S, 3, 2)): the inputs of the exact recursion that do not depend on M or
+    delta_a (``compute`` and ``split`` share them)."""
+    ns = cfg.n_sub
+    s_len, dt = cfg.n_steps * ns, cfg.ts / ns
+    q, qd, qdd = (np.asarray(a, float) for a in (q, qd, qdd))
+    d_sub = np.stack([q[1:] - q[:-1] - dt * qd[:-1] - dt**2 / 2 * qdd[:-1],
+                      qd[1:] - qd[:-1] - dt * qdd[:-1]], axis=-1)[:s_len]
+    x0_box = np.tile([np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)], (3, 1))
+    return np.full(3, np.deg2rad(cfg.noise_deg)), x0_box, d_sub
+
+
 def compute(cfg, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv, r, phi, gam, b_s, p_blocks, max_iter: int = 50):
     """The a-priori tube (``Tube``) of the two-rate loop, host-side NumPy: at every instant
     the smaller of the exact recursion's bound (driven by M, the noise and delta_a) and the
@@ -171,11 +184,7 @@ def compute(cfg, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv, r, phi, gam, b_s, p
     """
     n, ns = cfg.n_steps, cfg.n_sub
     s_len, dt = n * ns, cfg.ts / ns
-    noise = np.full(3, np.deg2rad(cfg.noise_deg))
-    x0_box = np.tile([np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)], (3, 1))
-    q, qd, qdd = (np.asarray(a, float) for a in (q, qd, qdd))
-    d_sub = np.stack([q[1:] - q[:-1] - dt * qd[:-1] - dt**2 / 2 * qdd[:-1],
-                      qd[1:] - qd[:-1] - dt * qdd[:-1]], axis=-1)[:s_len]
+    noise, x0_box, d_sub = _fixed_inputs(cfg, q, qd, qdd)
     taps = loop_taps(kp, kv, cfg.observer_alpha, cfg.observer_beta, dt, s_len, noise, d_sub, x0_box, eps_p0)
     m_sub = np.repeat(np.asarray(m_per, float), ns, axis=0)
     eta_sub = np.repeat(np.asarray(eta_per, float), ns, axis=0)
@@ -231,11 +240,7 @@ def split(cfg, tb: Tube, q, qd, qdd, m_per, eta_per, eps_p0, kp, kv) -> list:
     constant eta at its bound attains the gain, 1/Kp; 1.001/Kp by the quadrature's inflation)."""
     n, ns = cfg.n_steps, cfg.n_sub
     s_len, dt = n * ns, cfg.ts / ns
-    noise = np.full(3, np.deg2rad(cfg.noise_deg))
-    x0_box = np.tile([np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)], (3, 1))
-    q, qd, qdd = (np.asarray(a, float) for a in (q, qd, qdd))
-    d_sub = np.stack([q[1:] - q[:-1] - dt * qd[:-1] - dt**2 / 2 * qdd[:-1],
-                      qd[1:] - qd[:-1] - dt * qdd[:-1]], axis=-1)[:s_len]
+    noise, x0_box, d_sub = _fixed_inputs(cfg, q, qd, qdd)
     m_sub, eta_sub, da_sub = (np.repeat(np.asarray(a, float), ns, axis=0) for a in (m_per, eta_per, tb.da))
     eps_p0, zero = np.asarray(eps_p0, float), np.zeros_like(m_sub)
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import pathlib
 import sys
 
@@ -54,7 +55,7 @@ def factors(rows: dict, tightness: dict) -> dict:
 
 
 def table(rows: dict, fac: dict | None) -> str:
-    deg = 180 / 3.141592653589793
+    deg = math.degrees(1.0)
     lines = ["a-priori tube at each joint's peak [deg]  (boom / stick / bucket)"]
     lines.append("  peak at t [s]: " + " / ".join(f"{rows[j]['t_peak_s']:.3f}" for j in JOINTS))
     lines.append("  tube: " + " / ".join(f"{rows[j]['tube_e'] * deg:.3g}" for j in JOINTS)
@@ -127,7 +128,7 @@ def main(argv=None):
     fac = None
     if summary is not None:  # the factors need this code's tube to be the run's
         saved = [summary["tracking_bound_apriori_deg"][j] for j in JOINTS]
-        built = [rows[j]["tube_e"] * 180 / 3.141592653589793 for j in JOINTS]
+        built = [math.degrees(rows[j]["tube_e"]) for j in JOINTS]
         if any(abs(a - b) > 1e-6 * abs(a) for a, b in zip(saved, built)):
             raise CliError(f"{args.run}: this code's a-priori tube ({' / '.join(f'{b:.4g}' for b in built)} deg) is not "
                            f"the run's ({' / '.join(f'{a:.4g}' for a in saved)}): the run was made with other code")
