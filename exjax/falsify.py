@@ -37,6 +37,7 @@ import numpy as np
 from exjax import montecarlo as mc
 from exjax import simulate as sim
 from exjax.config import Config
+from exjax.records import PREMISES
 
 
 def smooth_max(x, t):
@@ -110,6 +111,19 @@ OBJECTIVES = {
     "edot_profile": Objective("edot_profile", "mean log rad/s", "max", lambda r: r["mean_log_edot"],
                               lambda o: jnp.mean(jnp.log(jnp.abs(o.e_dot[1:]) + 1e-4))),
 }
+
+
+def _premise(i, name):
+    """One stated premise alone (records.PREMISES[i]): its largest realised value over its
+    bound; above 1 it broke. "premise" attacks their max, whose gradient follows whichever
+    premise is nearest its bound, so the others are searched apart."""
+    return Objective(name, "ratio", "max", lambda r: r["max_premise_ratios"][..., i],
+                     lambda o: smooth_max(o.premise_ratios[:, i], 0.005),
+                     lambda r: r["max_premise_ratios"][..., i] > 1.0 + 1e-9)
+
+
+# every premise but the payload error's, which "payload" searches
+OBJECTIVES.update({f"premise_{n}": _premise(i, f"premise_{n}") for i, n in enumerate(PREMISES) if n != "payload_error"})
 TRACKING = ("boom", "stick", "bucket", "digging")
 METHODS = ("gradient", "cmaes", "random")
 

@@ -34,7 +34,7 @@ from exjax import sets
 from exjax import soil as soil_mod
 from exjax.config import Controller, PayloadEstimate, SoilFeedforward
 from exjax.params import replace
-from exjax.records import Command, Measurement, Step, Substeps, as_arrays  # noqa: F401  (re-exported)
+from exjax.records import PREMISES, Command, Measurement, Step, Substeps, as_arrays  # noqa: F401  (re-exported)
 
 ROUND_OUT = 1e-12  # [rad, rad/s] outward rounding of the exact sets (initial set, measurement strip)
 
@@ -274,6 +274,11 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
     tip_des = kin.tip_position(model.arm_nom, model.ref.q[i0])
     finite = jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.qd)) & jnp.all(jnp.abs(y1.q) < 1e3)
     mis_peak = jnp.max(jnp.abs(s.mismatch), 0)
+    # each stated premise's largest realised value over its bound, in PREMISES' order
+    prem_ratios = jnp.stack([jnp.max(prem_peak[0] / b.premise_scale[0]), jnp.max(prem_peak[1] / b.premise_scale[1]),
+                             prem_peak[2, 0] / b.payload_error[k], prem_peak[3, 0] / b.depth_bound[k],
+                             jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound), jnp.max(mis_peak / dis.mismatch),
+                             y1.payload / b.payload_cap])
     cut = jax.lax.dynamic_slice_in_dim(model.ref.in_cut, i0, spec.n_sub)
     # the contour error (kin.contour_error) over the period's substeps at once
     normals = jax.lax.dynamic_slice_in_dim(model.ref.tip_normal, i0, spec.n_sub)
@@ -305,10 +310,7 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
         # the largest realised value over its stated premise (above 1: the premise broke). Not the
         # contact's |shear| (contact_in checks it): it sits at 1 in steady cutting by the contact's
         # construction (A58), and in this max it hid every other premise from the premise search
-        premise_ratio=jnp.max(jnp.stack([
-            jnp.max(prem_peak[:2] / b.premise_scale), prem_peak[2, 0] / b.payload_error[k],
-            prem_peak[3, 0] / b.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound),
-            jnp.max(mis_peak / dis.mismatch), y1.payload / b.payload_cap])),
+        premise_ratio=jnp.max(prem_ratios), premise_ratios=prem_ratios,
         da_in=~(jnp.abs(da) > b.da_bound[k] * (1 + 1e-9)),
         observer_ratio=b.free_space[k] * jnp.max(jnp.abs(s.eta - s.mismatch), 0) / b.observer_noise_bound,
         # Omega_eta and the tube cover saturation up to the stated excess (0: none)

@@ -106,6 +106,7 @@ def reduce_rollout(out):
         contact_violations=jnp.sum(~out.contact_in, axis=-1),  # periods with the cutting force above k_c b h
         max_depth=jnp.max(out.depth_peak, axis=-1),  # [m]
         max_premise_ratio=jnp.max(out.premise_ratio, axis=-1),  # above 1: a stated premise broke
+        max_premise_ratios=jnp.max(out.premise_ratios, axis=-2),  # (7,) each premise's (records.PREMISES)
         payload_cap_violations=jnp.sum(~out.payload_in, axis=-1),
         payload_error_violations=jnp.sum(out.payload_err_ratio > 1, axis=-1),  # periods past the premise (A54)
         max_payload_err_ratio=jnp.max(out.payload_err_ratio, axis=-1),

@@ -6,6 +6,11 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+PREMISES = ("observer_angle", "observer_rate", "payload_error", "depth", "accel", "mismatch", "payload_cap")
+"""The stated premises of ``Step.premise_ratios``, in order: the inner observer's angle and
+rate error, the payload error, the cut depth (the envelope's), |a|, |a - qdd| and the payload
+under the |D^-1| grid's cap; each the largest realised value over its bound."""
+
 
 class Measurement(NamedTuple):
     q_meas: jnp.ndarray  # (3,) the angle the estimator sees (the period's first noisy sample)
@@ -100,6 +105,7 @@ class Step(NamedTuple):
     contact_in: jnp.ndarray  # () the elastic contact's |shear| <= 1 at every substep (force <= k_c b h, A58)
     payload_in: jnp.ndarray  # () the payload inside the |D^-1| grid's cap
     premise_ratio: jnp.ndarray  # () the largest realised value over its stated premise (above 1: broke)
+    premise_ratios: jnp.ndarray  # (7,) each premise's ratio, in PREMISES' order (premise_ratio: their max)
     da_in: jnp.ndarray  # (3,) |delta_a| inside the bound the tube rests on
     observer_ratio: jnp.ndarray  # (3,) the observer's part over its noise-only l1 bound
     torque_in: jnp.ndarray  # (3,) no substep's command beyond limit + stated excess (Omega_eta's premise)

@@ -20,7 +20,23 @@ JOINTS = ("boom", "stick", "bucket")  # the order of every per-joint array
 # the adversarial objectives (exjax.falsify.OBJECTIVES, tested equal), named here so that
 # --help needs no JAX
 OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "payload", "observer",
-             "eta_profile", "edot_profile")
+             "eta_profile", "edot_profile", "premise_observer_angle", "premise_observer_rate", "premise_depth",
+             "premise_accel", "premise_mismatch", "premise_payload_cap")
+# each objective's line in the reports' tables (tested: one for every name)
+OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", bucket="bucket peak |e| [deg]",
+                      digging="peak tip-path error [cm]",
+                      containment="smallest containment margin (below 0: set lost the true state)",
+                      eta="largest eta over its bound (above 1: outside Omega_eta)",
+                      cost="largest realised cost over its bound (above 1: violated)",
+                      tube="largest |e| or |e_dot| over the a-priori tube after 0.1 s (above 1: violated)",
+                      premise="largest realised value over its stated premise (above 1: premise broken)",
+                      payload="largest payload error over its premise per period (above 1: premise broken)",
+                      observer="inner observer's |Kp eps0 + Kv eps1| over its noise-only bound (1-1.3 s)",
+                      eta_profile="mean over steps and joints of log(|eta| over its bound)",
+                      edot_profile="mean over steps and joints of log(true |e_dot| [rad/s])",
+                      **{f"premise_{k}": f"largest {v} over its stated premise (above 1: broken)" for k, v in dict(
+                          observer_angle="inner-observer angle error", observer_rate="inner-observer rate error",
+                          depth="cut depth", accel="|a|", mismatch="|a - qdd|", payload_cap="payload").items()})
 
 
 class Parser(argparse.ArgumentParser):

@@ -11,7 +11,7 @@ import numpy as np
 from exjax import disturbance as dist
 from exjax.simulate import tube_defined as sim_tube_defined
 from exjax.tube import apriori_factors
-from studies._cli import JOINTS
+from studies._cli import JOINTS, OBJECTIVE_TEXT  # noqa: F401  (re-exported: the reports' tables)
 from studies.metrics import CUT_DEPTH_M, has_torque_limits, paper_metrics, torque_facts
 
 
@@ -298,19 +298,6 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
     )
 
 
-OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", bucket="bucket peak |e| [deg]",
-                      digging="peak tip-path error [cm]",
-                      containment="smallest containment margin (below 0: set lost the true state)",
-                      eta="largest eta over its bound (above 1: outside Omega_eta)",
-                      cost="largest realised cost over its bound (above 1: violated)",
-                      tube="largest |e| or |e_dot| over the a-priori tube after 0.1 s (above 1: violated)",
-                      premise="largest realised value over its stated premise (above 1: premise broken)",
-                      payload="largest payload error over its premise per period (above 1: premise broken)",
-                      observer="inner observer's |Kp eps0 + Kv eps1| over its noise-only bound (1-1.3 s)",
-                      eta_profile="mean over steps and joints of log(|eta| over its bound)",
-                      edot_profile="mean over steps and joints of log(true |e_dot| [rad/s])")
-
-
 def objective_na(k, s):
     """Why an objective means nothing for this run (None where it applies)."""
     cfg = s["config"]
@@ -318,7 +305,7 @@ def objective_na(k, s):
         return "n/a (no a-priori tube)"
     if k == "observer" and cfg["structure"] != "two_rate":
         return "n/a (no inner observer)"
-    if k in ("premise", "payload") and (cfg["eta_method"] not in ("derived", "structured") or cfg["controller"] == "pd"):
+    if (k in ("premise", "payload") or k.startswith("premise_")) and (cfg["eta_method"] not in ("derived", "structured") or cfg["controller"] == "pd"):
         return f"n/a (the {cfg['eta_method']} Omega_eta states no such premises)"
     if k in ("containment", "eta", "cost", "eta_profile") and cfg["controller"] == "pd":
         return "n/a (pd: no sets)"

@@ -99,6 +99,10 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     # (the contact's |shear|, at 1 in steady cutting, sat in its max from session 14 to 17 and
     # pinned every sample's premise ratio at 1 - 5e-9), and the contact premise itself held
     assert out["premise_ratio"].max() < 0.95 and out["contact_in"].all()
+    # premise_ratio is the max of each premise's own ratio (records.PREMISES), every one of
+    # which the run exercised (above 0) without reaching its bound
+    np.testing.assert_array_equal(out["premise_ratio"], out["premise_ratios"].max(axis=-1))
+    assert np.all(out["premise_ratios"].max(axis=(0, 1)) > 0) and np.all(out["premise_ratios"] < 1)
     # the payload-error premise per period (A54): the ratio the monitor reports is the
     # realised error over that period's premise, below 1 here
     pe = np.asarray(model.bounds.payload_error)
