@@ -193,7 +193,7 @@ def test_saved_boundary_realisation_stays_within_round_off():
 
 
 @pytest.mark.slow
-def test_saved_depth_premise_break_is_counted_and_voids_the_claim():
+def test_saved_premise_breaks_are_counted_and_void_the_claim():
     """A finding of session 22 (docs/findings.md, docs/estimator.md): on the default, a gradient
     search of the premise objective (8000 simulation-equivalents) found a realisation inside
     every stated range whose cut depth (the true or the estimated state's) reached 0.551 m at
@@ -212,14 +212,19 @@ def test_saved_depth_premise_break_is_counted_and_voids_the_claim():
     assert meta["objective"] == "premise" and meta["value"] > 1
     mid, half = fz.box(cfg, model, spec)
     assert fz.inside(mid, half, s)  # inside the soil, noise, initial-error and contact ranges
-    out, red = fz.replay(model, spec, s)
+    fn = jax.jit(sim.rollout, static_argnums=2)  # one program for every replay here (the models differ in values only)
+    out, red = fz.replay(model, spec, s, fn)
     depth_ratio = out["depth_peak"] / np.asarray(model.bounds.depth_bound)[: out["depth_peak"].shape[0]]
     broke = np.flatnonzero(~out["depth_in"])
     assert broke.size and np.all(depth_ratio[broke] > 1.0) and 1.01 < depth_ratio.max() < 1.03
     assert 5.3 < float(out["t"][broke[-1]]) < 5.6
     assert int(red["depth_violations"]) > 0
+    # the per-premise ratios name the depth, and its own objective calls the run falsified
+    depth = fz.OBJECTIVES["premise_depth"]
+    np.testing.assert_allclose(float(depth.exact(red)), depth_ratio.max(), rtol=1e-12)
+    assert bool(depth.falsified(red)) and not bool(fz.OBJECTIVES["premise_accel"].falsified(red))
+    np.testing.assert_array_equal(out["premise_ratio"], out["premise_ratios"].max(axis=-1))
     # the path the adversarial verdict takes: this realisation is counted as one that broke a premise
-    import jax
 
     counts, broken, bad = searched_masks({k: np.asarray(v)[None] for k, v in red.items()},
                                          jax.tree_util.tree_map(lambda x: np.asarray(x)[None], s), cfg)
@@ -228,8 +233,29 @@ def test_saved_depth_premise_break_is_counted_and_voids_the_claim():
     assert bool(np.all(out["contained"])) and bool(np.all(out["eta_in"])) and bool(np.all(out["w_in"]))
     today = two_rate_config()
     assert today.eta_depth_margin == 0.3
-    out, red = fz.replay(sim.build_model(today), sim.spec_of(today), s)
+    model_today = sim.build_model(today)
+    out, red = fz.replay(model_today, sim.spec_of(today), s, fn)
     assert bool(np.all(out["depth_in"])) and int(red["depth_violations"]) == 0 and float(red["max_premise_ratio"]) < 1
+    # session 23 (A65): searches of single premises broke the bucket's stated |a| <= 250 rad/s^2
+    # and observer rate error <= 300 deg/s (the observer angle reached 0.997 of 5 deg); the
+    # bucket's are now 300, 360 deg/s and 6 deg. Each realisation, replayed on the bounds it was
+    # found on, breaks its premise, is counted and voids the claim; on today's it keeps them all
+    before = dict(accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
+                  observer_rate_bound_deg=(60.0, 100.0, 300.0))
+    old = two_rate_config(**before)
+    model_old = sim.build_model(old)
+    for name, premise, mask in (("accel", "premise_accel", "samples_accel_above_stated"),
+                                ("observer_rate", "premise_observer_rate", "samples_observer_error_above_stated")):
+        s, meta = fz.load_realisation(pathlib.Path(__file__).parent / "data" / f"{name}_premise_broken_two_rate.npz")
+        assert meta["objective"] == premise and meta["value"] > 1 and fz.inside(mid, half, s)
+        out, red = fz.replay(model_old, spec, s, fn)
+        assert 1.0 < float(fz.OBJECTIVES[premise].exact(red)) < 1.02 and bool(fz.OBJECTIVES[premise].falsified(red))
+        counts, broken, _ = searched_masks({k: np.asarray(v)[None] for k, v in red.items()},
+                                           jax.tree_util.tree_map(lambda x: np.asarray(x)[None], s), old)
+        assert counts[mask] == 1 and bool(broken[0])
+        assert bool(np.all(out["contained"])) and bool(np.all(out["w_in"]))  # the sets held; the claim did not
+        out, red = fz.replay(model_today, spec, s, fn)
+        assert float(red["max_premise_ratio"]) < 1 and not bool(fz.OBJECTIVES[premise].falsified(red))
 
 
 def test_cli_lists_every_objective():
