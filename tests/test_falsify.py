@@ -62,7 +62,9 @@ def test_saved_realisation_reruns_bit_for_bit(short, tmp_path):
 def test_objective_gradients_match_finite_differences(short):
     cfg, model, spec = short
     mid, half = fz.box(cfg, model, spec)
-    names = list(fz.OBJECTIVES)
+    # the single-premise objectives share one form (smooth_max of one premise_ratios column):
+    # one of them stands for the rest, which keeps the reverse-mode Jacobian's cost as it was
+    names = [k for k in fz.OBJECTIVES if not k.startswith("premise_") or k == "premise_accel"]
 
     def scores(u):
         out = sim.rollout(model, fz.from_unit(mid, half, u), spec)

@@ -353,7 +353,9 @@ def test_config_hash_keeps_older_runs_resumable():
     assert saved["soil_contact"] == "elastic" and "contact_length_spread" not in saved
     before_a52_raise = dict(observer_rate_bound_deg=(60.0, 75.0, 300.0),  # session 16 raised the stick's to 100
                             rate_strip=False,  # and session 18 added A61
-                            eta_depth_margin=0.2)  # and session 22 raised the envelope's depth margin (A64)
+                            eta_depth_margin=0.2,  # and session 22 raised the envelope's depth margin (A64)
+                            accel_bound=(60.0, 60.0, 250.0),  # and session 23 the bucket's |a| and observer bounds (A65)
+                            observer_angle_bound_deg=(1.5, 1.5, 5.0))
     assert same_as_saved(saved, two_rate_config(contact_length_spread=1.0, **before_a52_raise))
     assert not same_as_saved(saved, two_rate_config(**before_a52_raise))
     assert not same_as_saved(saved, two_rate_config(contact_length_spread=1.0))
