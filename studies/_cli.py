@@ -36,7 +36,9 @@ OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", 
                       edot_profile="mean over steps and joints of log(true |e_dot| [rad/s])",
                       **{f"premise_{k}": f"largest {v} over its stated premise (above 1: broken)" for k, v in dict(
                           observer_angle="inner-observer angle error", observer_rate="inner-observer rate error",
-                          depth="cut depth", accel="|a|", mismatch="|a - qdd|", payload_cap="payload").items()})
+                          depth="cut depth", accel="|a|").items()},
+                      premise_mismatch="largest |a - qdd| over its bound M (above 1: broken)",
+                      premise_payload_cap="largest payload over the |D^-1| grid's cap (above 1: broken)")
 
 
 class Parser(argparse.ArgumentParser):
