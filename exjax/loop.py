@@ -34,7 +34,7 @@ from exjax import sets
 from exjax import soil as soil_mod
 from exjax.config import Controller, PayloadEstimate, SoilFeedforward
 from exjax.params import replace
-from exjax.records import PREMISES, Command, Measurement, Step, Substeps, as_arrays  # noqa: F401  (re-exported)
+from exjax.records import Command, Measurement, Step, Substeps, as_arrays  # noqa: F401  (re-exported)
 
 ROUND_OUT = 1e-12  # [rad, rad/s] outward rounding of the exact sets (initial set, measurement strip)
 
@@ -274,7 +274,7 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
     tip_des = kin.tip_position(model.arm_nom, model.ref.q[i0])
     finite = jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.qd)) & jnp.all(jnp.abs(y1.q) < 1e3)
     mis_peak = jnp.max(jnp.abs(s.mismatch), 0)
-    # each stated premise's largest realised value over its bound, in PREMISES' order
+    # each stated premise's largest realised value over its bound, in records.PREMISES' order
     prem_ratios = jnp.stack([jnp.max(prem_peak[0] / b.premise_scale[0]), jnp.max(prem_peak[1] / b.premise_scale[1]),
                              prem_peak[2, 0] / b.payload_error[k], prem_peak[3, 0] / b.depth_bound[k],
                              jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound), jnp.max(mis_peak / dis.mismatch),
