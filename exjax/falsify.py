@@ -58,9 +58,16 @@ class Objective:
     exact: Callable
     smooth: Callable
     falsified: Callable | None = None
+    column: int | None = None  # a single-premise objective's premise_ratios column (``_premise``)
 
     def score(self, value):
         return value if self.sense == "max" else -value
+
+
+def premise_smooth(out, column):
+    """The single-premise objectives' surrogate: smooth_max of one premise_ratios column
+    (``column`` may be traced, so one gradient program serves them all: ``Evaluator.grad_fn``)."""
+    return smooth_max(jnp.take(out.premise_ratios, column, axis=1), 0.005)
 
 
 def _joint(j, name):
@@ -95,9 +102,9 @@ OBJECTIVES = {
                          lambda r: r["max_premise_ratio"] > 1.0 + 1e-9),
     # the payload-error premise alone (A54, A55): |true - estimated payload| over its premise
     # per period, at every substep; above 1 it broke ("premise" attacks it only among the others)
+    # (records.PREMISES' column 2, the same ratio: it shares the single-premise objectives' program)
     "payload": Objective("payload", "ratio", "max", lambda r: r["max_payload_err_ratio"],
-                         lambda o: smooth_max(o.payload_err_ratio, 0.005),
-                         lambda r: r["max_payload_err_ratio"] > 1.0 + 1e-9),
+                         lambda o: premise_smooth(o, 2), lambda r: r["max_payload_err_ratio"] > 1.0 + 1e-9, column=2),
     # the inner observer's |Kp eps0 + Kv eps1| over its noise-only l1 bound (diagnostic:
     # the mismatch- and initial-error-driven parts may add to it, so > 1 is no violation)
     "observer": Objective("observer", "ratio", "max", lambda r: jnp.max(r["max_observer_ratio"], axis=-1),
@@ -118,13 +125,14 @@ def _premise(i, name):
     bound; above 1 it broke. "premise" attacks their max, whose gradient follows whichever
     premise is nearest its bound, so the others are searched apart."""
     return Objective(name, "ratio", "max", lambda r: r["max_premise_ratios"][..., i],
-                     lambda o: smooth_max(o.premise_ratios[:, i], 0.005),
-                     lambda r: r["max_premise_ratios"][..., i] > 1.0 + 1e-9)
+                     lambda o: premise_smooth(o, i), lambda r: r["max_premise_ratios"][..., i] > 1.0 + 1e-9,
+                     column=i)
 
 
 # every premise but the payload error's, which "payload" searches
 OBJECTIVES.update({f"premise_{n}": _premise(i, f"premise_{n}") for i, n in enumerate(PREMISES) if n != "payload_error"})
 TRACKING = ("boom", "stick", "bucket", "digging")
+PREMISE_PROGRAM = "premise column"  # the key of the single-premise objectives' shared gradient program
 METHODS = ("gradient", "cmaes", "random")
 
 
@@ -191,7 +199,8 @@ def load_realisation(path):
 class Evaluator:
     """Compiled, sharded batches of one configuration: exact objective values of B
     realisations (``forward``), and the smooth score with its gradient in unit
-    coordinates for S of them (``grad``). One compilation each per objective."""
+    coordinates for S of them (``grad``). One compilation for ``forward``, and one ``grad``
+    program per objective, except that the single-premise objectives share one."""
 
     def __init__(self, model: sim.Model, cfg: Config, spec: sim.LoopSpec, batch: int = 32, starts: int = 8,
                  remat: bool = False):
@@ -223,19 +232,26 @@ class Evaluator:
         return {k: np.asarray(v)[:n] for k, v in red.items()}
 
     def grad_fn(self, objective: Objective):
-        if objective.name not in self._grad:
-            def loss(u):
-                s = from_unit(self.mid, self.half, u)
-                out = sim.rollout(self.model, s, self.grad_spec)
-                return objective.smooth(out), self.reduce(out)
+        """The jitted, vmapped ``(u, column) -> ((score, reduction), gradient)`` of an objective.
+        The single-premise objectives (``Objective.column``) share one program, their column
+        an argument: a search of several of them compiles it once (each compile took 84-141 s)."""
+        shared = objective.column is not None
+        key = PREMISE_PROGRAM if shared else objective.name
+        if key not in self._grad:
+            smooth = premise_smooth if shared else (lambda out, column: objective.smooth(out))
 
-            vg = jax.vmap(jax.value_and_grad(loss, has_aux=True))
-            self._grad[objective.name] = jax.jit(vg)
-        return self._grad[objective.name]
+            def loss(u, column):
+                out = sim.rollout(self.model, from_unit(self.mid, self.half, u), self.grad_spec)
+                return smooth(out, column), self.reduce(out)
+
+            vg = jax.vmap(jax.value_and_grad(loss, has_aux=True), (0, None))
+            self._grad[key] = jax.jit(vg)
+        return self._grad[key]
 
     def grad(self, objective: Objective, u: sim.Sample):
         """(smooth scores (S,), reductions, gradients in unit coordinates) for S starts."""
-        (val, red), g = self.grad_fn(objective)(self._put(u))
+        column = jnp.asarray(-1 if objective.column is None else objective.column)
+        (val, red), g = self.grad_fn(objective)(self._put(u), column)
         g = jax.tree_util.tree_map(lambda x: jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), g)
         return np.asarray(val), {k: np.asarray(v) for k, v in red.items()}, g
 

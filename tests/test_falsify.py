@@ -124,12 +124,24 @@ def test_every_searched_realisation_stays_in_its_ranges(short):
     cfg, model, spec = short
     ev = _Recording(model, cfg, spec, batch=4, starts=2)
     ev.grad_cost = 3.0  # fixed here: the budget split is not what this test measures
-    obj = fz.OBJECTIVES["bucket"]
+    obj = fz.OBJECTIVES["premise_accel"]
     for method, budget in (("gradient", 26), ("cmaes", 12), ("random", 8)):
         res = search.RUNNERS[method](ev, obj, budget, seed=0, lr=0.5)
         assert res.sims_used <= budget
         assert np.isfinite(res.best_value)
         assert fz.inside(ev.mid, ev.half, res.best)
+    # every single-premise objective (and "payload") runs in one compiled gradient program,
+    # its column an argument; each start's score is its own column's smooth max (>= the exact
+    # max, within t log(n_steps)), so a program that ignored the column would fail here
+    res = search.RUNNERS["gradient"](ev, fz.OBJECTIVES["payload"], 10, seed=1, lr=0.5)
+    assert fz.inside(ev.mid, ev.half, res.best) and list(ev._grad) == [fz.PREMISE_PROGRAM]
+    u = ev.seen_unit[-1]
+    for name in ("premise_accel", "premise_depth", "premise_observer_rate", "payload"):
+        o = fz.OBJECTIVES[name]
+        val, red, _ = ev.grad(o, u)
+        exact = np.asarray(o.exact(red))
+        assert np.all(exact <= val + 1e-12) and np.all(val <= exact + 0.005 * np.log(N_STEPS) + 1e-12), name
+    assert len(ev._grad) == 1
     assert len(ev.seen_unit) >= 3  # several projected steps, some pushed against the box
     for u in ev.seen_unit:
         assert all(np.all(np.abs(x) <= 1.0) for x in jax.tree_util.tree_leaves(u))
