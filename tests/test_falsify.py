@@ -254,22 +254,46 @@ def test_saved_premise_breaks_are_counted_and_void_the_claim():
     # and observer rate error <= 300 deg/s (the observer angle reached 0.997 of 5 deg); the
     # bucket's are now 300, 360 deg/s and 6 deg. Each realisation, replayed on the bounds it was
     # found on, breaks its premise, is counted and voids the claim; on today's it keeps them all
+    # Session 24 (A66): a longer search (16000) broke the stick's |a| <= 60 (60.27 at t = 3.5 s), now 72
     before = dict(accel_bound=(60.0, 60.0, 250.0), observer_angle_bound_deg=(1.5, 1.5, 5.0),
                   observer_rate_bound_deg=(60.0, 100.0, 300.0))
-    old = two_rate_config(**before)
-    model_old = sim.build_model(old)
-    for name, premise, mask in (("accel", "premise_accel", "samples_accel_above_stated"),
-                                ("observer_rate", "premise_observer_rate", "samples_observer_error_above_stated")):
+    old, a65 = two_rate_config(**before), two_rate_config(accel_bound=(60.0, 60.0, 300.0))
+    model_old, model_a65 = sim.build_model(old), sim.build_model(a65)
+    for name, premise, mask, found_on, model_found in (
+            ("accel", "premise_accel", "samples_accel_above_stated", old, model_old),
+            ("observer_rate", "premise_observer_rate", "samples_observer_error_above_stated", old, model_old),
+            ("stick_accel", "premise_accel", "samples_accel_above_stated", a65, model_a65)):
         s, meta = fz.load_realisation(pathlib.Path(__file__).parent / "data" / f"{name}_premise_broken_two_rate.npz")
         assert meta["objective"] == premise and meta["value"] > 1 and fz.inside(mid, half, s)
-        out, red = fz.replay(model_old, spec, s, fn)
+        out, red = fz.replay(model_found, spec, s, fn)
         assert 1.0 < float(fz.OBJECTIVES[premise].exact(red)) < 1.02 and bool(fz.OBJECTIVES[premise].falsified(red))
         counts, broken, _ = searched_masks({k: np.asarray(v)[None] for k, v in red.items()},
-                                           jax.tree_util.tree_map(lambda x: np.asarray(x)[None], s), old)
+                                           jax.tree_util.tree_map(lambda x: np.asarray(x)[None], s), found_on)
         assert counts[mask] == 1 and bool(broken[0])
         assert bool(np.all(out["contained"])) and bool(np.all(out["w_in"]))  # the sets held; the claim did not
         out, red = fz.replay(model_today, spec, s, fn)
         assert float(red["max_premise_ratio"]) < 1 and not bool(fz.OBJECTIVES[premise].falsified(red))
+    # Session 24 (A67): on configs/paper_target.toml, never searched one premise at a time before,
+    # the same searches broke its depth margin (20 cm), the bucket's |a| <= 300 and its observer
+    # bounds (6 deg, 400 deg/s) within 2600-5500 simulations; today's file keeps them
+    from studies._cli import load_config
+
+    root = pathlib.Path(__file__).parents[1]
+    target = load_config(root / "configs" / "paper_target.toml")
+    found_on = dataclasses.replace(target, eta_depth_margin=0.2, accel_bound=(60.0, 150.0, 300.0),
+                                   observer_angle_bound_deg=(1.5, 3.0, 6.0), observer_rate_bound_deg=(60.0, 200.0, 400.0))
+    spec_t = sim.spec_of(target)
+    model_t, model_found = sim.build_model(target), sim.build_model(found_on)
+    mid_t, half_t = fz.box(target, model_t, spec_t)
+    for name in ("depth", "accel", "observer_rate", "observer_angle"):
+        s, meta = fz.load_realisation(root / "tests" / "data" / f"paper_target_{name}_premise_broken.npz")
+        premise = fz.OBJECTIVES[f"premise_{name}"]
+        assert meta["objective"] == premise.name and meta["value"] > 1 and fz.inside(mid_t, half_t, s)
+        out, red = fz.replay(model_found, spec_t, s, fn)
+        assert 1.0 < float(premise.exact(red)) < 1.05 and bool(premise.falsified(red)), name
+        assert bool(np.all(out["contained"])) and bool(np.all(out["w_in"])) and bool(np.all(out["eta_in"]))
+        out, red = fz.replay(model_t, spec_t, s, fn)
+        assert float(red["max_premise_ratio"]) < 1, name
 
 
 def test_cli_lists_every_objective():
