@@ -14,6 +14,10 @@ import numpy as np
 from studies._cli import JOINTS, CliError, Parser, run_cli
 
 
+BOUNDS = ("containment", "eta", "cost", "tube")
+"""The objectives that attack a bound itself; every other falsifiable one attacks a premise."""
+
+
 def _falsifiable():
     """The objectives that can falsify the guarantee (the library's, not a copy of the list)."""
     from exjax import falsify as fz
@@ -193,10 +197,19 @@ def falsify_verdict(s):
     fals = [e for e in s["results"] if e["objective"] in _falsifiable()]
     hits = [e for e in fals if e["falsified_runs"]]
     n_runs = sum(e["runs"] for e in fals)
-    if hits:
+    bound_hits = [e for e in hits if e["objective"] in BOUNDS]
+    premise_hits = [e for e in hits if e["objective"] not in BOUNDS]
+
+    def runs(es):
+        return "; ".join(f"{e['objective']} by {e['method']} in {e['falsified_runs']} of {e['runs']} runs" for e in es)
+
+    if bound_hits:
         status = "violated"
-        head = "Guarantee FALSIFIED: " + "; ".join(f"{e['objective']} by {e['method']} in {e['falsified_runs']} of "
-                                                   f"{e['runs']} runs" for e in hits)
+        head = "Guarantee FALSIFIED: " + runs(bound_hits) + (f"; a premise broke too: {runs(premise_hits)}"
+                                                               if premise_hits else "")
+    elif premise_hits:  # no bound exceeded, but what the bounds rest on failed for admissible inputs
+        status = "violated"
+        head = "Guarantee NOT CLAIMED: a stated premise broke inside every stated range: " + runs(premise_hits)
     elif fals:
         status, head = "held", (f"Not falsified: no bound broken in {n_runs} searched runs on "
                                 + ", ".join(sorted({e['objective'] for e in fals})))
@@ -204,6 +217,13 @@ def falsify_verdict(s):
         status, head = "info", "Worst cases searched (no objective of this run can falsify the guarantee)"
     details = ["Searched realisations stay inside the assumed soil, noise and initial-state ranges; a search "
                "that finds none is evidence, not proof: no scenario epsilon applies to them."]
+    for e in premise_hits:  # the bounds themselves in the realisation that broke the premise
+        b = e.get("best_all_objectives") or {}
+        if all(k in b for k in BOUNDS):
+            details.append(f"{e['objective']} / {e['method']}: its worst realisation ({e['best']:.4g}) has "
+                           f"containment margin {b['containment']:.3g} (below 0: lost), eta ratio {b['eta']:.3g}, "
+                           f"cost ratio {b['cost']:.3g} and tube ratio after the first period {b['tube']:.3g} "
+                           "(above 1: exceeded); a broken premise voids the claim even where these hold.")
     for e in s["results"]:
         if e["objective"] not in _falsifiable():
             details.append(f"{e['objective']} / {e['method']}: worst {e['best']:.4g} {e['unit']}"

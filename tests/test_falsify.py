@@ -305,3 +305,23 @@ def test_cli_lists_every_objective():
     from studies.summary import OBJECTIVE_TEXT  # and every one has its line in the reports' tables
 
     assert set(OBJECTIVE_TEXT) == set(fz.OBJECTIVES)
+
+
+def test_falsify_verdict_tells_a_broken_premise_from_an_exceeded_bound():
+    """A search that breaks a premise voids the claim but exceeds no bound: the page must say
+    which happened (session 24: every premise hit read "Guarantee FALSIFIED" before)."""
+    from studies.falsify_report import falsify_verdict
+
+    bounds = dict(containment=1e-10, eta=0.34, cost=0.012, tube=0.23)
+
+    def entry(objective, falsified_runs):
+        return dict(objective=objective, method="gradient", runs=2, falsified_runs=falsified_runs, best=1.02,
+                    unit="ratio", random_best_10000=None, best_all_objectives=bounds)
+
+    v = falsify_verdict({"results": [entry("premise_depth", 2), entry("tube", 0)]})
+    assert v.headline.startswith("Guarantee NOT CLAIMED") and "premise_depth by gradient in 2 of 2" in v.headline
+    assert v.status == "violated" and any("eta ratio 0.34" in d and "tube ratio" in d for d in v.details)
+    v = falsify_verdict({"results": [entry("premise_depth", 1), entry("containment", 1)]})
+    assert v.headline.startswith("Guarantee FALSIFIED: containment") and "a premise broke too: premise_depth" in v.headline
+    v = falsify_verdict({"results": [entry("premise_depth", 0), entry("eta", 0)]})
+    assert v.status == "held" and v.headline.startswith("Not falsified")
