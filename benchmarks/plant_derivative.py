@@ -15,7 +15,8 @@ import json
 import os
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
 
 import jax  # noqa: E402
 
@@ -67,6 +68,8 @@ def main():
         t0 = time.perf_counter()
         f = program(model, cfg, spec, args.steps).lower(idx).compile()
         compile_s = time.perf_counter() - t0
+        if not np.all(np.isfinite(np.asarray(f(idx)))):  # a state lost to the open-loop torque would time nothing real
+            raise SystemExit(f"batch {b}: a non-finite state; shorten --steps")
         runs = []
         for _ in range(5):
             t0 = time.perf_counter()

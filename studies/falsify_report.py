@@ -14,15 +14,19 @@ import numpy as np
 from studies._cli import JOINTS, CliError, Parser, run_cli
 
 
-BOUNDS = ("containment", "eta", "cost", "tube")
-"""The objectives that attack a bound itself; every other falsifiable one attacks a premise."""
-
-
 def _falsifiable():
     """The objectives that can falsify the guarantee (the library's, not a copy of the list)."""
     from exjax import falsify as fz
 
     return {k for k, o in fz.OBJECTIVES.items() if o.falsified is not None}
+
+
+def bound_objectives():
+    """The falsifiable objectives that attack a bound itself (containment, eta, cost, tube), not a
+    premise: "premise" (the max of every premise's ratio) and the single-premise ones (a column)."""
+    from exjax import falsify as fz
+
+    return {k for k in _falsifiable() if k != "premise" and fz.OBJECTIVES[k].column is None}
 
 
 COLORS = dict(gradient="tab:red", cmaes="tab:blue", random="tab:gray")
@@ -197,8 +201,9 @@ def falsify_verdict(s):
     fals = [e for e in s["results"] if e["objective"] in _falsifiable()]
     hits = [e for e in fals if e["falsified_runs"]]
     n_runs = sum(e["runs"] for e in fals)
-    bound_hits = [e for e in hits if e["objective"] in BOUNDS]
-    premise_hits = [e for e in hits if e["objective"] not in BOUNDS]
+    bounds = bound_objectives()
+    bound_hits = [e for e in hits if e["objective"] in bounds]
+    premise_hits = [e for e in hits if e["objective"] not in bounds]
 
     def runs(es):
         return "; ".join(f"{e['objective']} by {e['method']} in {e['falsified_runs']} of {e['runs']} runs" for e in es)
@@ -208,7 +213,7 @@ def falsify_verdict(s):
         head = "Guarantee FALSIFIED: " + runs(bound_hits) + (f"; a premise broke too: {runs(premise_hits)}"
                                                                if premise_hits else "")
     elif premise_hits:  # no bound exceeded, but what the bounds rest on failed for admissible inputs
-        status = "violated"
+        status = "unclaimed"  # as the worst-case page says it (studies.report)
         head = "Guarantee NOT CLAIMED: a stated premise broke inside every stated range: " + runs(premise_hits)
     elif fals:
         status, head = "held", (f"Not falsified: no bound broken in {n_runs} searched runs on "
@@ -219,7 +224,7 @@ def falsify_verdict(s):
                "that finds none is evidence, not proof: no scenario epsilon applies to them."]
     for e in premise_hits:  # the bounds themselves in the realisation that broke the premise
         b = e.get("best_all_objectives") or {}
-        if all(k in b for k in BOUNDS):
+        if all(k in b for k in ("containment", "eta", "cost", "tube")):
             details.append(f"{e['objective']} / {e['method']}: its worst realisation ({e['best']:.4g}) has "
                            f"containment margin {b['containment']:.3g} (below 0: lost), eta ratio {b['eta']:.3g}, "
                            f"cost ratio {b['cost']:.3g} and tube ratio after the first period {b['tube']:.3g} "

@@ -132,16 +132,23 @@ def test_every_searched_realisation_stays_in_its_ranges(short):
         assert fz.inside(ev.mid, ev.half, res.best)
     # every single-premise objective (and "payload") runs in one compiled gradient program,
     # its column an argument; each start's score is its own column's smooth max (>= the exact
-    # max, within t log(n_steps)), so a program that ignored the column would fail here
+    # max, within t log(n_steps))
     res = search.RUNNERS["gradient"](ev, fz.OBJECTIVES["payload"], 10, seed=1, lr=0.5)
     assert fz.inside(ev.mid, ev.half, res.best) and list(ev._grad) == [fz.PREMISE_PROGRAM]
     u = ev.seen_unit[-1]
+    vals = []
     for name in ("premise_accel", "premise_depth", "premise_observer_rate", "payload"):
         o = fz.OBJECTIVES[name]
         val, red, _ = ev.grad(o, u)
         exact = np.asarray(o.exact(red))
         assert np.all(exact <= val + 1e-12) and np.all(val <= exact + 0.005 * np.log(N_STEPS) + 1e-12), name
+        vals.append(val)
     assert len(ev._grad) == 1
+    # on this short loop the columns' maxima lie within the smooth max's slack of each other, so
+    # the bounds alone need not tell them apart: the four scores must differ (a program that
+    # ignored the column would return one score for all four)
+    v = np.stack(vals)  # (4 objectives, starts)
+    assert np.all(np.abs(v[:, None] - v[None, :])[~np.eye(4, dtype=bool)] > 1e-9)
     assert len(ev.seen_unit) >= 3  # several projected steps, some pushed against the box
     for u in ev.seen_unit:
         assert all(np.all(np.abs(x) <= 1.0) for x in jax.tree_util.tree_leaves(u))
@@ -281,7 +288,8 @@ def test_saved_premise_breaks_are_counted_and_void_the_claim():
     root = pathlib.Path(__file__).parents[1]
     target = load_config(root / "configs" / "paper_target.toml")
     found_on = dataclasses.replace(target, eta_depth_margin=0.2, accel_bound=(60.0, 150.0, 300.0),
-                                   observer_angle_bound_deg=(1.5, 3.0, 6.0), observer_rate_bound_deg=(60.0, 200.0, 400.0))
+                                   observer_angle_bound_deg=(1.5, 3.0, 6.0),
+                                   observer_rate_bound_deg=(60.0, 200.0, 400.0)).validate()
     spec_t = sim.spec_of(target)
     model_t, model_found = sim.build_model(target), sim.build_model(found_on)
     mid_t, half_t = fz.box(target, model_t, spec_t)
@@ -310,7 +318,9 @@ def test_cli_lists_every_objective():
 def test_falsify_verdict_tells_a_broken_premise_from_an_exceeded_bound():
     """A search that breaks a premise voids the claim but exceeds no bound: the page must say
     which happened (session 24: every premise hit read "Guarantee FALSIFIED" before)."""
-    from studies.falsify_report import falsify_verdict
+    from studies.falsify_report import bound_objectives, falsify_verdict
+
+    assert bound_objectives() == {"containment", "eta", "cost", "tube"}
 
     bounds = dict(containment=1e-10, eta=0.34, cost=0.012, tube=0.23)
 
@@ -320,8 +330,9 @@ def test_falsify_verdict_tells_a_broken_premise_from_an_exceeded_bound():
 
     v = falsify_verdict({"results": [entry("premise_depth", 2), entry("tube", 0)]})
     assert v.headline.startswith("Guarantee NOT CLAIMED") and "premise_depth by gradient in 2 of 2" in v.headline
-    assert v.status == "violated" and any("eta ratio 0.34" in d and "tube ratio" in d for d in v.details)
+    assert v.status == "unclaimed" and any("eta ratio 0.34" in d and "tube ratio" in d for d in v.details)
     v = falsify_verdict({"results": [entry("premise_depth", 1), entry("containment", 1)]})
     assert v.headline.startswith("Guarantee FALSIFIED: containment") and "a premise broke too: premise_depth" in v.headline
+    assert v.status == "violated"
     v = falsify_verdict({"results": [entry("premise_depth", 0), entry("eta", 0)]})
     assert v.status == "held" and v.headline.startswith("Not falsified")
