@@ -302,6 +302,17 @@ def test_saved_premise_breaks_are_counted_and_void_the_claim():
         assert bool(np.all(out["contained"])) and bool(np.all(out["w_in"])) and bool(np.all(out["eta_in"]))
         out, red = fz.replay(model_t, spec_t, s, fn)
         assert float(red["max_premise_ratio"]) < 1, name
+    # a longer search (2 x 12000, seed 131) broke the bucket's raised 430 rad/s^2 too (430.1): not
+    # raised again; today's file does not cover it, and the analyser must say so
+    s, meta = fz.load_realisation(root / "tests" / "data" / "paper_target_a67_accel_premise_broken.npz")
+    assert meta["objective"] == "premise_accel" and fz.inside(mid_t, half_t, s)
+    out, red = fz.replay(model_t, spec_t, s, fn)
+    accel = fz.OBJECTIVES["premise_accel"]
+    assert 1.0 < float(accel.exact(red)) < 1.001 and bool(accel.falsified(red))
+    counts, broken, _ = searched_masks({k: np.asarray(v)[None] for k, v in red.items()},
+                                       jax.tree_util.tree_map(lambda x: np.asarray(x)[None], s), target)
+    assert counts["samples_accel_above_stated"] == 1 and bool(broken[0])
+    assert bool(np.all(out["contained"])) and bool(np.all(out["w_in"])) and bool(np.all(out["eta_in"]))
 
 
 def test_cli_lists_every_objective():
