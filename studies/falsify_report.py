@@ -32,6 +32,12 @@ def bound_objectives():
 COLORS = dict(gradient="tab:red", cmaes="tab:blue", random="tab:gray")
 
 
+def _fmt(value, unit):
+    """A found value as the page shows it: a ratio to a bound with 6 digits, so that one just past
+    1 (a break: 1.00028) cannot read as 1 or as one just below it; other units with 4."""
+    return f"{value:.6g}" if unit == "ratio" else f"{value:.4g}"
+
+
 def _convergence(plt, entries, unit):
     fig, ax = plt.subplots(figsize=(6.5, 3.6))
     for e in entries:
@@ -158,8 +164,8 @@ def write_report(out_dir: pathlib.Path):
     for e in s["results"]:
         rb = e.get("random_best_10000")
         ratio = e.get("found_over_random") if e["sense"] == "max" else None  # a ratio of margins means nothing
-        rows.append([e["objective"], e["method"], e["runs"], f"{e['budget']:.0f}", f"{e['best']:.4g} {e['unit']}",
-                     f"{np.nanmedian(e['best_per_run']):.4g}",
+        rows.append([e["objective"], e["method"], e["runs"], f"{e['budget']:.0f}", f"{_fmt(e['best'], e['unit'])} {e['unit']}",
+                     _fmt(np.nanmedian(e['best_per_run']), e['unit']),
                      e["falsified_runs"] if e["objective"] in _falsifiable() else "-",
                      "-" if e["median_sims_to_falsify"] is None else f"{e['median_sims_to_falsify']:.0f}",
                      "-" if rb is None else f"{rb:.4g}", "-" if ratio is None else f"{ratio:.2f}",
@@ -183,7 +189,7 @@ def write_report(out_dir: pathlib.Path):
                    if np.isfinite(e["best"]) else -np.inf)
         key = f"{oname}_{best['method']}"
         if key in traces:
-            body += f"<p>The worst realisation ({best['method']}, {best['best']:.4g} {best['unit']}):</p>"
+            body += f"<p>The worst realisation ({best['method']}, {_fmt(best['best'], best['unit'])} {best['unit']}):</p>"
             for f in _worst(plt, traces[key], knots_x, cfg["noise_deg"] * cfg["noise_sample_scale"], dt_sub, ts,
                             f"{oname} / {best['method']}"):
                 body += fig_to_img(f)
@@ -225,13 +231,13 @@ def falsify_verdict(s):
     for e in premise_hits:  # the bounds themselves in the realisation that broke the premise
         b = e.get("best_all_objectives") or {}
         if all(k in b for k in ("containment", "eta", "cost", "tube")):
-            details.append(f"{e['objective']} / {e['method']}: its worst realisation ({e['best']:.4g}) has "
+            details.append(f"{e['objective']} / {e['method']}: its worst realisation ({_fmt(e['best'], e['unit'])}) has "
                            f"containment margin {b['containment']:.3g} (below 0: lost), eta ratio {b['eta']:.3g}, "
                            f"cost ratio {b['cost']:.3g} and tube ratio after the first period {b['tube']:.3g} "
                            "(above 1: exceeded); a broken premise voids the claim even where these hold.")
     for e in s["results"]:
         if e["objective"] not in _falsifiable():
-            details.append(f"{e['objective']} / {e['method']}: worst {e['best']:.4g} {e['unit']}"
+            details.append(f"{e['objective']} / {e['method']}: worst {_fmt(e['best'], e['unit'])} {e['unit']}"
                            + (f" (random baseline {e['random_best_10000']:.4g})" if e.get("random_best_10000")
                               is not None else ""))
     return Verdict(head, status, details, [], GUARANTEE_MEANING)

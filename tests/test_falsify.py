@@ -345,5 +345,7 @@ def test_falsify_verdict_tells_a_broken_premise_from_an_exceeded_bound():
     v = falsify_verdict({"results": [entry("premise_depth", 1), entry("containment", 1)]})
     assert v.headline.startswith("Guarantee FALSIFIED: containment") and "a premise broke too: premise_depth" in v.headline
     assert v.status == "violated"
+    just_past = dict(entry("premise_accel", 1), best=1.00028)  # a break just past 1 must not read as 1
+    assert any("(1.00028)" in d for d in falsify_verdict({"results": [just_past]}).details)
     v = falsify_verdict({"results": [entry("premise_depth", 0), entry("eta", 0)]})
     assert v.status == "held" and v.headline.startswith("Not falsified")
