@@ -322,17 +322,15 @@ TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3
                 payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 72.0, 300.0), observer_angle_bound_deg=(1.5, 1.5, 6.0),
                 observer_rate_bound_deg=(60.0, 100.0, 360.0), soil_contact="elastic",
                 contact_length_spread=2.0, rate_strip=True)
-"""The two-rate structure (MODEL.md "Rates"), docs/assumptions.md A13, A25-A28 and A39-A41: CTC
-on its own 1 ms angle samples with a 30 rad/s critically damped loop, the payload estimated
-along the observer's path, and the structured Omega_eta (docs/estimator.md): the soil torque's
-mismatch in any direction at the envelope's depth (plan + 30 cm since session 22, A64; 20 cm before), the payload error
-(at most 1200 kg, A56, and the bucket's capacity, A55; |D^-1| over payloads up to the smaller of the
-capacity and 6x the plan's) under |a| <= accel_bound, the rigid-body and friction terms at the stated
-observer error (the bucket's |a| <= 300 rad/s^2, 6 deg and 360 deg/s since session 23, A65; the stick's |a| <= 72
-since session 24, A66), margin 0.1, plus the observer's part; every premise checked at every
-1 ms substep. The plant: RK4 at 1 ms (A21, A47) with the elastic soil contact (A58), which RK4
-at 1 ms resolves (the fading force of the literal reading it did not), its contact length drawn
-per sample in [0.5, 2] cm (A59)."""
+"""The two-rate structure (MODEL.md "Rates"; docs/assumptions.md A13, A25-A28, A39-A41 and the
+raises A52-A67): CTC on its own 1 ms angle samples with a 30 rad/s critically damped loop, the
+payload estimated along the observer's path, and the structured Omega_eta (docs/estimator.md):
+the soil torque's mismatch in any direction at the envelope's depth (plan + 30 cm, A64), the
+payload error (at most 1200 kg, A56, and the bucket's capacity, A55) under |a| <= accel_bound
+(A65, A66), the rigid-body and friction terms at the stated observer error (A65), margin 0.1,
+plus the observer's part; every premise checked at every 1 ms substep. The plant: RK4 at 1 ms
+(A21, A47) with the elastic soil contact (A58), its contact length drawn per sample in [0.5,
+2] cm (A59)."""
 
 TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_depth_margin=0.05, payload_error=2500.0,
                         payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0), rate_strip=False)

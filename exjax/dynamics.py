@@ -13,14 +13,46 @@ from exjax import kinematics as kin
 from exjax.params import Arm
 
 
+def _link_vectors(arm: Arm, q):
+    """((3, 2) a, (3, 2) b): each link's vector from its joint to the next, l_j u(alpha_j),
+    and from its joint to its centre of mass, d_j u(alpha_j + com_angle_j)."""
+    u = kin.link_units(q)
+    return arm.length[:, None] * u, arm.com_dist[:, None] * kin.com_units(arm, u)
+
+
+def _dot2(x, y):
+    return x[..., 0] * y[..., 0] + x[..., 1] * y[..., 1]
+
+
+def _cross2(x, y):
+    return x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
+
+
 def mass_matrix(arm: Arm, q, payload=0.0):
-    """(3, 3) inertia matrix D(q) [kg m^2] with an optional payload [kg] at the bucket COM."""
-    jv = kin.com_jacobians(arm, q)  # (3, 2, 3)
-    jw = kin.angular_jacobians()  # (3, 3)
+    """(3, 3) inertia matrix D(q) [kg m^2] with an optional payload [kg] at the bucket COM.
+
+    D_kl = sum_{i >= max(k, l)} m_i r_ik . r_il + I_i, r_ik = c_i - p_k the lever from joint
+    k to centre of mass i (the centre-of-mass Jacobians' columns turned by 90 degrees; rotation
+    keeps the dot products), in closed form from the link vectors: ten 2-vector dot products
+    instead of building the (3, 2, 3) Jacobians and contracting them (the two-rate loop ran
+    1.24x faster, session 25). Tests hold it against the Hessian of the kinetic energy in qd
+    (the centres' velocities by differentiating ``com_positions``) and the one-link pendulum."""
+    a, b = _link_vectors(arm, q)
     m = arm.mass.at[2].add(payload)
-    lin = jnp.einsum("i,iak,ial->kl", m, jv, jv)
-    rot = jnp.einsum("i,ik,il->kl", arm.inertia, jw, jw)
-    return lin + rot
+    inertia = arm.inertia
+    r21, r32 = a[0] + b[1], a[1] + b[2]
+    r31 = a[0] + r32
+    left = jnp.stack([b[0], r21, r31, r21, r31, r31, b[1], r32, r32, b[2]])
+    right = jnp.stack([b[0], r21, r31, b[1], r32, b[2], b[1], r32, b[2], b[2]])
+    dots = _dot2(left, right)
+    i23, i3 = inertia[1] + inertia[2], inertia[2]
+    d11 = m[0] * dots[0] + m[1] * dots[1] + m[2] * dots[2] + inertia[0] + i23
+    d12 = m[1] * dots[3] + m[2] * dots[4] + i23
+    d13 = m[2] * dots[5] + i3
+    d22 = m[1] * dots[6] + m[2] * dots[7] + i23
+    d23 = m[2] * dots[8] + i3
+    d33 = m[2] * dots[9] + i3
+    return jnp.stack([jnp.stack([d11, d12, d13]), jnp.stack([d12, d22, d23]), jnp.stack([d13, d23, d33])])
 
 
 def christoffel_matrix(arm: Arm, q, qd, payload=0.0):
@@ -81,12 +113,23 @@ def friction(arm: Arm, qd):
 
 
 def coriolis_gravity(arm: Arm, q, qd, payload=0.0):
-    """(3,) C(q, qd) qd + G(q) [N m] in one contraction: sum_i m_i Jv_i^T (a_i + g e_z),
-    a_i of ``coriolis``. The same sum as the two apart (tests check it), with one
-    batched dot instead of two in the plant's inner loop."""
-    acc = _centripetal(arm, q, qd) + jnp.stack([jnp.zeros_like(arm.gravity), arm.gravity])
+    """(3,) C(q, qd) qd + G(q) [N m] by the Newton-Euler backward recursion: with f_i = m_i
+    (a_i + g e_z) (a_i the centre's acceleration at qdd = 0, as in ``coriolis``) and F_k the sum
+    of f_i beyond link k, tau_k = b_k x f_k + a_k x F_{k+1} + tau_{k+1} (a_k, b_k of
+    ``_link_vectors``). The same sum as ``coriolis`` + ``gravity`` (tests hold it against the
+    Christoffel matrix and the gradient of the potential), in about thirty operations."""
+    a, b = _link_vectors(arm, q)
     m = arm.mass.at[2].add(payload)
-    return jnp.einsum("i,iak,ia->k", m, kin.com_jacobians(arm, q), acc)
+    w2 = kin.cumsum3(qd) ** 2
+    g = jnp.stack([jnp.zeros_like(arm.gravity), arm.gravity])
+    base2 = -w2[0] * a[0]
+    f1 = m[0] * (g - w2[0] * b[0])
+    f2 = m[1] * (g + base2 - w2[1] * b[1])
+    f3 = m[2] * (g + base2 - w2[1] * a[1] - w2[2] * b[2])
+    t3 = _cross2(b[2], f3)
+    t2 = _cross2(b[1], f2) + _cross2(a[1], f3) + t3
+    t1 = _cross2(b[0], f1) + _cross2(a[0], f2 + f3) + t2
+    return jnp.stack([t1, t2, t3])
 
 
 def bias_forces(arm: Arm, q, qd, payload=0.0):

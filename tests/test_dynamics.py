@@ -74,6 +74,28 @@ def test_mass_matrix_spd(arm):
         assert float(jnp.linalg.eigvalsh(d).min()) > 0
 
 
+def test_mass_matrix_is_the_hessian_of_the_kinetic_energy(arm):
+    """The closed-form D against an independent reference: the Hessian in qd of the kinetic
+    energy sum_i m_i |dc_i/dt|^2 / 2 + I_i w_i^2 / 2, each centre's velocity the derivative of
+    ``kinematics.com_positions`` along qd (no lever or Jacobian of the closed form), and
+    C qd + G of the Newton-Euler recursion against ``coriolis`` + ``gravity`` (the centre-of-mass
+    Jacobians' contraction)."""
+    q, qd = random_states(40, 11)
+    for payload in (0.0, 1300.0):
+        m = arm.mass.at[2].add(payload)
+
+        def kinetic(qi, v):
+            _, c_dot = jax.jvp(lambda x: kin.com_positions(arm, x), (qi,), (v,))
+            return 0.5 * jnp.sum(m * jnp.sum(c_dot**2, axis=-1)) + 0.5 * jnp.sum(arm.inertia * kin.cumsum3(v) ** 2)
+
+        ref = jax.vmap(lambda qi: jax.hessian(kinetic, 1)(qi, jnp.zeros(3)))(q)
+        d = jax.vmap(exjax.mass_matrix, (None, 0, None))(arm, q, payload)
+        np.testing.assert_allclose(d, ref, rtol=1e-12, atol=1e-12 * float(jnp.abs(ref).max()))
+        cg = jax.vmap(dyn.coriolis_gravity, (None, 0, 0, None))(arm, q, qd, payload)
+        sep = jax.vmap(lambda a, b: dyn.coriolis(arm, a, b, payload) + dyn.gravity(arm, a, payload))(q, qd)
+        np.testing.assert_allclose(cg, sep, rtol=1e-12, atol=1e-12 * float(jnp.abs(sep).max()))
+
+
 def test_ddot_minus_2c_skew(arm):
     q, qd = random_states(50, 1)
 
