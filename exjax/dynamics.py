@@ -1,8 +1,11 @@
 """Rigid-body dynamics of the arm, paper (1)-(2): D(q) qdd + C(q, qd) qd + G(q) + B(qd) = tau - tau_L.
 
-D comes from the centre-of-mass Jacobians, C from the Christoffel symbols of D, G
-from the Jacobians transposed onto gravity (tests check it against dV/dq). The soil
-payload m_s is a point mass at the bucket's centre of mass (MODEL.md "Payload").
+D and C qd + G, which the plant and computed torque use, are closed forms in the link and
+centre-of-mass vectors (``mass_matrix``; ``coriolis_gravity``, a Newton-Euler recursion); the
+centre-of-mass Jacobian forms (``coriolis``, ``gravity``) and the Christoffel symbols of D
+(``christoffel_matrix``) stay as references, and tests hold the closed forms against them, the
+Hessian of the kinetic energy and dV/dq. The soil payload m_s is a point mass at the bucket's
+centre of mass (MODEL.md "Payload").
 """
 from __future__ import annotations
 
