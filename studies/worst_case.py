@@ -199,10 +199,9 @@ def main(argv=None):
     devices = jax.devices()
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)
-    # The batch program compiles on a second thread while this one traces and compiles
-    # the worst sample's trace program (one rollout, not vmapped; the sample itself is
-    # known only later): XLA compiles single-threaded, so on two cores this hides the
-    # trace's 4 s in a cold start.
+    # The batch program compiles on a second thread while this one compiles the worst sample's
+    # trace program (the sample is known only later); the integration check's program then
+    # compiles there during the run: 10-15 s less end to end (docs/findings.md, "Timings").
     from concurrent.futures import ThreadPoolExecutor
 
     starts = list(range(0, n, chunk))
@@ -211,18 +210,19 @@ def main(argv=None):
     need_batch = any(not p.exists() for p in paths.values())  # a merge (or a finished resume) runs none
     t_programs = time.perf_counter()
     runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk, compile_now=False)
-    with ThreadPoolExecutor(1) as pool:
-        batch_future = pool.submit(runner.compile) if need_batch else None
-        proto = mc.sample_one(model, cfg, seed_key, 0)
-        trace_fn = (jax.jit(sim.rollout, static_argnums=2).lower(model, proto, spec).compile()
-                    if shard is None or (n_proc > 1 and proc == 0) else None)
-        k_check = 4 * args.integration_check  # up to K per joint and K for the digging error
-        fine_fn = (mc.fine_step_program(model, cfg, spec, seed_key, k_check)
+    pool = ThreadPoolExecutor(1)
+    batch_future = pool.submit(runner.compile) if need_batch else None
+    proto = mc.sample_one(model, cfg, seed_key, 0)
+    trace_fn = (jax.jit(sim.rollout, static_argnums=2).lower(model, proto, spec).compile()
+                if shard is None or (n_proc > 1 and proc == 0) else None)
+    if batch_future is not None:
+        batch_future.result()
+    k_check = 4 * args.integration_check  # up to K per joint and K for the digging error
+    fine_future = (pool.submit(mc.fine_step_program, model, cfg, spec, seed_key, k_check)
                    if trace_fn is not None and k_check else None)
-        if batch_future is not None:
-            batch_future.result()
+    pool.shutdown(wait=False)
     compile_s = runner.compile_s
-    programs_s = time.perf_counter() - t_programs  # the batch, the worst trace and the integration check's programs
+    programs_s = time.perf_counter() - t_programs  # the batch and the worst trace's programs
     print(f"[worst_case] batch of {runner.padded} compiled in {compile_s:.1f} s", file=sys.stderr, flush=True)
     done = ran = 0
     progress = Progress(sum(min(starts[ci] + chunk, n) - starts[ci] for ci in mine), "worst_case")
@@ -347,8 +347,9 @@ def main(argv=None):
     from exjax import falsify as fz
 
     summary["objectives_random"] = fz.objective_worsts(arrays, cfg.controller)
-    if fine_fn is not None:
+    if fine_future is not None:
         t_check = time.perf_counter()
+        fine_fn = fine_future.result()  # compiled during the run
         summary["integration_check"] = integration_check(arrays, fine_fn, args.integration_check, spec)
         timing["integration_check_s"] = time.perf_counter() - t_check
     if args.adversarial:
