@@ -154,16 +154,23 @@ def reduce_rollout(out):
     )
 
 
-def fine_step_program(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, n: int, finer: int = 10):
+def fine_step_program(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, n: int, finer: int = 10,
+                      timing: dict | None = None):
     """A compiled program: n sample indices -> their reductions with the plant integrated by
-    RK4 at a ``finer``-th of the spec's own integrator step (the integration check, A47)."""
+    RK4 at a ``finer``-th of the spec's own integrator step (the integration check, A47).
+    ``timing``, if given, receives ``fine_compile_s`` (tracing and compiling)."""
     import dataclasses
+    import time
 
     from exjax.config import Integrator
 
+    t0 = time.perf_counter()
     fine = dataclasses.replace(spec, integrator=Integrator.RK4, plant_steps=finer * spec.plant_steps)
     f = jax.jit(jax.vmap(lambda i: reduce_rollout(sim.rollout(model, sample_one(model, cfg, seed_key, i), fine))))
-    return f.lower(jnp.zeros(n, int)).compile()
+    compiled = f.lower(jnp.zeros(n, int)).compile()
+    if timing is not None:
+        timing["fine_compile_s"] = time.perf_counter() - t0
+    return compiled
 
 
 class BatchRunner:

@@ -199,9 +199,8 @@ def main(argv=None):
     devices = jax.devices()
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)
-    # The batch program compiles on a second thread while this one compiles the worst sample's
-    # trace program (the sample is known only later); the integration check's program then
-    # compiles there during the run: 10-15 s less end to end (docs/findings.md, "Timings").
+    # The batch program compiles on a second thread while this one compiles the worst trace's (the
+    # sample is known later); the integration check's then compiles there during the run (findings).
     from concurrent.futures import ThreadPoolExecutor
 
     starts = list(range(0, n, chunk))
@@ -218,7 +217,8 @@ def main(argv=None):
     if batch_future is not None:
         batch_future.result()
     k_check = 4 * args.integration_check  # up to K per joint and K for the digging error
-    fine_future = (pool.submit(mc.fine_step_program, model, cfg, spec, seed_key, k_check)
+    fine_t = {}  # the fine-step program's compile time, filled in by the thread that compiles it
+    fine_future = (pool.submit(mc.fine_step_program, model, cfg, spec, seed_key, k_check, timing=fine_t)
                    if trace_fn is not None and k_check else None)
     pool.shutdown(wait=False)
     compile_s = runner.compile_s
@@ -327,8 +327,7 @@ def main(argv=None):
     score = np.where(ok, arrays["max_e"][:, 2], -np.inf)
     worst = int(np.argmax(score)) if ok.any() else 0
     t_trace = time.perf_counter()
-    trace = trace_fn(model, mc.sample_one(model, cfg, seed_key, worst))
-    trace = sim.as_arrays(trace)
+    trace = sim.as_arrays(trace_fn(model, mc.sample_one(model, cfg, seed_key, worst)))
     trace_s = time.perf_counter() - t_trace
 
     timing = dict(compile_s=compile_s, run_s=run_s, samples_per_s=ran / run_s if ran > 0 else float("nan"),
@@ -351,7 +350,7 @@ def main(argv=None):
         t_check = time.perf_counter()
         fine_fn = fine_future.result()  # compiled during the run
         summary["integration_check"] = integration_check(arrays, fine_fn, args.integration_check, spec)
-        timing["integration_check_s"] = time.perf_counter() - t_check
+        timing.update(fine_t, integration_check_s=time.perf_counter() - t_check)
     if args.adversarial:
         from studies.adversarial import add_adversarial
 
