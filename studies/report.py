@@ -286,6 +286,10 @@ def write_report(out_dir: pathlib.Path):
     note = (f"<p>Resumed: {kept} of the {s['samples']} samples were kept from an interrupted run, so these times "
             f"are of the last segment only, its {tm.get('samples_run', s['samples'] - kept)} samples.</p>"
             if kept else "")
+    if tm.get("fine_compile_s"):
+        note += (f"<p>The integration check's program compiled during the run, on a second thread "
+                 f"({tm['fine_compile_s']:.1f} s): the run shared its cores with it, so its samples/s is a little "
+                 "below the loop's own.</p>")
     sec.append(Section("Timing", note + table([[tm["device"], f'{tm["compile_s"]:.1f}', f'{tm["run_s"]:.1f}',
                                                 f'{tm.get("samples_run", s["samples"])}', f'{tm["samples_per_s"]:.0f}',
                                                 f"{total:.1f}"]],
