@@ -199,8 +199,8 @@ def main(argv=None):
     devices = jax.devices()
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)
-    # The batch program compiles on a second thread while this one compiles the worst trace's (the
-    # sample is known later); the integration check's then compiles there during the run (findings).
+    # The batch program compiles on a second thread while this one compiles the worst trace's; the
+    # integration check's then compiles there during the run (findings: an interrupt waits for it).
     from concurrent.futures import ThreadPoolExecutor
 
     starts = list(range(0, n, chunk))
