@@ -288,9 +288,10 @@ def main(argv=None):
             finish(pending)
     except KeyboardInterrupt:
         progress.close()
-        how = ("in one process, without --distributed" if n_proc > 1 else "")
-        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun {how}{' ' if how else ''}with --resume "
-              f"--out {out_dir}", file=sys.stderr)
+        how = ("in one process, without --distributed " if n_proc > 1 else "")
+        wait = "" if fine_future is None or fine_future.done() else " (exits once a compilation in progress ends)"
+        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun {how}with --resume --out {out_dir}{wait}",
+              file=sys.stderr)
         return 130
     finally:
         if on_main:
@@ -347,8 +348,8 @@ def main(argv=None):
 
     summary["objectives_random"] = fz.objective_worsts(arrays, cfg.controller)
     if fine_future is not None:
+        fine_fn = fine_future.result()  # compiled during the run; the check's time starts after it
         t_check = time.perf_counter()
-        fine_fn = fine_future.result()  # compiled during the run
         summary["integration_check"] = integration_check(arrays, fine_fn, args.integration_check, spec)
         timing.update(fine_t, integration_check_s=time.perf_counter() - t_check)
     if args.adversarial:
