@@ -48,6 +48,7 @@ class Integrator(enum.Enum):
     RK4 = "rk4"
     HEUN = "heun"  # RK2, explicit trapezoid
     MIDPOINT = "midpoint"  # RK2, explicit midpoint
+    RALSTON3 = "ralston3"  # Ralston's RK3: three derivatives, every stage weight >= 0 (A61 holds)
     SYMPLECTIC_EULER = "symplectic_euler"
 
 
@@ -256,7 +257,7 @@ FIELD_INFO = dict(
     structure=(LOOP, "", "single: everything at Ts; two_rate: CTC at the substep rate"),
     ts=(LOOP, "s", "control (estimator, delta_a) period"),
     n_sub=(LOOP, "", "plant substeps per control period (two-rate: the inner controller's too)"),
-    integrator=(LOOP, "", "the plant's integrator over one substep: rk4, heun, midpoint, symplectic_euler"),
+    integrator=(LOOP, "", "the plant's integrator over one substep: rk4, heun, midpoint, ralston3, symplectic_euler"),
     plant_steps=(LOOP, "", "integrator steps per substep under the held torque (> 1: a fine-step reference)"),
     n_dirs=(LOOP, "", "template directions of the information sets"),
     rate_strip=(LOOP, "", "two-rate: also cut each prediction by the e_dot interval of the period's 1 ms angle samples (A61)"),

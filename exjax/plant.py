@@ -72,6 +72,17 @@ def midpoint_step(fun, y, dt):
     return _axpy(y, k2, dt), aux
 
 
+def ralston3_step(fun, y, dt):
+    """Ralston's third-order RK (stages at 0, dt/2, 3 dt/4; weights 2/9, 3/9, 4/9): the
+    third-order method of least truncation-error bound; every weight b_i a_ij >= 0, so its
+    position and rate increments are averages of stage accelerations (A61). Returns (y_next,
+    aux of the first stage)."""
+    k1, aux = fun(y)
+    k2, _ = fun(_axpy(y, k1, dt / 2))
+    k3, _ = fun(_axpy(y, k2, 3 * dt / 4))
+    return jax.tree_util.tree_map(lambda u, a, b, c: u + dt / 9 * (2 * a + 3 * b + 4 * c), y, k1, k2, k3), aux
+
+
 def symplectic_euler_step(fun, y: PlantState, dt):
     """Semi-implicit Euler: qd from qdd at the start, q from the new qd (one derivative)."""
     k1, aux = fun(y)
@@ -81,6 +92,7 @@ def symplectic_euler_step(fun, y: PlantState, dt):
 
 
 INTEGRATORS = {Integrator.RK4: rk4_step, Integrator.HEUN: heun_step, Integrator.MIDPOINT: midpoint_step,
+               Integrator.RALSTON3: ralston3_step,
                Integrator.SYMPLECTIC_EULER: symplectic_euler_step}
 """Each integrator's one-step map ``(fun, y, dt) -> (y_next, aux of the first stage)``."""
 

@@ -193,7 +193,7 @@ def test_integrators_reach_their_order(arm):
         return jax.jit(lambda y: jax.lax.scan(step, y, None, length=n)[0].q)(y0)
 
     ref = run(Integrator.RK4, 1600)
-    for integ, order in ((Integrator.RK4, 4), (Integrator.HEUN, 2), (Integrator.MIDPOINT, 2),
+    for integ, order in ((Integrator.RK4, 4), (Integrator.HEUN, 2), (Integrator.MIDPOINT, 2), (Integrator.RALSTON3, 3),
                          (Integrator.SYMPLECTIC_EULER, 1)):
         coarse, fine = (float(jnp.max(jnp.abs(run(integ, n) - ref))) for n in (50, 100))
         assert 0.7 * 2**order < coarse / fine < 1.4 * 2**order, (integ, coarse, fine)
