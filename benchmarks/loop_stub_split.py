@@ -37,16 +37,16 @@ ORIG = dict(ctc=loop._ctc, rec=loop._substep_record, depths=loop.sample_depths, 
 
 def free_step(arm, soil, knots_x, kc, rho, y, tau, dt, *a, **k):
     qdd = tau * 1e-9
-    return y._replace(q=y.q + dt * y.qd, qd=y.qd + dt * qdd), (qdd, tau * 0.0, y.q[:2])
+    return y._replace(q=y.q + dt * y.qd, qd=y.qd + dt * qdd), (qdd, tau * 0.0, y.q[:2], jnp.stack([qdd, qdd]))
 
 
 def cheap_ctc(model, spec, i, qh, qdh, a, m):
     return 1e3 * a + qh
 
 
-def cheap_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, da):
+def cheap_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, da):
     z = jnp.abs(a - qdd)
-    return z, z, tau, tl, a, z, jnp.sum(z), jnp.stack([z, z]), jnp.stack([z] * 5)
+    return z, z, z, tau, tl, a, z, jnp.sum(z), jnp.stack([z, z]), jnp.stack([z] * 5)
 
 
 def cheap_depths(model, q_meas, th, thd, a, m_bound, dt):

@@ -43,8 +43,8 @@ def program(model, cfg, spec, steps: int):
 
         def body(y, j):
             tau = 1e5 * jnp.sin(0.01 * j + jnp.arange(3.0))
-            y1, (qdd, _, _) = plant.step(arm, soil, model.knots_x, s.kc, s.rho, y, tau, spec.ts / spec.n_sub,
-                                         spec.integrator, 1, spec.payload_model, spec.soil_contact)
+            y1, (qdd, *_) = plant.step(arm, soil, model.knots_x, s.kc, s.rho, y, tau, spec.ts / spec.n_sub,
+                                       spec.integrator, 1, spec.payload_model, spec.soil_contact)
             return y1, qdd[2]
 
         y, out = jax.lax.scan(body, y, jnp.arange(steps))

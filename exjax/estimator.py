@@ -113,7 +113,7 @@ def rate_interval(e_meas_sub, accel, q_plan, qd_plan, dt, noise, m_bound, round_
     - dt qd_d,j) - dt^2/2 a_j + r_e,j and ed_{j+1} = ed_j + (qd_d,j+1 - qd_d,j) - dt a_j + r_v,j,
     exactly. The known terms summed (P_j, V_j) leave z = e - P, zd = ed - V a double
     integrator driven by the residuals alone, |r_v| <= M dt and |r_e| <= M dt^2 / 2 when
-    |a - qdd| <= M at every integrator stage (RK4, Heun, midpoint). Over the last L
+    |a - qdd| <= M at every integrator stage (RK4, Heun, midpoint, Ralston3). Over the last L
     substeps, |zd_n - (z_b - z_a) / (L dt)| <= M dt (L + 4) / 2 (b = n - 1, a = b - L), and the
     samples hold z to +- N each. So e_dot at the end lies in
     V_n + (zm_b - zm_a) / (L dt) +- (2 N / (L dt) + M dt (L + 4) / 2) for every L.

@@ -175,11 +175,11 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
             a, tau, tau_cmd = cmd.acc, cmd.tau0, cmd.tau0_cmd
             m_use = model.ref.payload[i]
             depths = jnp.full(2, jnp.inf)
-        y_next, (qdd, tl, tip_i) = plant.step(arm, soil_true, model.knots_x, sample.kc, sample.rho, y, tau, dt,
-                                                 spec.integrator, spec.plant_steps, spec.payload_model,
-                                                 spec.soil_contact)
+        y_next, (qdd, tl, tip_i, qdd_range) = plant.step(arm, soil_true, model.knots_x, sample.kc, sample.rho, y, tau,
+                                                            dt, spec.integrator, spec.plant_steps, spec.payload_model,
+                                                            spec.soil_contact)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
-        rec = _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
+        rec = _substep_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
         depths = jnp.append(depths, soil.ground_z - tip_i[1])  # and the true one, for the monitor
         return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i], depths)  # the tip error vector: contour in record
 
@@ -206,8 +206,9 @@ def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
                       model.ctrl.soil.ground_z - kin.tip_position(arm, th)[1]])
 
 
-def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i, thd_i, da):
-    """The monitor at one substep: eta, the mismatch, the tube and the premises."""
+def _substep_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, da):
+    """The monitor at one substep: eta, the mismatch (at the start, and the largest |a - qdd| over
+    every integrator stage: A61's premise), the tube and the premises."""
     g, soil = model.ctrl.gains, model.soil
     mismatch = a - qdd  # commanded minus realised acceleration
     e_i = model.ref.q[i] - y.q
@@ -239,7 +240,7 @@ def _substep_record(model, spec, arm, y, i, a, qdd, tl, tip_i, tau, m_use, th_i,
         m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
         prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric), jnp.abs(mismatch - m_soil - m_fric),
                                                  v_i, th_i - y.q, thd_i - y.qd])])
-    return eta, mismatch, tau, tl, a, e_i, tip_err_i, tube_r, prem
+    return eta, mismatch, jnp.maximum(a - qdd_range[0], qdd_range[1] - a), tau, tl, a, e_i, tip_err_i, tube_r, prem
 
 
 def cost_floor(b_dt, p, eta, da, r):
@@ -273,7 +274,7 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
     tip = kin.tip_position(arm, y.q)
     tip_des = kin.tip_position(model.arm_nom, model.ref.q[i0])
     finite = jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.qd)) & jnp.all(jnp.abs(y1.q) < 1e3)
-    mis_peak = jnp.max(jnp.abs(s.mismatch), 0)
+    mis_peak = jnp.max(s.mismatch_stages, 0)  # |a - qdd| at every integrator stage (A61)
     # each stated premise's largest realised value over its bound, in records.PREMISES' order
     prem_ratios = jnp.stack([jnp.max(prem_peak[0] / b.premise_scale[0]), jnp.max(prem_peak[1] / b.premise_scale[1]),
                              prem_peak[2, 0] / b.payload_error[k], prem_peak[3, 0] / b.depth_bound[k],

@@ -34,7 +34,8 @@ class Command(NamedTuple):
 class Substeps(NamedTuple):
     """Per-substep arrays of one period (leading axis n_sub)."""
     eta: jnp.ndarray
-    mismatch: jnp.ndarray
+    mismatch: jnp.ndarray  # a - qdd at the substep's start
+    mismatch_stages: jnp.ndarray  # the largest |a - qdd| over the integrator's stages (A61's premise)
     tau: jnp.ndarray
     tau_load: jnp.ndarray
     accel: jnp.ndarray
@@ -78,7 +79,7 @@ class Step(NamedTuple):
     eta_halfwidth: jnp.ndarray  # (3,) that Omega_eta's half-width [rad/s^2]
     w_in: jnp.ndarray  # (3,) the period's exact disturbance w_k inside B_d Omega_eta
     eta_peak: jnp.ndarray  # (3,) largest |eta| over the substeps [rad/s^2]
-    mismatch_peak: jnp.ndarray  # (3,) largest |a - qdd| over the substeps [rad/s^2]
+    mismatch_peak: jnp.ndarray  # (3,) largest |a - qdd| over the substeps' integrator stages [rad/s^2]
     mismatch_in: jnp.ndarray  # (3,) mismatch_peak inside the period's bound M' (A60; the a-priori M where none)
     accel_peak: jnp.ndarray  # (3,) largest |a| commanded [rad/s^2]
     payload_err: jnp.ndarray  # () true payload minus the controller's [kg]

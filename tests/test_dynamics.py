@@ -380,3 +380,33 @@ def test_elastic_contact_is_integrable_at_the_plants_step(arm):
         assert moved > 1e-4  # the teeth do move
         errs[contact] = float(jnp.max(jnp.abs(coarse - fine))) / moved
     assert errs[SoilContact.ELASTIC] < 0.01 and errs[SoilContact.FADE] > 1.0, errs
+
+
+def test_plant_step_reports_every_stage_acceleration(arm):
+    """A61's premise |a - qdd| <= M' is on every integrator stage, so `plant.step` returns qdd's
+    lowest and highest over all of them (the monitor's `mismatch_stages`). Held against each
+    stage's qdd recomputed by hand for RK4 (one step and two): a range of the first stage alone
+    fails (a torque that swings the arm makes the stages differ by far more than round-off)."""
+    soil = default_soil()
+    knots = jnp.array([3.5, 7.25])
+    kc, rho = jnp.full(2, 1.5e5), jnp.full(2, 1800.0)
+    y0 = plant.initial_state(arm, jnp.array([0.6, -1.0, -1.0]), jnp.array([0.4, -0.8, 1.2]))
+    tau, dt = jnp.array([3.0e5, 1.0e5, 3.0e4]), 1e-3
+
+    def deriv(y):
+        d, qdd, _, _ = plant.plant_derivative(arm, soil, knots, kc, rho, y, tau)
+        return d, qdd
+
+    def stages(y, h):
+        k1, a1 = deriv(y)
+        k2, a2 = deriv(plant._axpy(y, k1, h / 2))
+        k3, a3 = deriv(plant._axpy(y, k2, h / 2))
+        _, a4 = deriv(plant._axpy(y, k3, h))
+        return jnp.stack([a1, a2, a3, a4])
+
+    y_half = plant.step(arm, soil, knots, kc, rho, y0, tau, dt / 2)[0]
+    for n_inner, qdds in ((1, stages(y0, dt)), (2, jnp.concatenate([stages(y0, dt / 2), stages(y_half, dt / 2)]))):
+        _, (qdd0, _, _, rng) = plant.step(arm, soil, knots, kc, rho, y0, tau, dt, n_inner=n_inner)
+        np.testing.assert_allclose(qdd0, qdds[0], rtol=1e-12)
+        np.testing.assert_allclose(rng, jnp.stack([qdds.min(0), qdds.max(0)]), rtol=1e-12, atol=1e-12)
+        assert float(jnp.max(rng[1] - rng[0])) > 1e-3  # the stages differ: the first alone would not do
