@@ -224,6 +224,9 @@ def run_cli(main, argv=None):
     except CliError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # before a study's own handler (its run) is in place: no traceback
+        print("interrupted (the process ends once a compilation in progress ends)", file=sys.stderr)
+        return 130
 
 
 def load_config(config_path=None, controller=None, gains_path=None, base=None):

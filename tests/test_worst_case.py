@@ -570,6 +570,34 @@ def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
     assert json.loads((out / "summary.json").read_text())["samples"] == 400
 
 
+def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
+    """Ctrl-C before the run's own handler is in place (the model's build, the compilations)
+    gets one line and exit 130, not a traceback (it was KeyboardInterrupt's, exit -2). The
+    signal is sent once the run's chunk folder is written, just before the build."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o"
+    cmd = [sys.executable, "-m", "studies.worst_case", "--samples", "4", "--config", str(LITERAL), "--out", str(out)]
+    p = subprocess.Popen(cmd, env=dict(os.environ, EXJAX_CACHE="off"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True, cwd=pathlib.Path(__file__).parents[1],
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a background job ignores it
+    try:
+        deadline = time.time() + 120
+        while not (out / "chunks" / "meta.json").exists() and time.time() < deadline and p.poll() is None:
+            time.sleep(0.05)
+        p.send_signal(signal.SIGINT)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, err[-500:]
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("interrupted"), err[-500:]
+
+
 @pytest.mark.slow
 def test_zigzag_study_tells_the_relay_from_the_fix(tmp_path):
     """studies.zigzag on the default run's worst bucket sample: the baseline's bucket error
