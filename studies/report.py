@@ -143,8 +143,9 @@ def write_report(out_dir: pathlib.Path):
     checks = [["containment (true state in its set)", s["containment"]["checks"], s["containment"]["violations"]],
               ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
               ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]],
-              *([["|a - qdd| within the mismatch bound M (premise of the structured and derived Omega_eta; since "
-                  "session 18 the period's M' of A60, which A61's e_dot cut rests on; since session 19 narrowed by A63)",
+              *([["|a - qdd| within the mismatch bound M at every integrator stage of every 1 ms substep (premise of "
+                  "the structured and derived Omega_eta; since session 18 the period's M' of A60, which A61's e_dot cut "
+                  "rests on; since session 19 narrowed by A63; checks: per period and joint)",
                   s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
                 if s["eta_bound"].get("method") in ("derived", "structured") else []),
               *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}" + (
