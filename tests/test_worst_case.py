@@ -581,10 +581,12 @@ def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
     import time
 
     out = tmp_path / "o"
-    cmd = [sys.executable, "-m", "studies.worst_case", "--samples", "4", "--config", str(LITERAL), "--out", str(out)]
+    argv = ["worst_case", "--samples", "4", "--config", str(LITERAL), "--out", str(out)]
+    # Python's own Ctrl-C handler in the child even where this process ignores SIGINT (a background job)
+    cmd = [sys.executable, "-c", "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+           f"sys.argv = {argv!r}; runpy.run_module('studies.worst_case', run_name='__main__')"]
     p = subprocess.Popen(cmd, env=dict(os.environ, EXJAX_CACHE="off"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         text=True, cwd=pathlib.Path(__file__).parents[1],
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a background job ignores it
+                         text=True, cwd=pathlib.Path(__file__).parents[1])
     try:
         deadline = time.time() + 120
         while not (out / "chunks" / "meta.json").exists() and time.time() < deadline and p.poll() is None:
