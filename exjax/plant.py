@@ -48,7 +48,7 @@ def _axpy(y, k, c):
 
 
 def rk4_step(fun, y, dt):
-    """Classical RK4 for a pytree state; returns (y_next, every stage's aux, the first's first)."""
+    """Classical RK4 for a pytree state; returns (y_next, every stage's aux in order)."""
     k1, a1 = fun(y)
     k2, a2 = fun(_axpy(y, k1, dt / 2))
     k3, a3 = fun(_axpy(y, k2, dt / 2))

@@ -536,32 +536,40 @@ def test_sigterm_while_a_chunk_is_written_waits_for_it(tmp_path, monkeypatch, ca
     assert len(chunks) == 1 and len(np.load(chunks[0])["index"]) == 4
 
 
+def _signal_when(cmd, env, ready, sig, poll_s):
+    """Start ``cmd`` in the repository, send ``sig`` once ``ready()`` holds (or after 120 s, or
+    when it has ended), and return (exit code, stderr)."""
+    import subprocess
+    import time
+
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         cwd=pathlib.Path(__file__).parents[1])
+    try:
+        deadline = time.time() + 120
+        while not ready() and time.time() < deadline and p.poll() is None:
+            time.sleep(poll_s)
+        p.send_signal(sig)
+        err = p.communicate(timeout=60)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return p.returncode, err
+
+
 def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
     """SIGTERM (a batch system's time limit) stops a run like Ctrl-C: exit 130, the saved
     chunks kept, a message naming --resume; the resumed run covers every sample."""
     import os
     import signal
-    import subprocess
     import sys
-    import time
 
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "studies.worst_case", "--samples", "400", "--chunk", "4", "--config", str(LITERAL),
            "--integration-check", "0", "--out", str(out)]
     # this process's devices: the batch program is the ``four`` fixture's, found in the cache
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={len(jax.local_devices())}")
-    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         cwd=pathlib.Path(__file__).parents[1])
-    try:
-        deadline = time.time() + 120
-        while len(list((out / "chunks").glob("chunk_*.npz"))) < 2 and time.time() < deadline and p.poll() is None:
-            time.sleep(0.2)
-        p.send_signal(signal.SIGTERM)
-        err = p.communicate(timeout=60)[1]
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, err[-500:]
+    rc, err = _signal_when(cmd, env, lambda: len(list((out / "chunks").glob("chunk_*.npz"))) >= 2, signal.SIGTERM, 0.2)
+    assert rc == 130, err[-500:]
     assert "rerun with --resume" in err
     kept = len(list((out / "chunks").glob("chunk_*.npz")))
     assert 2 <= kept < 100 and not (out / "summary.json").exists()
@@ -576,27 +584,16 @@ def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
     signal is sent once the run's chunk folder is written, just before the build."""
     import os
     import signal
-    import subprocess
     import sys
-    import time
 
     out = tmp_path / "o"
     argv = ["worst_case", "--samples", "4", "--config", str(LITERAL), "--out", str(out)]
     # Python's own Ctrl-C handler in the child even where this process ignores SIGINT (a background job)
     cmd = [sys.executable, "-c", "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
            f"sys.argv = {argv!r}; runpy.run_module('studies.worst_case', run_name='__main__')"]
-    p = subprocess.Popen(cmd, env=dict(os.environ, EXJAX_CACHE="off"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         text=True, cwd=pathlib.Path(__file__).parents[1])
-    try:
-        deadline = time.time() + 120
-        while not (out / "chunks" / "meta.json").exists() and time.time() < deadline and p.poll() is None:
-            time.sleep(0.05)
-        p.send_signal(signal.SIGINT)
-        err = p.communicate(timeout=60)[1]
-    finally:
-        if p.poll() is None:
-            p.kill()
-    assert p.returncode == 130, err[-500:]
+    rc, err = _signal_when(cmd, dict(os.environ, EXJAX_CACHE="off"), (out / "chunks" / "meta.json").exists,
+                           signal.SIGINT, 0.05)
+    assert rc == 130, err[-500:]
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("interrupted"), err[-500:]
 
 
