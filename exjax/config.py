@@ -97,10 +97,8 @@ class Config:
     observer_beta: float = 0.002
     observer_vel_bound: float = 0.05  # assumed bound on its velocity error [rad/s] (corner, envelope)
     comp_speed_eps: float = 0.01  # speed below which the controller's soil estimate fades [m/s]
-    payload_estimate: str = "plan"  # plan: integrated along the desired path; estimated: along
-    # the inner observer's estimated path, at the substep rate (two-rate only)
-    soil_ff: str = "estimated"  # direction of the CTC's soil-force estimate: the estimated tip
-    # velocity (the paper), or the planned one at the estimated pose (A48)
+    payload_estimate: str = "plan"  # plan: along the desired path; estimated: the inner observer's path (two-rate only)
+    soil_ff: str = "estimated"  # the CTC's soil-force direction: the estimated tip velocity (paper) or the plan's (A48)
     # arm and soil
     com_fraction: float = 0.5
     inertia_about: str = "com"
@@ -131,6 +129,7 @@ class Config:
     payload_factor: float = 1.0  # derived: |D^-1| bounded over payloads up to this x the plan's
     payload_error: float = 0.0  # derived: assumed bound on |true - estimated payload| [kg]
     payload_speed_bound: float = 0.0  # > 0: the payload error also <= rho_max b this int h_env dt per period [m/s] (A54)
+    payload_error_affine: tuple = ()  # (c, d): the payload error also <= c x the true payload + d [kg] (A68); (): none
     accel_bound: tuple = (math.inf, math.inf, math.inf)  # derived: assumed bound on |a| [rad/s^2]
     observer_angle_bound_deg: tuple = (1.5, 1.5, 6.0)  # structured: stated bound on |th - q| of the inner observer [deg]
     observer_rate_bound_deg: tuple = (60.0, 100.0, 360.0)  # structured: the same for |thd - qd| [deg/s]
@@ -158,10 +157,9 @@ class Config:
         for name in ("ts", "ik_lambda", "width", "noise_deg", "com_fraction", "pd_wn", "comp_speed_eps", "speed_eps",
                      "contact_length", "sample_range_scale", "noise_sample_scale"):
             finite_pos(name, getattr(self, name))
-        if not isinstance(self.n_sub, int) or self.n_sub < 1:
-            raise ValueError(f"n_sub must be a positive integer, got {self.n_sub!r}")
-        if not isinstance(self.plant_steps, int) or self.plant_steps < 1:
-            raise ValueError(f"plant_steps must be a positive integer, got {self.plant_steps!r}")
+        for name in ("n_sub", "plant_steps"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {self.integrator!r}; choose from {', '.join(INTEGRATORS)}")
         for name in ("kc_range", "rho_range"):
@@ -192,12 +190,10 @@ class Config:
             raise ValueError("torque_limit must be three numbers > 0 (inf: off) and torque_excess_bound three finite numbers >= 0")
         if any(v > 0 for v in exc) and (self.eta_method != "structured" or not all(math.isfinite(v) for v in lim)):
             raise ValueError("torque_excess_bound > 0 needs finite torque limits and the structured Omega_eta (A49)")
-        if self.payload_estimate not in ("plan", "estimated"):
-            raise ValueError(f"unknown payload_estimate {self.payload_estimate!r}; choose from plan, estimated")
-        if self.payload_model not in tuple(m.value for m in PayloadModel):
-            raise ValueError(f"unknown payload_model {self.payload_model!r}; choose from front, speed")
-        if self.soil_contact not in tuple(m.value for m in SoilContact):
-            raise ValueError(f"unknown soil_contact {self.soil_contact!r}; choose from elastic, fade")
+        for name, kind in (("payload_estimate", PayloadEstimate), ("payload_model", PayloadModel),
+                           ("soil_contact", SoilContact), ("soil_ff", SoilFeedforward)):
+            if getattr(self, name) not in (choices := tuple(m.value for m in kind)):
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; choose from {', '.join(choices)}")
         spread = self.contact_length_spread
         if not (isinstance(spread, (int, float)) and math.isfinite(spread) and spread >= 1):
             raise ValueError(f"contact_length_spread must be a finite number >= 1, got {spread!r}")
@@ -209,8 +205,6 @@ class Config:
         if self.soil_contact == "elastic" and self.ts / self.n_sub / self.plant_steps > 1e-3 * (1 + 1e-9):
             raise ValueError(f"soil_contact = 'elastic' needs a plant step <= 1 ms (its spring and relaxation, A58); "
                              f"this one is {1e3 * self.ts / self.n_sub / self.plant_steps:g} ms: raise n_sub or plant_steps")
-        if self.soil_ff not in ("estimated", "plan"):
-            raise ValueError(f"unknown soil_ff {self.soil_ff!r}; choose from estimated, plan")
         if self.payload_estimate == "estimated" and self.structure != "two_rate":
             raise ValueError("payload_estimate = 'estimated' needs structure = 'two_rate'")
         if self.eta_method in ("derived", "structured") and self.structure != "two_rate":
@@ -225,6 +219,11 @@ class Config:
         for name in ("payload_error", "payload_speed_bound", "eta_depth_margin", "friction_scale", "bucket_volume"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"{name} must be finite and >= 0")
+        aff = self.payload_error_affine
+        if aff and not (len(aff) == 2 and all(math.isfinite(v) and v >= 0 for v in aff) and aff[1] > 0
+                        and self.eta_method in ("derived", "structured")):
+            raise ValueError(f"payload_error_affine must be empty or (c >= 0, d > 0) finite, with eta_method = 'derived' "
+                             f"or 'structured' (it is their premise), got {aff!r}")
         if len(self.accel_bound) != 3 or not all(v > 0 for v in self.accel_bound):
             raise ValueError("accel_bound must be three positive numbers")
         if self.eta_method in ("derived", "structured") and self.payload_error > 0 \
@@ -305,6 +304,7 @@ FIELD_INFO = dict(
     eta_depth_margin=(ETA, "m", "cut depth allowed beyond the plan's (envelope)"),
     payload_factor=(ETA, "", "|D^-1| bounded over payloads up to this times the plan's"),
     payload_error=(PREM, "kg", "|true - estimated payload|"),
+    payload_error_affine=(PREM, "-, kg", "(c, d): and |true - estimated payload| <= c x the true payload + d"),
     payload_speed_bound=(PREM, "m/s", "and |true - estimated payload| <= rho_max b this x the envelope depth's integral so far"),
     accel_bound=(PREM, "rad/s^2", "|a| per joint"),
     observer_angle_bound_deg=(PREM, "deg", "inner observer's |theta - q|"),
@@ -320,15 +320,15 @@ FIELD_INFO = dict(
 
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
                 eta_margin=0.1, eta_depth_margin=0.3, payload_estimate="estimated", payload_error=1200.0,
-                payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 72.0, 300.0), observer_angle_bound_deg=(1.5, 1.5, 6.0),
-                observer_rate_bound_deg=(60.0, 100.0, 360.0), soil_contact="elastic",
+                payload_error_affine=(0.9, 100.0), payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 72.0, 300.0),
+                observer_angle_bound_deg=(1.5, 1.5, 6.0), observer_rate_bound_deg=(60.0, 100.0, 360.0), soil_contact="elastic",
                 contact_length_spread=2.0, rate_strip=True)
 """The two-rate structure (MODEL.md "Rates"; docs/assumptions.md A13, A25-A28, A39-A41 and the
-raises A52-A67): CTC on its own 1 ms angle samples with a 30 rad/s critically damped loop, the
+raises A52-A68): CTC on its own 1 ms angle samples with a 30 rad/s critically damped loop, the
 payload estimated along the observer's path, and the structured Omega_eta (docs/estimator.md):
 the soil torque's mismatch in any direction at the envelope's depth (plan + 30 cm, A64), the
-payload error (at most 1200 kg, A56, and the bucket's capacity, A55) under |a| <= accel_bound
-(A65, A66), the rigid-body and friction terms at the stated observer error (A65), margin 0.1,
+payload error (at most 1200 kg, A56, and 0.9 x the true payload + 100 kg, A68, and the bucket's
+capacity, A55) under |a| <= accel_bound (A65, A66), the rigid-body and friction terms at the stated observer error (A65), margin 0.1,
 plus the observer's part; every premise checked at every 1 ms substep. The plant: RK4 at 1 ms
 (A21, A47) with the elastic soil contact (A58), its contact length drawn per sample in [0.5,
 2] cm (A59)."""
@@ -351,7 +351,7 @@ LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_ex
               "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0,
               "soil_contact": "fade", "speed_eps": 0.01, "contact_length": 0.01,
               "contact_length_spread": 1.0, "rate_strip": False,
-              "sample_slabs": False}
+              "sample_slabs": False, "payload_error_affine": []}
 
 
 def comparable(d: dict) -> dict:

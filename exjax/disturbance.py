@@ -7,8 +7,6 @@ error, |D^-1|) at build time, and ``pad`` (the inner observer's part, from the g
 """
 from __future__ import annotations
 
-import functools
-import math
 from typing import Callable, NamedTuple
 
 import jax
@@ -22,21 +20,8 @@ from exjax import soil as soil_mod
 from exjax.config import Config
 from exjax.corners import controller_soil, eta_bounds, eta_corner_values, eta_envelope_values, window_max  # noqa: F401
 from exjax.params import Arm, Soil
-
-
-def bucket_cap(cfg: Config) -> float:
-    """The heaviest payload the bucket holds [kg]: rho_max x bucket_volume (A55; inf without
-    a capacity). The plant's payload and the estimate both stop there, so neither, nor their
-    difference, can exceed it while rho_s stays in its range (the loop checks the payload)."""
-    return cfg.rho_range[1] * cfg.bucket_volume * (1 + 1e-9) if cfg.bucket_volume > 0 else math.inf
-
-
-def payload_grid(m_nom, cfg: Config):
-    """(5,) the payloads the |D^-1| bounds are maximised over: 0 to the smaller of
-    payload_factor x the plan's heaviest at rho's maximum and the bucket's capacity (the cap
-    the loop checks)."""
-    top = jnp.max(m_nom) * cfg.rho_range[1] / (0.5 * sum(cfg.rho_range)) * cfg.payload_factor
-    return jnp.linspace(0.0, 1.0, 5) * jnp.minimum(top, bucket_cap(cfg))
+from exjax.payload import (_payload_gain, affine_premise, bucket_cap, cell_max, payload_cell_premise,  # noqa: F401
+                           payload_error_bound, payload_grid, payload_mismatch_bound)
 
 
 _tip_path = jax.jit(jax.vmap(kin.tip_position, (None, 0)))  # (S, 2) tip positions along a path
@@ -60,68 +45,6 @@ def dinv_bound(arm: Arm, q, m_nom, cfg: Config):
     n, ns = cfg.n_steps, cfg.n_sub
     vals = np.asarray(_dinv_poses(arm, jnp.asarray(q[: n * ns]), payload_grid(m_nom, cfg)))
     return window_max(vals.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window)
-
-
-def payload_error_bound(depth_bound, width, cfg: Config):
-    """(n_steps,) the payload-error premise per period [kg] (A54): payload_error, and with
-    payload_speed_bound V > 0 at most rho_max b V Ts (h_0 + ... + h_k), h the envelope's
-    depth per period: what tip speeds up to V at depths inside the envelope can sweep into
-    the bucket, or into the estimate, by the end of period k; and at most the bucket's
-    capacity (``bucket_cap``: both payloads lie in [0, cap]). The loop checks the payload
-    error itself against it at every substep, so the premise can fail whatever V is."""
-    pe = np.full(cfg.n_steps, min(float(cfg.payload_error), bucket_cap(cfg)))
-    if cfg.payload_speed_bound > 0:
-        swept = cfg.rho_range[1] * float(width) * cfg.payload_speed_bound * cfg.ts * np.cumsum(np.asarray(depth_bound))
-        pe = np.minimum(pe, swept)
-    return pe
-
-
-def payload_mismatch_bound(arm: Arm, q, qd, m_nom, pe, cfg: Config, structured: bool = False, n_mass: int = 9):
-    """(n_steps, 3) what a payload error does to a - qdd, along the plan.
-
-    With the estimate m^ and the true payload m = m^ + dm, D(m) = D(m^) + dm P and
-    N(m) = N(m^) + dm n_1 (P, n_1 the payload's inertia and bias per kg at the bucket COM):
-    a - qdd = dm D(m)^-1 (P a + n_1), D at the TRUE payload. For a given true payload it is
-    linear in dm, so over |dm| <= pe_k (the period's premise, ``payload_error_bound``) and
-    |a| <= accel_bound it is at most pe_k g(m), g(m) = |D(m)^-1 P| accel_bound + |D(m)^-1 n_1|
-    (``structured``: the exact maximum of the linear map over the |a| box, per joint; else
-    |D(m)^-1| (|P| accel_bound + |n_1|)). g is maximised over the true payload m in [0, the
-    |D^-1| grid's cap] (n_mass points; the cap is checked) at every pose of the period and
-    +- eta_window periods, and inflated by 10 % for the grids. Until session 13 the grid
-    paired dm with the plan's payload as the estimate, which misses an estimate heavier than
-    the plan over a light true payload.
-    Without a swept-soil premise (payload_speed_bound = 0) it is zero while the plan has no
-    payload within the window, as before."""
-    n, ns = cfg.n_steps, cfg.n_sub
-    masses = np.linspace(0.0, float(payload_grid(np.asarray(m_nom), cfg)[-1]), n_mass)
-    g = np.asarray(_payload_gain(arm, q[: n * ns], qd[: n * ns], jnp.asarray(masses), jnp.asarray(cfg.accel_bound),
-                                 structured))
-    g = window_max(g.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
-    v = 1.1 * np.asarray(pe, float)[:, None] * g
-    if cfg.payload_speed_bound > 0:
-        return v
-    has = window_max(np.asarray(m_nom)[: n * ns].reshape(n, ns).max(axis=1) > 1.0, cfg.eta_window)  # softplus > 0
-    return np.where(has[:, None], v, 0.0)
-
-
-@functools.partial(jax.jit, static_argnums=5)
-def _payload_gain(arm: Arm, q, qd, masses, a_max, structured: bool):
-    """(S, 3) at every pose of the plan, the payload error's effect per kg, maximised over the
-    true payloads ``masses``."""
-    def at(qi, qdi):
-        p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
-        b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
-        v = jnp.abs(p) @ a_max + jnp.abs(b)
-
-        def one(m):
-            d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, m))
-            if structured:
-                return jnp.abs(d_inv @ p) @ a_max + jnp.abs(d_inv @ b)
-            return jnp.abs(d_inv) @ v
-
-        return jnp.max(jax.vmap(one)(masses), axis=0)
-
-    return jax.vmap(at)(q, qd)
 
 
 def derived_eta_parts(model, cfg: Config, kp, kv):

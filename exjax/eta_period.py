@@ -19,14 +19,15 @@ import numpy as np
 from exjax import dynamics as dyn
 from exjax.config import Config
 from exjax.corners import window_max
-from exjax.disturbance import CORNERS, payload_error_bound, payload_grid, premise_limits, soil_mismatch_bound
+from exjax.disturbance import CORNERS, premise_limits, soil_mismatch_bound
+from exjax.payload import N_MASS, cell_max, payload_error_bound, payload_grid
 from exjax.params import Arm, Soil
 
 
 @jax.jit
 def _payload_mats(arm: Arm, q, qd, masses):
-    """(S, 3, 3), (S, 3): at every pose, the elementwise max over the true payloads of
-    |D(m)^-1 P| and |D(m)^-1 n_1| (``payload_mismatch_bound``'s gain, split by |a|)."""
+    """(n_mass, S, 3, 3), (n_mass, S, 3): at every pose and true payload, |D(m)^-1 P| and
+    |D(m)^-1 n_1| (``payload_mismatch_bound``'s gain, split by |a|)."""
     def at(qi, qdi):
         p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
         b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
@@ -35,10 +36,10 @@ def _payload_mats(arm: Arm, q, qd, masses):
             d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, m))
             return jnp.abs(d_inv @ p), jnp.abs(d_inv @ b)
 
-        g, nn = jax.vmap(one)(masses)
-        return g.max(axis=0), nn.max(axis=0)
+        return jax.vmap(one)(masses)
 
-    return jax.vmap(at)(q, qd)
+    g, nn = jax.vmap(at)(q, qd)
+    return jnp.moveaxis(g, 1, 0), jnp.moveaxis(nn, 1, 0)
 
 
 @jax.jit
@@ -76,15 +77,16 @@ def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
     n, ns = cfg.n_steps, cfg.n_sub
     lim = premise_limits(arm, soil, q, m_nom, cfg)
     pe = payload_error_bound(lim["depth_bound"], soil.width, cfg)
-    masses = np.linspace(0.0, float(payload_grid(np.asarray(m_nom), cfg)[-1]), 9)
+    masses = np.linspace(0.0, float(payload_grid(np.asarray(m_nom), cfg)[-1]), N_MASS)
     g_pay, n_pay = (np.asarray(x) for x in _payload_mats(arm, jnp.asarray(q[: n * ns]), jnp.asarray(qd[: n * ns]),
                                                           jnp.asarray(masses)))
-    g_pay = window_max(g_pay.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window)
-    n_pay = window_max(n_pay.reshape(n, ns, 3).max(axis=1), cfg.eta_window)
-    scale = 1.1 * np.asarray(pe, float)
+    g_pay = np.stack([window_max(g.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window) for g in g_pay])
+    n_pay = np.stack([window_max(g.reshape(n, ns, 3).max(axis=1), cfg.eta_window) for g in n_pay])
+    # each cell of true payloads at its own premise (A68), as payload_mismatch_bound
+    g_pay, n_pay = 1.1 * cell_max(g_pay, masses, pe, cfg), 1.1 * cell_max(n_pay, masses, pe, cfg)
     if cfg.payload_speed_bound <= 0:  # as payload_mismatch_bound: zero while the plan has no payload nearby
         has = window_max(np.asarray(m_nom)[: n * ns].reshape(n, ns).max(axis=1) > 1.0, cfg.eta_window)
-        scale = np.where(has, scale, 0.0)
+        g_pay, n_pay = g_pay * has[:, None, None], n_pay * has[:, None]
     e0 = np.deg2rad(np.asarray(cfg.observer_angle_bound_deg, float))
     e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg, float))
     idx = np.arange(0, n * ns, max(ns // 10, 1))
@@ -98,8 +100,8 @@ def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
     if any(v > 0 for v in cfg.torque_excess_bound):
         rest = rest + np.einsum("kjl,l->kj", dinv, np.asarray(cfg.torque_excess_bound, float))
     k = 1 + cfg.eta_margin
-    gain = k * (scale[:, None, None] * g_pay + g_st)
-    const = k * (rest + scale[:, None] * n_pay + n_st) + cfg.eta_floor
+    gain = k * (g_pay + g_st)
+    const = k * (rest + n_pay + n_st) + cfg.eta_floor
     # the soil part per metre of the true and of the estimated depth (A63): it is
     # g (kc_hi h + kc_nom h^) with g the unit-depth row gain over kc_hi + kc_nom
     kc_hi, kc_nom = cfg.kc_range[1], 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])

@@ -223,12 +223,12 @@ def _substep_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m
         eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
     tip_err_i = jnp.linalg.norm(tip_i - model.ref.tip[i])
     # premises checked at every substep: the observer's error (two-rate), the payload
-    # error, the true cut depth, the elastic contact's |shear| <= 1 (its force within
+    # error (in kg, and over its premise at the true payload), the true cut depth, the elastic contact's |shear| <= 1 (its force within
     # k_c b h, A58; 0 for the fade); with diagnostics, the mismatch split into the soil
     # torque's and the friction's part (through the true D^-1) and the rest
     # (payload and the rigid-body terms at the estimated state)
     prem = jnp.stack([jnp.abs(th_i - y.q), jnp.abs(thd_i - y.qd),
-                      jnp.broadcast_to(jnp.abs(y.payload - m_use), (3,)),
+                      mon.payload_premise(model.bounds, i // spec.n_sub, y.payload, m_use),
                       jnp.broadcast_to(jnp.maximum(soil_mod.cut_depth(soil, tip_i), soil_mod.cut_depth(
                           soil, kin.tip_position(model.arm_nom, th_i))), (3,)),
                       jnp.broadcast_to(jnp.linalg.norm(y.shear), (3,))])
@@ -277,7 +277,7 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
     mis_peak = jnp.max(s.mismatch_stages, 0)  # |a - qdd| at every integrator stage (A61)
     # each stated premise's largest realised value over its bound, in records.PREMISES' order
     prem_ratios = jnp.stack([jnp.max(prem_peak[0] / b.premise_scale[0]), jnp.max(prem_peak[1] / b.premise_scale[1]),
-                             prem_peak[2, 0] / b.payload_error[k], prem_peak[3, 0] / b.depth_bound[k],
+                             prem_peak[2, 1], prem_peak[3, 0] / b.depth_bound[k],
                              jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound), jnp.max(mis_peak / dis.mismatch),
                              y1.payload / b.payload_cap])
     cut = jax.lax.dynamic_slice_in_dim(model.ref.in_cut, i0, spec.n_sub)
@@ -302,7 +302,7 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
         tip_err_sub=s.tip_err, tip_err_peak=jnp.max(s.tip_err),
         e_peak=jnp.maximum(jnp.max(jnp.abs(s.e), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
         eta_ratio=eta_ratio, tube_ratio=jnp.max(s.tube, axis=0), eps_peak=prem_peak[:2],
-        payload_err_peak=prem_peak[2, 0], payload_err_ratio=prem_peak[2, 0] / b.payload_error[k],
+        payload_err_peak=prem_peak[2, 0], payload_err_ratio=prem_peak[2, 1],
         depth_peak=prem_peak[3, 0],
         # within the envelope, and (A63) the true depth at every substep within its sample's bound
         depth_in=~(prem_peak[3, 0] > b.depth_bound[k]) & ~jnp.any(s.depths[:, 2] > s.depths[:, 0] + 1e-12),

@@ -1,6 +1,7 @@
 """Soundness flags of one control step, computed from the true state apart from the
 estimator (which never sees it): is the true state in the set the estimator keeps, and
-did the true disturbance stay inside the bound the sets were built with?"""
+did the true disturbance stay inside the bound the sets were built with, and the payload
+error inside its premise?"""
 from __future__ import annotations
 
 import jax
@@ -27,3 +28,12 @@ def disturbance_in(tmpl: sets.Template, w_support, w_true, tol):
 def eta_in(eta_sub, lo, hi, tol=1e-12):
     """(3,) every substep's eta inside Omega_eta = [lo, hi] (per joint)."""
     return jnp.all((eta_sub >= lo - tol) & (eta_sub <= hi + tol), axis=0)
+
+
+def payload_premise(b, k, m_true, m_use):
+    """(3,): |dm| [kg] and, twice, |dm| over its premise min(pe_k, c m + d) at the true
+    payload m (A54, A68; above 1: broken). Without the affine premise, |dm| / pe_k."""
+    err = jnp.abs(m_true - m_use)
+    c, d = b.payload_error_affine[0], b.payload_error_affine[1]
+    ratio = err / jnp.minimum(b.payload_error[k], c * m_true + d)
+    return jnp.stack([err, ratio, ratio])

@@ -100,7 +100,7 @@ class Step(NamedTuple):
     tube_ratio: jnp.ndarray  # (2, 3) largest |e|, |e_dot| over the a-priori tube (above 1: outside; 0 where none)
     eps_peak: jnp.ndarray  # (2, 3) largest inner-observer error |th - q|, |thd - qd| over the substeps
     payload_err_peak: jnp.ndarray  # () largest payload error over the substeps [kg]
-    payload_err_ratio: jnp.ndarray  # () payload_err_peak over the period's stated premise (above 1: broken; A54)
+    payload_err_ratio: jnp.ndarray  # () the largest payload error over its premise at any substep (above 1: broken; A54, A68)
     depth_peak: jnp.ndarray  # () deepest cut of the true and the estimated tip over the substeps [m]
     depth_in: jnp.ndarray  # () depth_peak within the envelope's depth
     contact_in: jnp.ndarray  # () the elastic contact's |shear| <= 1 at every substep (force <= k_c b h, A58)

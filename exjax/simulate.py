@@ -121,6 +121,7 @@ class Bounds:
     payload_cap: jnp.ndarray  # () heaviest payload the |D^-1| bound covers [kg] (inf: none)
     premise_scale: jnp.ndarray  # (2, 3) stated observer-error bounds (structured) [rad, rad/s] (inf: none)
     payload_error: jnp.ndarray  # (n_steps,) stated payload-error bound per period [kg] (inf: none; A54)
+    payload_error_affine: jnp.ndarray  # (2,) (c, d): and |dm| <= c x the true payload + d [-, kg] ((0, inf): none; A68)
     accel_bound: jnp.ndarray  # (3,) stated |a| bound [rad/s^2] (inf: none)
     # the estimator's M from the period's commanded |a| (A60): min(M, post_const + post_gain @ alpha)
     post_gain: jnp.ndarray  # (n_steps, 3, 3) [1] (0 where the method has none)
@@ -362,6 +363,7 @@ def build_model(cfg: Config) -> Model:
             payload_error=np.asarray(dist.payload_error_bound(lim["depth_bound"], soil.width, cfg)
                                      if cfg.eta_method in ("derived", "structured")
                                      else np.full(n, np.inf)),
+            payload_error_affine=np.asarray(dist.affine_premise(cfg), float),
             accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3,
                                    float),
             post_gain=post_gain, post_const=post_const, post_soil=post_soil),

@@ -30,7 +30,8 @@ def realised_premises(parts, cfg=None) -> dict:
     """{premise: largest realised value} over the finite samples of the reductions ``parts``,
     in the config's units (deg, deg/s, rad/s^2, kg). A payload-error premise per period
     (``cfg.payload_speed_bound`` > 0, A54) is scaled, all its terms, by the largest
-    realised ratio to it (``payload_speed_bound`` then joins the dict)."""
+    realised ratio to it (``payload_speed_bound`` then joins the dict, and with an affine
+    premise, A68, ``payload_error_affine``)."""
     import numpy as np
 
     def worst(key):
@@ -41,6 +42,8 @@ def realised_premises(parts, cfg=None) -> dict:
         r = float(worst("max_payload_err_ratio"))
         from exjax.disturbance import bucket_cap  # every term of the premise: the stated, the capacity's, the swept
         pay = dict(payload_error=min(cfg.payload_error, bucket_cap(cfg)) * r, payload_speed_bound=cfg.payload_speed_bound * r)
+        if cfg.payload_error_affine:  # and the affine premise in the true payload (A68)
+            pay["payload_error_affine"] = tuple(float(v) * r for v in cfg.payload_error_affine)
     else:
         pay = dict(payload_error=float(worst("max_payload_err")))
     return dict(**pay, observer_angle_bound_deg=tuple(map(float, eps[0])), observer_rate_bound_deg=tuple(map(float, eps[1])),

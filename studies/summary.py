@@ -98,6 +98,8 @@ def checked_premises(cfg, model, has_tube):
         pe = f"{min(cfg.payload_error, cap):g} kg" + (" (rho_max x the bucket's volume)" if cap < cfg.payload_error else "")
         pe += (f" and <= rho_max b {cfg.payload_speed_bound:g} m/s x the envelope depth's integral so far"
                if cfg.payload_speed_bound else "")
+        if cfg.payload_error_affine:
+            pe += " and <= {:g} x the true payload + {:g} kg (A68)".format(*cfg.payload_error_affine)
         m_txt = ("M' (the period's, from the |a| it commanded, A60" + (", and the depths its samples allow, A63)" if
                  cfg.rate_strip else ")")) if cfg.eta_method == "structured" else "M"
         out.append(f"|a - qdd| <= {m_txt} (every integrator stage of every 1 ms substep), payload error <= {pe}, "

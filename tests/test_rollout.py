@@ -103,11 +103,24 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     # which the run exercised (above 0) without reaching its bound
     np.testing.assert_array_equal(out["premise_ratio"], out["premise_ratios"].max(axis=-1))
     assert np.all(out["premise_ratios"].max(axis=(0, 1)) > 0) and np.all(out["premise_ratios"] < 1)
-    # the payload-error premise per period (A54): the ratio the monitor reports is the
-    # realised error over that period's premise, below 1 here
+    # the payload-error premise: per period (A54) and at the true payload m, |dm| <= c m + d
+    # (A68); the ratio the monitor reports is the realised error over the smaller of the two at
+    # every substep, below 1 here and never below the error over the period's premise alone
     pe = np.asarray(model.bounds.payload_error)
-    np.testing.assert_allclose(out["payload_err_ratio"], out["payload_err_peak"] / pe, rtol=1e-12)
+    assert np.all(out["payload_err_ratio"] >= out["payload_err_peak"] / pe * (1 - 1e-12))
     assert np.all(out["payload_err_ratio"] <= 1) and out["payload_err_ratio"].max() > 0
+    # c = 0: the premise is min(pe_k, d) exactly (d = inf: pe_k alone), and a d below the
+    # realised error breaks it; c > 0: the ratio lies between those of pe_k and min(pe_k, d)
+    aff = lambda c, d: replace(model, bounds=replace(model.bounds, payload_error_affine=np.array([c, d])))
+    alone = as_np(batched_rollout(aff(0.0, np.inf), batch, spec))
+    np.testing.assert_allclose(alone["payload_err_ratio"], out["payload_err_peak"] / pe, rtol=1e-12)
+    d = 0.5 * out["payload_err_peak"].max()
+    flat = as_np(batched_rollout(aff(0.0, d), batch, spec))
+    np.testing.assert_allclose(flat["payload_err_ratio"], out["payload_err_peak"] / np.minimum(pe, d), rtol=1e-12)
+    assert flat["payload_err_ratio"].max() > 1.9 and (flat["premise_ratios"][..., 2] > 1).any()
+    sloped = as_np(batched_rollout(aff(0.05, d), batch, spec))["payload_err_ratio"]
+    assert np.all(sloped >= alone["payload_err_ratio"] * (1 - 1e-12))
+    assert np.all(sloped <= flat["payload_err_ratio"] * (1 + 1e-12)) and (sloped < flat["payload_err_ratio"] * 0.99).any()
     # the guarantee check must catch a deliberately too-small Omega_eta (both the a-priori one
     # and the period's from the commanded |a|, A60, which the estimator uses where it is
     # tighter: everywhere here), and the monitor a too-small payload-error premise

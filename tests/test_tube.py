@@ -157,7 +157,7 @@ def test_payload_bound_follows_its_premise_per_period_and_is_nearly_attained(arm
     from exjax import disturbance as dist
     from exjax import dynamics as dyn
 
-    base = dict(dataclasses.asdict(two_rate_config()), n_sub=1, eta_window=0)
+    base = dict(dataclasses.asdict(two_rate_config()), n_sub=1, eta_window=0, payload_error_affine=())  # pe_k alone
     cfg = types.SimpleNamespace(**base, n_steps=3)
     pe = dist.payload_error_bound(np.array([0.3, 0.5, 0.5]), 1.2, cfg)
     rho = cfg.rho_range[1]
@@ -189,6 +189,48 @@ def test_payload_bound_follows_its_premise_per_period_and_is_nearly_attained(arm
     const = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m, np.full(3, pe.max()), cfg, True))
     np.testing.assert_allclose(const[2], bound[2], rtol=1e-12)  # the same premise at the heaviest period
     assert np.all(bound[0] < 0.7 * const[0])
+
+
+def test_payload_bound_under_the_affine_premise_is_sound_and_smaller(arm):
+    """The payload part with |dm| <= min(pe_k, c m + d), m the true payload (A68): brute force
+    over true payloads and every |dm| the premise allows at each of them never exceeds the
+    bound; the bound is reached to within its 10 %, the mass grid and the cell's slope
+    (each cell of the grid takes the premise at its heavier end); it is below the bound of
+    pe_k alone where c m + d < pe_k, and equal to it where the affine premise never binds."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+
+    from exjax import disturbance as dist
+    from exjax import dynamics as dyn
+
+    q = np.array([[0.35, -1.6, -1.4], [0.3, -1.5, -1.2], [0.25, -1.4, -0.9]])
+    qd = np.array([[0.2, -0.4, 0.9], [0.1, -0.3, 1.2], [0.0, -0.2, 1.5]])
+    m, pe = np.array([100.0, 300.0, 600.0]), np.array([250.0, 700.0, 1500.0])
+    base = dict(dataclasses.asdict(two_rate_config()), n_sub=1, eta_window=0, payload_error_affine=(0.4, 60.0))
+    cfg = types.SimpleNamespace(**base, n_steps=3)
+    bound = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m, pe, cfg, True))
+    a_max, cap = np.asarray(cfg.accel_bound), float(dist.payload_grid(m, cfg)[-1])
+
+    def value(qi, qdi, m_true, frac, pe_k):  # |dm| = frac x its premise at m_true
+        p = dyn.mass_matrix(arm, qi, 1.0) - dyn.mass_matrix(arm, qi, 0.0)
+        b = dyn.bias_forces(arm, qi, qdi, 1.0) - dyn.bias_forces(arm, qi, qdi, 0.0)
+        d_inv = jnp.linalg.inv(dyn.mass_matrix(arm, qi, m_true))
+        dm = frac * jnp.minimum(pe_k, 0.4 * m_true + 60.0)
+        return dm * (jnp.abs(d_inv @ p) @ a_max + jnp.abs(d_inv @ b))
+
+    f = jax.jit(jax.vmap(jax.vmap(value, (None, None, None, 0, None)), (None, None, 0, None, None)))
+    plain = types.SimpleNamespace(**base, n_steps=3)
+    plain.payload_error_affine = ()
+    alone = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m, pe, plain, True))
+    for k in range(3):
+        brute = np.asarray(f(q[k], qd[k], np.linspace(0.0, cap, 1601), np.linspace(0.0, 1.0, 11), pe[k])).max(axis=(0, 1))
+        assert np.all(brute <= bound[k] * (1 + 1e-12)), (k, brute, bound[k])
+        assert np.all(bound[k] <= 1.1 * 2.0 * brute), (k, brute, bound[k])
+        assert np.all(bound[k] < 0.9 * alone[k]), (k, bound[k], alone[k])
+    cfg.payload_error_affine = (1.0, 2000.0)  # c m + d > pe_k everywhere: pe_k alone
+    np.testing.assert_allclose(dist.payload_mismatch_bound(arm, q, qd, m, pe, cfg, True), alone, rtol=1e-14)
 
 
 def test_state_bound_attained_at_a_corner_and_never_exceeded_inside(arm):
@@ -300,7 +342,7 @@ def test_period_omega_eta_from_the_commanded_accel(arm):
     cfg = types.SimpleNamespace(**{**dataclasses.asdict(two_rate_config()), "n_sub": 1, "eta_window": 0}, n_steps=1)
     grid = dist.payload_grid(np.array([m]), cfg)
     e0, e1 = np.deg2rad(cfg.observer_angle_bound_deg), np.deg2rad(cfg.observer_rate_bound_deg)
-    g_p, n_p = (np.asarray(x)[0] for x in ep._payload_mats(arm, q[None], qd[None], grid))
+    g_p, n_p = (np.asarray(x).max(axis=0)[0] for x in ep._payload_mats(arm, q[None], qd[None], grid))  # max over payloads
     g_s, n_s = (np.asarray(x)[0] for x in ep._state_mats(arm, q[None], qd[None], jnp.array([m]), grid, e0, e1))
     alpha = np.array([12.0, 20.0, 90.0])
     rng = np.random.default_rng(3)

@@ -17,6 +17,7 @@ KEYS = {"samples", "seed", "controller", "tracking_error_deg", "tracking_bound_d
 
 LITERAL = pathlib.Path(__file__).parents[1] / "configs" / "literal.toml"
 ELASTIC = "structure = 'two_rate'\nn_sub = 100\nsoil_contact = 'elastic'"  # a valid elastic-contact base
+STRUCTURED = "structure = 'two_rate'\neta_method = 'structured'"  # valid alone
 
 
 def run(args):
@@ -148,7 +149,10 @@ def test_bad_output_path_one_line_exit_2(where, capsys, tmp_path):
                                   "soil_contact = 'elastic'\ncontact_length = -0.01", "contact_length = 0.001",
                                   "contact_length_spread = 2.0",  # the fade has no contact length (A59)
                                   f"{ELASTIC}\ncontact_length_spread = 0.5", f"{ELASTIC}\ncontact_length_spread = nan",
-                                  f"{ELASTIC}\ncontact_length = 0.008\ncontact_length_spread = 2.0"])
+                                  f"{ELASTIC}\ncontact_length = 0.008\ncontact_length_spread = 2.0",
+                                  "payload_error_affine = [0.5, 100.0]",  # A68 is the derived/structured methods' premise
+                                  *(f"{STRUCTURED}\npayload_error_affine = {v}" for v in ("[0.5]", "[0.5, 0.0]", "[nan, 100.0]",
+                                                                                      "[-0.1, 100.0]", "['a', 1.0]"))])
 def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
     f = tmp_path / "c.toml"
     f.write_text(body)
