@@ -320,15 +320,15 @@ FIELD_INFO = dict(
 
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
                 eta_margin=0.1, eta_depth_margin=0.3, payload_estimate="estimated", payload_error=1200.0,
-                payload_error_affine=(0.9, 100.0), payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 72.0, 300.0),
+                payload_error_affine=(), payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 72.0, 300.0),
                 observer_angle_bound_deg=(1.5, 1.5, 6.0), observer_rate_bound_deg=(60.0, 100.0, 360.0), soil_contact="elastic",
                 contact_length_spread=2.0, rate_strip=True)
 """The two-rate structure (MODEL.md "Rates"; docs/assumptions.md A13, A25-A28, A39-A41 and the
-raises A52-A68): CTC on its own 1 ms angle samples with a 30 rad/s critically damped loop, the
+raises A52-A67; A68 withdrawn, A69): CTC on its own 1 ms angle samples with a 30 rad/s critically damped loop, the
 payload estimated along the observer's path, and the structured Omega_eta (docs/estimator.md):
 the soil torque's mismatch in any direction at the envelope's depth (plan + 30 cm, A64), the
-payload error (at most 1200 kg, A56, and 0.9 x the true payload + 100 kg, A68, and the bucket's
-capacity, A55) under |a| <= accel_bound (A65, A66), the rigid-body and friction terms at the stated observer error (A65), margin 0.1,
+payload error (at most 1200 kg, A56, and the bucket's capacity, A55; A68's 0.9 x the true
+payload + 100 kg was broken by a search, A69) under |a| <= accel_bound (A65, A66), the rigid-body and friction terms at the stated observer error (A65), margin 0.1,
 plus the observer's part; every premise checked at every 1 ms substep. The plant: RK4 at 1 ms
 (A21, A47) with the elastic soil contact (A58), its contact length drawn per sample in [0.5,
 2] cm (A59)."""

@@ -212,20 +212,34 @@ RUNNERS = {"random": run_random, "gradient": run_gradient, "cmaes": run_cmaes}
 
 
 def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, red_random, k: int,
-                     objective: str, budget: float, lr: float = 0.2):
+                     objective: str, budget: float, lr: float = 0.2, extra=None):
     """K searched realisations: gradient ascent on ``objective`` from the K worst random
     samples of a run (seed_key, their reductions ``red_random``), within ``budget``
-    simulation-equivalents in all. Returns (reductions of the K, the K realisations,
-    facts about the search)."""
+    simulation-equivalents in all; with ``extra`` = (reductions, realisations), say earlier
+    searched and constructed ones, from the K worst of both (``start_indices``: -1 - row for
+    an extra one). Returns (reductions of the K, the K realisations, facts about the search)."""
     obj = OBJECTIVES[objective]
     ev = Evaluator(model, cfg, spec, batch=k, starts=k)
-    v = np.asarray(obj.exact(red_random), float)
-    sc = np.where(np.asarray(red_random["finite"]).astype(bool) & np.isfinite(v), obj.score(v), -np.inf)
+
+    def scores(red):
+        v = np.asarray(obj.exact(red), float)
+        return np.where(np.asarray(red["finite"]).astype(bool) & np.isfinite(v), obj.score(v), -np.inf)
+
+    sc = scores(red_random)
+    n_random = len(sc)
+    if extra is not None:
+        sc = np.concatenate([sc, scores(extra[0])])
     # the starts are rounded up to a multiple of the device count: the extra ones are the
     # next-worst distinct samples (searched too, but only the K asked for are kept)
     top = np.argsort(-sc, kind="stable")[: ev.starts]
     top = np.concatenate([top, np.repeat(top[-1:], ev.starts - len(top))])
-    starts = jax.vmap(lambda i: mc.sample_one(model, cfg, seed_key, i, spec))(jnp.asarray(top))
+    starts = jax.vmap(lambda i: mc.sample_one(model, cfg, seed_key, i, spec))(jnp.asarray(np.where(top < n_random,
+                                                                                                 top, 0)))
+    if extra is not None and np.any(top >= n_random):  # an earlier realisation where it is worse
+        rows = np.clip(top - n_random, 0, None)
+        starts = jax.tree_util.tree_map(
+            lambda a, x: jnp.where(jnp.asarray(top >= n_random).reshape((-1,) + (1,) * (a.ndim - 1)),
+                                   jnp.asarray(np.asarray(x)[rows]), a), starts, extra[1])
     cost = ev.measure_grad_cost(obj)
     tr = _Tracker(obj, budget)
     best, _ = ascend(ev, obj, to_unit(ev.mid, ev.half, starts), tr, cost, lr)
@@ -234,7 +248,8 @@ def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     red = {key: val[:n] for key, val in red.items()}
     best = jax.tree_util.tree_map(lambda a: np.asarray(a[:n]), best)
     facts = dict(objective=objective, k=n, budget=budget, sims_used=tr.sims, grad_cost_sims=cost,
-                 start_indices=[int(i) for i in top[:n]], steps=len(tr.history), starts_searched=ev.starts)
+                 start_indices=[int(i) if i < n_random else -1 - int(i - n_random) for i in top[:n]],
+                 steps=len(tr.history), starts_searched=ev.starts)
     if not tr.history:
         facts["warning"] = (f"no gradient step fitted the budget ({budget} < {cost:.1f} x {ev.starts} starts): "
                             f"these are the {n} worst random samples, not searched ones")

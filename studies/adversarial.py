@@ -12,31 +12,43 @@ import numpy as np
 from studies.summary import assumption_masks, broken_assumptions, describe_broken, intersample_counts, tightness
 
 
-def search_objectives(model, cfg, spec, seed_key, arrays, k, objectives, budget, stepmax=None):
+def search_objectives(model, cfg, spec, seed_key, arrays, k, objectives, budget, stepmax=None, rounds=1):
     """K realisations searched for each objective (each from the K worst random samples of
     that objective, within ``budget``), pooled: (reductions, realisations, facts), the facts
-    summed over the objectives with each one's own under ``per_objective``. ``stepmax``: the
-    run's per-step maxima with the samples attaining them (worst_noise aims at those)."""
+    summed over the objectives with each one's own under ``per_objective`` ("OBJ (round r)"
+    from the second round on). ``stepmax``: the run's per-step maxima with the samples
+    attaining them (worst_noise aims at those). ``rounds`` > 1: each searched objective
+    again, from the K worst of the random samples and every realisation found so far,
+    constructed ones included (session 29: the chain constructed noise -> gradient ascent
+    broke premises that neither broke alone). ``facts["first_round_searched"]``: the rows
+    searched from random samples alone."""
     import jax
 
     from exjax import search
 
-    reds, bests, per = [], [], {}
+    reds, bests, per, plain = [], [], {}, []
+
+    def pooled():
+        return ({key: np.concatenate([r[key] for r in reds]) for key in reds[0]},
+                jax.tree_util.tree_map(lambda *a: np.concatenate(a), *bests))
+
     # worst_noise last: it also aims its noise at the searched realisations where they are worse
-    for o in sorted(objectives, key=lambda o: o == "worst_noise"):
+    order = sorted(objectives, key=lambda o: o == "worst_noise")
+    plan = [(o, 1) for o in order] + [(o, r) for r in range(2, rounds + 1) for o in order if o != "worst_noise"]
+    for o, rnd in plan:
         t0 = time.perf_counter()
         if o == "worst_noise":  # constructed, not searched: its own count of realisations
-            extra = None
-            if reds:
-                extra = ({key: np.concatenate([r[key] for r in reds]) for key in reds[0]},
-                         jax.tree_util.tree_map(lambda *a: np.concatenate(a), *bests))
-            red, best, f = search.worst_noise_from(model, cfg, spec, seed_key, arrays, stepmax, extra)
+            red, best, f = search.worst_noise_from(model, cfg, spec, seed_key, arrays, stepmax,
+                                                   pooled() if reds else None)
         else:
-            red, best, f = search.adversarial_from(model, cfg, spec, seed_key, arrays, k, o, budget)
+            red, best, f = search.adversarial_from(model, cfg, spec, seed_key, arrays, k, o, budget,
+                                                   extra=pooled() if rnd > 1 else None)
         f["wall_s"] = time.perf_counter() - t0
+        plain.append(np.full(f["k"], rnd == 1 and o != "worst_noise"))
         reds.append(red), bests.append(best)
-        per[o] = f
-        print(f"[worst_case] adversarial {o}: {f['k']} realisations, {f['sims_used']:.0f} simulation-equivalents "
+        name = o if rnd == 1 else f"{o} (round {rnd})"
+        per[name] = f
+        print(f"[worst_case] adversarial {name}: {f['k']} realisations, {f['sims_used']:.0f} simulation-equivalents "
               f"({f['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     red = {key: np.concatenate([r[key] for r in reds]) for key in reds[0]}
     best = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *bests)
@@ -46,7 +58,7 @@ def search_objectives(model, cfg, spec, seed_key, arrays, k, objectives, budget,
                  grad_cost_sims=max(f["grad_cost_sims"] for f in per.values()),
                  start_indices=[i for f in per.values() for i in f["start_indices"]],
                  steps=min(f["steps"] for f in per.values()), starts_searched=first["starts_searched"],
-                 per_objective=per)
+                 per_objective=per, rounds=rounds, first_round_searched=np.concatenate(plain))
     warn = [f"{o}: {f['warning']}" for o, f in per.items() if "warning" in f]
     if warn:
         facts["warning"] = "; ".join(warn)
@@ -65,7 +77,8 @@ def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, 
     print(f"[worst_case] adversarial search: {args.adversarial} starts on each of {', '.join(objectives)}, "
           f"{args.adversarial_budget} simulation-equivalents each", file=sys.stderr, flush=True)
     red, best, facts = search_objectives(model, cfg, spec, seed_key, arrays, args.adversarial, objectives,
-                                         args.adversarial_budget, stepmax)
+                                         args.adversarial_budget, stepmax, getattr(args, "adversarial_rounds", 1))
+    plain = facts.pop("first_round_searched")
     np.savez(out_dir / "adversarial.npz", **red)
     np.savez(out_dir / "adversarial_realisations.npz", **{f: np.asarray(getattr(best, f)) for f in fz.FIELDS})
     facts.update(
@@ -84,9 +97,8 @@ def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, 
     if cfg.controller != "pd":
         summary["tightness"] = tightness([arrays, red], model, sources="random and adversarial",
                                          stepmax=[stepmax, mc.step_maxima(red)])
-        n_wn = facts["per_objective"].get("worst_noise", {}).get("k", 0)
-        if n_wn and n_wn < facts["k"]:  # the constructed noise's rows come last: what the searches alone found
-            srch = {key: v[:-n_wn] for key, v in red.items()}
+        if plain.any() and not plain.all():  # what the searches from random samples alone found
+            srch = {key: v[plain] for key, v in red.items()}
             summary["tightness_without_worst_noise"] = tightness(
                 [arrays, srch], model, sources="random and searched", stepmax=[stepmax, mc.step_maxima(srch)])
     if cfg.controller != "pd":

@@ -13,18 +13,15 @@ Without --out each run writes a new reports/worst_case/<date>-<time>-<tag>/ and
 reports/worst_case/latest points to the last finished one; an existing non-empty --out
 needs --force (or --resume).
 
-Writes DIR/summary.json, DIR/samples/*.npy (per-sample worst figures, memory-mapped on load; the
-uncertainty behind them), DIR/worst.npz (traces of the worst sample) and
-DIR/report.html; ``python -m studies.report DIR`` remakes the report. Every
-falsification objective (exjax.falsify) is recorded per sample at the plant's rate,
-so the run can serve as the random baseline of ``studies.falsify``. With
-``--adversarial K``, K realisations searched by gradient ascent from the K worst random
-samples are added as DIR/adversarial.npz (their reductions) and
-DIR/adversarial_realisations.npz, and reported apart: the scenario epsilon covers the
-random samples only. ``--adversarial-objective ... worst_noise`` adds the constructed
-noise of exjax.worst_noise (two-rate): no search, about 600 realisations whose angle noise
-drives each control step's eta and e_dot, and the worst e, as hard as the noise bound allows.
-"""
+Writes DIR/summary.json, DIR/samples/*.npy (per-sample worst figures and the uncertainty behind
+them, memory-mapped), DIR/worst.npz (the worst sample's traces) and DIR/report.html (``python -m
+studies.report DIR`` remakes it). Every falsification objective (exjax.falsify) is recorded per
+sample at the plant's rate: the run can be the random baseline of ``studies.falsify``. With
+``--adversarial K``, K realisations searched by gradient ascent from the K worst random samples
+go to DIR/adversarial.npz (reductions) and DIR/adversarial_realisations.npz, reported apart (the
+scenario epsilon covers the random samples only); ``--adversarial-objective ... worst_noise`` adds
+exjax.worst_noise's constructed noise (about 600 realisations driving each step's eta, e_dot and
+the worst e as hard as the noise bound allows); ``--adversarial-rounds 2`` searches again from all."""
 from __future__ import annotations
 
 import dataclasses
@@ -60,7 +57,8 @@ def parse(argv):
     ap.add_argument("--chunk", type=positive_int, default=250,
                     help="samples per compiled batch (250: fastest here of 100-4000, measured; docs/findings.md)")
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64",
-                    help="floating-point type of the whole loop")
+                    help="floating-point type of the whole loop (float32: no guarantee; the sets' 1e-12 outward rounding "
+                         "is below its round-off, and a saved realisation that float64 contains loses containment)")
     ap.add_argument("--gains", type=pathlib.Path, default=None,
                     help="gains.json written by studies.tune (replaces kp, kv, p11, p12, p22, r)")
     ap.add_argument("--resume", action="store_true",
@@ -77,6 +75,9 @@ def parse(argv):
                          f"{', '.join(OBJ_NAMES + ('worst_noise',))}")
     ap.add_argument("--adversarial-budget", type=positive_int, default=2000,
                     help="simulation-equivalents for the search of each objective")
+    ap.add_argument("--adversarial-rounds", type=positive_int, default=1, metavar="R",
+                    help="R > 1: R - 1 more rounds of each search, from the K worst of the random samples and all "
+                         "found so far, worst_noise's too (a chain broke premises neither part broke, session 29)")
     ap.add_argument("--shard", type=shard_spec, default=None, metavar="I/P",
                     help="run only shard I of P (the chunks ci with ci %% P == I) and stop; "
                          "python -m studies.merge makes the summary and report of all P")
@@ -87,6 +88,8 @@ def parse(argv):
     args = ap.parse_args(argv)
     if args.shard and (args.resume or args.adversarial):
         raise CliError("--shard runs chunks only: --resume and --adversarial belong to the merge")
+    if args.adversarial_rounds > 1 and not args.adversarial:
+        raise CliError("--adversarial-rounds needs --adversarial K > 0")
     _dist.check(args)
     if args.distributed and (args.shard or args.resume):
         raise CliError("--distributed shards the run itself: no --shard or --resume with it")
@@ -120,8 +123,7 @@ def resolve_config(args):
 def config_hash(cfg, args):
     from exjax.config import comparable
 
-    blob = json.dumps([comparable(dataclasses.asdict(cfg)), args.seed, args.dtype, args.chunk], sort_keys=True,
-                      default=str)
+    blob = json.dumps([comparable(dataclasses.asdict(cfg)), args.seed, args.dtype, args.chunk], sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -158,10 +160,8 @@ def main(argv=None):
     from exjax import simulate as sim
 
     cfg = resolve_config(args)
-    if args.adversarial and cfg.controller == "pd" and {"containment", "cost", "eta_profile"} & set(
-            args.adversarial_objective):
-        raise CliError("the pd controller has no information sets: no containment, cost or eta_profile objective "
-                       "to search")
+    if args.adversarial and cfg.controller == "pd" and {"containment", "cost", "eta_profile"} & set(args.adversarial_objective):
+        raise CliError("the pd controller has no information sets: no containment, cost or eta_profile objective to search")
     if args.adversarial and "worst_noise" in args.adversarial_objective and (
             cfg.structure != "two_rate" or cfg.controller == "pd"):
         raise CliError("worst_noise aims the noise at the two-rate inner observer: it needs structure = two_rate "

@@ -313,6 +313,34 @@ def test_saved_premise_breaks_are_counted_and_void_the_claim():
                                        jax.tree_util.tree_map(lambda x: np.asarray(x)[None], s), target)
     assert counts["samples_accel_above_stated"] == 1 and bool(broken[0])
     assert bool(np.all(out["contained"])) and bool(np.all(out["w_in"])) and bool(np.all(out["eta_in"]))
+    # Session 29 (A69): gradient ascent of the payload objective from session 28's constructed-noise
+    # near miss (0.913) broke A68's |dm| <= 0.9 m + 100 kg (1.75: an estimate of 1295 kg at a true
+    # 434 kg), so A68 is withdrawn; ascent of the stick's observer angle from that realisation then
+    # broke A41's stated 1.5 deg (1.67) and 100 deg/s (1.63) and the stick's |a| <= 72 on today's
+    # default. Not raised (each raise was overtaken): the analyser must count them and not call the
+    # guarantee held; the sets and the tube held in both
+    a68 = two_rate_config(payload_error_affine=(0.9, 100.0))
+    model_a68 = sim.build_model(a68)
+    for name, found_on, model_found, premise, mask, lo, hi in (
+            ("payload_affine_a68", a68, model_a68, "payload", "samples_payload_error_above_stated", 1.7, 1.8),
+            ("stick_observer_angle", today, model_today, "premise_observer_angle",
+             "samples_observer_error_above_stated", 1.6, 1.7)):
+        s, meta = fz.load_realisation(root / "tests" / "data" / f"{name}_broken_two_rate.npz")
+        assert meta["objective"] == premise and meta["value"] > 1 and fz.inside(mid, half, s)
+        out, red = fz.replay(model_found, spec, s, fn)
+        assert lo < float(fz.OBJECTIVES[premise].exact(red)) < hi and bool(fz.OBJECTIVES[premise].falsified(red))
+        counts, broken, bad = searched_masks({k: np.asarray(v)[None] for k, v in red.items()},
+                                             jax.tree_util.tree_map(lambda x: np.asarray(x)[None], s), found_on)
+        assert counts[mask] == 1 and bool(broken[0]) and not bool(bad[0]), name
+        assert bool(np.all(out["contained"])) and bool(np.all(out["w_in"])) and bool(np.all(out["eta_in"]))
+        assert float(np.max(red["max_tube_ratio"])) <= 1.0 + 1e-9
+    # the stick's observer error: 2.5 deg of 1.5 and 163 deg/s of 100
+    eps = np.rad2deg(np.asarray(out["eps_peak"]).max(axis=0))
+    assert 2.4 < eps[0, 1] < 2.6 and 155 < eps[1, 1] < 170
+    # and A68's realisation on today's default keeps the payload premise (0.72 of the constant 1200 kg)
+    s, _ = fz.load_realisation(root / "tests" / "data" / "payload_affine_a68_broken_two_rate.npz")
+    out, red = fz.replay(model_today, spec, s, fn)
+    assert 0.6 < float(fz.OBJECTIVES["payload"].exact(red)) < 0.8
 
 
 def test_cli_lists_every_objective():

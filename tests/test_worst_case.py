@@ -233,12 +233,20 @@ def test_falsify_and_adversarial_command_lines(four, tmp_path):
     assert run_cli(falsify.main, ["--config", str(cfg), "--baseline", str(four), "--out", str(tmp_path / "x")]) == 2
     adv = tmp_path / "adv"
     assert run(["--samples", 4, "--chunk", 4, "--seed", 3, "--out", adv, "--config", LITERAL, "--adversarial", 2,
-                "--adversarial-budget", 300, "--integration-check", 0]) == 0  # bucket, from 2 starts
+                "--adversarial-budget", 300, "--integration-check", 0, "--adversarial-rounds", 2]) == 0  # bucket, 2 starts
     sa = json.loads((adv / "summary.json").read_text())
-    assert sa["adversarial"]["k"] == 2 and "random samples only" in sa["adversarial"]["note"]
-    assert sa["adversarial"]["objectives"] == ["bucket"]
+    assert sa["adversarial"]["k"] == 4 and "random samples only" in sa["adversarial"]["note"]
+    assert sa["adversarial"]["objectives"] == ["bucket"] and sa["adversarial"]["rounds"] == 2
     assert sa["adversarial"]["steps"] >= 1 and "warning" not in sa["adversarial"]  # really searched
-    assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (2, 3)
+    assert np.load(adv / "adversarial.npz")["peak_e_sub"].shape == (4, 3)
+    # the second round starts from the 2 worst of the random samples and the first round's realisations
+    # (-1 - row): the first round's worst is one of its starts (the literal loop, which loses the arm,
+    # amplifies the round-off of the unit coordinates and of the gradient program, so its values are
+    # not compared)
+    per = sa["adversarial"]["per_objective"]
+    assert set(per) == {"bucket", "bucket (round 2)"}
+    first = np.load(adv / "adversarial.npz")["peak_e_sub"][:2, 2]
+    assert -1 - int(np.argmax(first)) in per["bucket (round 2)"]["start_indices"]
     # the search keeps each start's best iterate: the worst found is at least the random worst (to the
     # round-off the literal loop amplifies between a batch of 2 and one of 4)
     assert sa["adversarial"]["worst"]["bucket"] >= sa["objectives_random"]["bucket"] * (1 - 1e-6)
