@@ -105,11 +105,13 @@ def apriori_section(s, st):
               f"{s['tube']['samples_outside_tube'] if s.get('tube') else '-'}) is known before any sample runs: "
               "the largest |e| the tube allows over the dig, whatever the soil within its ranges and the noise within "
               "its bound, as long as the premises listed in the verdict hold (each is checked at every 1 ms substep). "
+              "Those premises are stated, not derived, and searches inside the ranges have broken the stated "
+              "observer-error and |a| ones (docs/assumptions.md, A69): the bound is not claimed for such inputs. "
               "The posterior set bound is the e-extent of the information set after each measurement, at the "
               "control steps only.</p>"
             + f"<p>Tightness ({t.get('sources', 'random')} samples): each bound over the worst found; a large ratio "
               "is a defect, whatever the verdict."
-            + (" In brackets: without the constructed noise (worst_noise), random and searched only." if t0 else "")
+            + (" In brackets: random and the first round's searches from random samples only (no constructed noise)." if t0 else "")
             + "</p>"
             + table(trows, ["ratio", *JOINTS, "target"])
             + ("<p>eta_halfwidth_ratio: the a-priori Omega_eta (delta_a's min-max, the cost bound and the tube use "
