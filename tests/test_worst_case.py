@@ -117,6 +117,7 @@ def test_resume_recomputes_only_missing_chunks(tmp_path):
     ["--coordinator", "127.0.0.1:1"], ["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
     ["--distributed", "--shard", "0/2"], ["--num-processes", "0"],
     ["--config", "configs/literal.toml", "--adversarial", "1", "--adversarial-objective", "worst_noise"],
+    ["--adversarial-rounds", "2"], ["--adversarial", "1", "--adversarial-rounds", "0"],
 ])
 def test_bad_input_one_line_exit_2(args, capsys, tmp_path):
     assert run(args + ["--out", tmp_path]) == 2
@@ -724,8 +725,11 @@ def test_searches_of_several_objectives_are_pooled(monkeypatch):
     from exjax.simulate import Sample
     from studies import adversarial
 
-    def fake(model, cfg, spec, key, arrays, k, objective, budget):
-        v = float(len(objective))
+    pools = []
+
+    def fake(model, cfg, spec, key, arrays, k, objective, budget, extra=None):
+        pools.append(extra)
+        v = float(len(objective)) + (0.5 if extra is not None else 0.0)
         red = dict(finite=np.ones(k, bool), peak_e_sub=np.full((k, 3), v))
         best = Sample(kc=np.full((k, 2), v), rho=np.zeros((k, 2)), noise=np.zeros((k, 1, 1, 3)),
                       x0=np.zeros((k, 3, 2)), mass_scale=np.ones((k, 3)), contact_length=np.full(k, 0.01))
@@ -742,3 +746,14 @@ def test_searches_of_several_objectives_are_pooled(monkeypatch):
     assert facts["k"] == 4 and facts["k_per_objective"] == 2 and facts["objectives"] == ["bucket", "boom"]
     assert facts["sims_used"] == 100.0 and facts["grad_cost_sims"] == 6 and facts["steps"] == 4
     assert set(facts["per_objective"]) == {"bucket", "boom"} and facts["warning"].startswith("boom: ")
+    assert pools == [None, None] and facts["rounds"] == 1 and facts["first_round_searched"].all()
+    # --adversarial-rounds 2: each objective again, from everything found so far (its rows in order)
+    pools.clear()
+    red, best, facts = adversarial.search_objectives(None, None, None, None, None, 2, ["bucket", "boom"], 50,
+                                                     rounds=2)
+    np.testing.assert_array_equal(red["peak_e_sub"][:, 0], [6, 6, 4, 4, 6.5, 6.5, 4.5, 4.5])
+    assert pools[:2] == [None, None] and [len(p[0]["peak_e_sub"]) for p in pools[2:]] == [4, 6]
+    np.testing.assert_array_equal(np.asarray(pools[3][1].kc)[:, 0], [6, 6, 4, 4, 6.5, 6.5])
+    assert list(facts["per_objective"]) == ["bucket", "boom", "bucket (round 2)", "boom (round 2)"]
+    np.testing.assert_array_equal(facts["first_round_searched"], [True] * 4 + [False] * 4)
+    assert facts["k"] == 8 and facts["rounds"] == 2
