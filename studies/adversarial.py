@@ -106,6 +106,11 @@ def add_adversarial(summary, args, model, cfg, spec, seed_key, arrays, stepmax, 
         facts["violating_with_premises_held"] = int((bad & ~broken).sum())
         facts["violating_with_a_premise_broken"] = int((bad & broken).sum())
         adversarial_verdict(summary, facts, broken, bad, facts["k"])
+        if broken.any() and not broken.all():  # the worst found where the bounds' premises held
+            held = {key: v[~broken] for key, v in red.items()}
+            summary["tightness_premises_held"] = tightness(
+                [arrays, held], model, sources="random and the searched that kept every premise",
+                stepmax=[stepmax, mc.step_maxima(held)])
     if "warning" in facts:
         print(f"[worst_case] warning: {facts['warning']}", file=sys.stderr, flush=True)
     for o in (o for o in objectives if o in facts["worst"]):  # worst_noise has no objective of its own

@@ -72,6 +72,17 @@ def _factors_text(t) -> str:
             "the tube into its inputs' parts; docs/estimator.md, the a-priori tube).</p>")
 
 
+def _premises_held_text(th):
+    """The tightness over the realisations that kept every premise, where some broke one."""
+    if not th:
+        return ""
+    parts = "; ".join(f"{k} " + " / ".join(f"{th[k][j]:.3g}" for j in JOINTS)
+                      for k in ("apriori_ratio", "eta_halfwidth_ratio", "eta_halfwidth_ratio_sets", "edot_halfwidth_ratio")
+                      if all(th.get(k, {}).get(j) is not None for j in JOINTS))
+    return ("<p>Some searched realisations broke a premise, and the bounds are not claimed for them; over the "
+            f"random samples and the searched ones that kept every premise (boom / stick / bucket): {parts}.</p>")
+
+
 def apriori_section(s, st):
     from exjax.report import table
 
@@ -114,6 +125,7 @@ def apriori_section(s, st):
             + (" In brackets: random and the first round's searches from random samples only (no constructed noise)." if t0 else "")
             + "</p>"
             + table(trows, ["ratio", *JOINTS, "target"])
+            + _premises_held_text(s.get("tightness_premises_held"))
             + ("<p>eta_halfwidth_ratio: the a-priori Omega_eta (delta_a's min-max, the cost bound and the tube use "
                "it); eta_halfwidth_ratio_sets: the Omega_eta the estimator's sets used in each period, narrowed by the "
                "acceleration the controller commanded (A60), the widest of any sample; both the median over control "

@@ -757,3 +757,17 @@ def test_searches_of_several_objectives_are_pooled(monkeypatch):
     assert list(facts["per_objective"]) == ["bucket", "boom", "bucket (round 2)", "boom (round 2)"]
     np.testing.assert_array_equal(facts["first_round_searched"], [True] * 4 + [False] * 4)
     assert facts["k"] == 8 and facts["rounds"] == 2
+
+
+def test_tightness_over_premise_keeping_realisations_is_reported_apart():
+    """Where searched realisations broke a premise (the bounds are not claimed for them), the report
+    gives the ratios over those that kept every premise beside the table; with none broken, nothing."""
+    from studies.report_parts import _premises_held_text
+
+    assert _premises_held_text(None) == "" and _premises_held_text({}) == ""
+    th = dict(apriori_ratio=dict(boom=9.795, stick=20.68, bucket=9.77),
+              edot_halfwidth_ratio=dict(boom=2.111, stick=3.906, bucket=2.406),
+              eta_halfwidth_ratio=dict(boom=3.947, stick=None, bucket=8.237))  # a joint without a value: left out
+    text = _premises_held_text(th)
+    assert "apriori_ratio 9.79 / 20.7 / 9.77" in text and "edot_halfwidth_ratio 2.11 / 3.91 / 2.41" in text
+    assert "eta_halfwidth_ratio" not in text.replace("edot_halfwidth_ratio", "")
