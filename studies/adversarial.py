@@ -50,8 +50,7 @@ def search_objectives(model, cfg, spec, seed_key, arrays, k, objectives, budget,
         per[name] = f
         print(f"[worst_case] adversarial {name}: {f['k']} realisations, {f['sims_used']:.0f} simulation-equivalents "
               f"({f['wall_s']:.0f} s)", file=sys.stderr, flush=True)
-    red = {key: np.concatenate([r[key] for r in reds]) for key in reds[0]}
-    best = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *bests)
+    red, best = pooled()
     first = per[objectives[0]]
     facts = dict(objective=", ".join(objectives), objectives=list(objectives), k=sum(f["k"] for f in per.values()),
                  k_per_objective=k, budget=budget, sims_used=sum(f["sims_used"] for f in per.values()),

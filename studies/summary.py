@@ -260,9 +260,10 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
                           meaning="a-priori bounds on |e| and |e_dot| at every 1 ms instant, from the initial set, "
                                   "the mismatch bound M and the noise bound (exjax.tube); a ratio above 1 is a "
                                   "sample outside its tube; in the first period the tube is the initial set, which the sampler fills. "
-                                  "Conditional on every stated premise (checked per sample, 'assumptions'): searches inside "
-                                  "the ranges have broken the stated observer-error and |a| premises (docs/assumptions.md A69), "
-                                  "so it is not a bound over every admissible input")
+                                  "Conditional on every stated premise (checked per sample, 'assumptions'): stated premises "
+                                  "can be broken by inputs inside the ranges (on the two-rate default, searches broke the "
+                                  "observer-error and |a| ones, docs/assumptions.md A69), so it is not a bound over every "
+                                  "admissible input")
     return dict(
         samples=n, seed=args.seed, controller=cfg.controller, structure=cfg.structure, dtype=args.dtype,
         verdict=verdict, guarantee_held=bool(held), violations_found=bool(sets_on and not clean),
