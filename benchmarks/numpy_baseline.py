@@ -176,6 +176,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     kc_nom = float(model.ctrl.kc_nom)
     b = model.bounds
     mis, post_c, post_g, post_s = g(b.mismatch_bound), g(b.post_const), g(b.post_gain), g(b.post_soil)
+    cells = [g(x) for x in b.post_payload]  # A70: the payload part per cell of true payloads
     depth_env, e1_stated = g(b.depth_bound), g(b.premise_scale)[1]
     reach = np.array([true.l[m:].sum() for m in range(3)])  # from joint m to the teeth
     r_mat = reach[np.maximum.outer(np.arange(3), np.arange(3))]
@@ -229,6 +230,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
         a_peak = np.zeros(3)  # the period's largest commanded |a| (A60)
         pv, pp, zms = np.zeros(3), np.zeros(3), []  # A61: sum of the known velocity and position terms
         dep = np.zeros(2)  # A63: the period's largest true-depth bound and estimated depth
+        m_used = []  # A70: the payloads the controller's model took
         for j in range(n_sub):
             i = i0 + j
             if two_rate:
@@ -243,6 +245,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 v_h = jtip @ thd
                 h_h = true.hw * np.logaddexp(0.0, (true.zg - joints[3][1]) / true.hw)
                 tau = np.clip(ctc(nom, th, thd, a_prev, m_hat, kc_nom, kc_k, rho_k), -lim, lim)
+                m_used.append(m_hat)
                 dm_h, df_h = true.intake(joints[3], v_h, h_h, rho_nom, front_hat, m_hat)
                 if rate_strip:  # A63, re-derived: the sample's box and the teeth's height
                     delta = nz + dt * (np.abs(thd) + e1_stated) + 0.5 * dt**2 * (np.abs(a_prev) + mis[k])
@@ -269,6 +272,13 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 cand = post_c[k, j] + post_g[k, j] @ a_peak
                 if rate_strip and np.isfinite(depth_env[k]):
                     cand -= np.maximum(depth_env[k] - dep, 0.0) @ post_s[k, :, j]
+                # A70: a true payload in the cell [m_a, m_b] lies at most max(m_b - lo, hi - m_a) from
+                # the model's payload in [lo, hi]; the part at that premise replaces the a-priori one
+                gc, cc, prem, mc = cells[0][k][:, j], cells[1][k][:, j], cells[2][k], cells[3]
+                near = np.minimum(prem, np.maximum(np.maximum(mc[1:] - min(m_used), max(m_used) - mc[:-1]), 0.0))
+                def part(pr):
+                    return (pr[:, None] * gc).max(axis=0) @ a_peak + (pr * cc).max()
+                cand -= (1 - 1e-9) * (part(prem) - part(near))
                 m_p = min(m_a, cand) if np.isfinite(m_a) else m_a
                 if m_p < m_a:
                     lo, hi = eta_lo[k, j] + (m_a - m_p), eta_hi[k, j] - (m_a - m_p)

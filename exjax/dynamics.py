@@ -31,6 +31,11 @@ def _cross2(x, y):
     return x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
 
 
+def _masses(arm: Arm, payload):
+    """(3,) the link masses with the payload [kg] added to the bucket's."""
+    return arm.mass.at[2].add(payload)
+
+
 def mass_matrix(arm: Arm, q, payload=0.0):
     """(3, 3) inertia matrix D(q) [kg m^2] with an optional payload [kg] at the bucket COM.
 
@@ -41,7 +46,7 @@ def mass_matrix(arm: Arm, q, payload=0.0):
     1.24x faster, session 25). Tests hold it against the Hessian of the kinetic energy in qd
     (the centres' velocities by differentiating ``com_positions``) and the one-link pendulum."""
     a, b = _link_vectors(arm, q)
-    m = arm.mass.at[2].add(payload)
+    m = _masses(arm, payload)
     inertia = arm.inertia
     r21, r32 = a[0] + b[1], a[1] + b[2]
     r31 = a[0] + r32
@@ -87,14 +92,14 @@ def coriolis(arm: Arm, q, qd, payload=0.0):
     closed form is several times cheaper than differentiating D; tests check it
     against the Christoffel matrix (``christoffel_matrix(...) @ qd``).
     """
-    m = arm.mass.at[2].add(payload)
+    m = _masses(arm, payload)
     return jnp.einsum("i,iak,ia->k", m, kin.com_jacobians(arm, q), _centripetal(arm, q, qd))
 
 
 def potential_energy(arm: Arm, q, payload=0.0):
     """() gravitational potential energy [J], zero at z = 0 of the boom-foot frame."""
     z = kin.com_positions(arm, q)[:, 1]
-    m = arm.mass.at[2].add(payload)
+    m = _masses(arm, payload)
     return arm.gravity * jnp.sum(m * z)
 
 
@@ -106,7 +111,7 @@ def kinetic_energy(arm: Arm, q, qd, payload=0.0):
 def gravity(arm: Arm, q, payload=0.0):
     """(3,) gravity torques G(q) [N m]: sum_i m_i g (dz_i/dq)."""
     jz = kin.com_jacobians(arm, q)[:, 1, :]  # (3 links, 3 joints)
-    m = arm.mass.at[2].add(payload)
+    m = _masses(arm, payload)
     return arm.gravity * (m @ jz)
 
 
@@ -122,7 +127,7 @@ def coriolis_gravity(arm: Arm, q, qd, payload=0.0):
     ``_link_vectors``). The same sum as ``coriolis`` + ``gravity`` (tests hold it against the
     Christoffel matrix and the gradient of the potential), in about thirty operations."""
     a, b = _link_vectors(arm, q)
-    m = arm.mass.at[2].add(payload)
+    m = _masses(arm, payload)
     w2 = kin.cumsum3(qd) ** 2
     g = jnp.stack([jnp.zeros_like(arm.gravity), arm.gravity])
     base2 = -w2[0] * a[0]

@@ -20,7 +20,7 @@ from exjax import dynamics as dyn
 from exjax.config import Config
 from exjax.corners import window_max
 from exjax.disturbance import CORNERS, premise_limits, soil_mismatch_bound
-from exjax.payload import N_MASS, cell_max, payload_error_bound, payload_grid
+from exjax.payload import N_MASS, cell_max, payload_cell_premise, payload_error_bound, payload_grid
 from exjax.params import Arm, Soil
 
 
@@ -60,10 +60,45 @@ def _state_mats(arm: Arm, q, qd, m, grid, e0, e1):
     return jax.vmap(at)(q, qd, m)
 
 
+class PayloadCells(NamedTuple):
+    """The payload part of the period's M cell by cell of the true payloads (A70): with prem the
+    a-priori premise on |dm| in each cell, the part in ``posterior_affine``'s gain and const is
+    max_c prem_c gain_c @ alpha + max_c prem_c const_c. gain (n, C, 3, 3) and const (n, C, 3) per
+    kg (margins and the grids' 10 % in), prem (n, C) [kg], masses (C + 1,) the cells' ends [kg]."""
+    gain: jnp.ndarray
+    const: jnp.ndarray
+    prem: jnp.ndarray
+    masses: jnp.ndarray
+
+
+def no_payload_cells(n: int) -> PayloadCells:
+    """A method without the split: every cell zero, so the period's bound is unchanged."""
+    return PayloadCells(np.zeros((n, 1, 3, 3)), np.zeros((n, 1, 3)), np.zeros((n, 1)), np.array([0.0, 1.0]))
+
+
+def payload_part(cells: PayloadCells, k, prem, alpha):
+    """(3,) the payload part of period k's M at the per-cell premise prem (C,)."""
+    return (jnp.max(prem[:, None, None] * cells.gain[k], axis=0) @ alpha
+            + jnp.max(prem[:, None] * cells.const[k], axis=0))
+
+
+def payload_cells(g_pay, n_pay, masses, pe, cfg: Config, scale: float) -> PayloadCells:
+    """The payload part per cell of true payloads (A70) from g_pay (n_mass, n, 3, 3) = |D(m)^-1 P|
+    and n_pay (n_mass, n, 3) = |D(m)^-1 n_1| at the ``masses``: each cell takes the larger of
+    its two ends, x 1.1 for the grid (as ``cell_max``) x ``scale`` (the margin); the a-priori
+    premise per cell ``payload_cell_premise``. None where a premise is not finite."""
+    prem = payload_cell_premise(pe, masses, cfg).T  # (n, C)
+    if not np.all(np.isfinite(prem)):
+        return no_payload_cells(prem.shape[0])
+    ends_g, ends_n = (scale * 1.1 * np.moveaxis(np.maximum(x[:-1], x[1:]), 0, 1) for x in (g_pay, n_pay))
+    return PayloadCells(ends_g, ends_n, prem, np.asarray(masses, float))
+
+
 def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
-    """(gain (n, 3, 3), const (n, 3), soil (n, 2, 3)): the structured M as an affine bound in
-    the period's largest commanded |a| per joint, alpha: M(alpha) = const + gain @ alpha (A60),
-    and the soil part's coefficients of the true and the estimated depth (A63).
+    """(gain (n, 3, 3), const (n, 3), soil (n, 2, 3), PayloadCells): the structured M as an
+    affine bound in the period's largest commanded |a| per joint, alpha: M(alpha) = const +
+    gain @ alpha (A60), the soil part's coefficients of the true and the estimated depth (A63),
+    and the payload part of gain and const cell by cell of the true payload (A70).
 
     The payload and rigid-body parts are linear in a; with the stated box |a| <= accel_bound
     they are maximised over it (``payload_mismatch_bound``, ``state_mismatch_bound``). The
@@ -82,11 +117,14 @@ def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
                                                           jnp.asarray(masses)))
     g_pay = np.stack([window_max(g.reshape(n, ns, 3, 3).max(axis=1), cfg.eta_window) for g in g_pay])
     n_pay = np.stack([window_max(g.reshape(n, ns, 3).max(axis=1), cfg.eta_window) for g in n_pay])
-    # each cell of true payloads at its own premise (A68), as payload_mismatch_bound
-    g_pay, n_pay = 1.1 * cell_max(g_pay, masses, pe, cfg), 1.1 * cell_max(n_pay, masses, pe, cfg)
+    has = np.ones(n)
     if cfg.payload_speed_bound <= 0:  # as payload_mismatch_bound: zero while the plan has no payload nearby
         has = window_max(np.asarray(m_nom)[: n * ns].reshape(n, ns).max(axis=1) > 1.0, cfg.eta_window)
-        g_pay, n_pay = g_pay * has[:, None, None], n_pay * has[:, None]
+    k = 1 + cfg.eta_margin
+    cells = payload_cells(g_pay * has[None, :, None, None], n_pay * has[None, :, None], masses, pe, cfg, k)
+    # each cell of true payloads at its own premise (A68), as payload_mismatch_bound
+    g_pay, n_pay = 1.1 * cell_max(g_pay, masses, pe, cfg), 1.1 * cell_max(n_pay, masses, pe, cfg)
+    g_pay, n_pay = g_pay * has[:, None, None], n_pay * has[:, None]
     e0 = np.deg2rad(np.asarray(cfg.observer_angle_bound_deg, float))
     e1 = np.deg2rad(np.asarray(cfg.observer_rate_bound_deg, float))
     idx = np.arange(0, n * ns, max(ns // 10, 1))
@@ -99,7 +137,6 @@ def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
         "kjl,l->kj", dinv, 2 * np.asarray(arm.coulomb) + np.asarray(arm.viscous) * e1)
     if any(v > 0 for v in cfg.torque_excess_bound):
         rest = rest + np.einsum("kjl,l->kj", dinv, np.asarray(cfg.torque_excess_bound, float))
-    k = 1 + cfg.eta_margin
     gain = k * (g_pay + g_st)
     const = k * (rest + n_pay + n_st) + cfg.eta_floor
     # the soil part per metre of the true and of the estimated depth (A63): it is
@@ -107,7 +144,7 @@ def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
     kc_hi, kc_nom = cfg.kc_range[1], 0.5 * (cfg.kc_range[0] + cfg.kc_range[1])
     unit = soil_mismatch_bound(arm, soil, q, m_nom, np.ones(n), cfg) / (kc_hi + kc_nom)
     soil_coef = k * np.stack([kc_hi * unit, kc_nom * unit], axis=1)  # (n, 2, 3)
-    return gain, const, soil_coef
+    return gain, const, soil_coef, cells
 
 
 class PeriodBound(NamedTuple):
@@ -129,7 +166,7 @@ def input_response_sums(tmpl, b_s, ts: float):
                       jnp.sum(jnp.abs(proj), axis=1)], axis=1)
 
 
-def period_bound(bounds, w_prior, k, alpha, sums, depths=None) -> PeriodBound:
+def period_bound(bounds, w_prior, k, alpha, sums, depths=None, payload_range=None) -> PeriodBound:
     """The estimator's Omega_eta for period k once the period has run (A60): M replaced by
     min(M, post_const + post_gain @ alpha), alpha the largest |a| per joint the controller
     commanded over the period, and B_d of it (``input_response_sums``); the a-priori one
@@ -137,7 +174,11 @@ def period_bound(bounds, w_prior, k, alpha, sums, depths=None) -> PeriodBound:
 
     depths (2,) (A63): bounds on the true and on the estimated cut depth over the period
     (``loop.sample_depths``); the soil part then takes them for the envelope's depth where
-    they are smaller."""
+    they are smaller.
+
+    payload_range (lo, hi) (A70): the payloads [kg] the controller's model used over the period.
+    With the true payload m in a cell [m_a, m_b] of ``PayloadCells`` and |dm| within its premise,
+    |dm| <= max(m_b - lo, hi - m_a) as well: the payload part takes the smaller premise."""
     m = bounds.mismatch_bound[k]
     m_fin = jnp.where(jnp.isfinite(m), m, 0.0)
     cand = bounds.post_const[k] + bounds.post_gain[k] @ alpha
@@ -145,6 +186,14 @@ def period_bound(bounds, w_prior, k, alpha, sums, depths=None) -> PeriodBound:
         hb = bounds.depth_bound[k]
         short = jnp.where(jnp.isfinite(hb), jnp.maximum(hb - depths, 0.0), 0.0)  # (2,) [m] below the envelope
         cand = cand - short @ bounds.post_soil[k]
+    if payload_range is not None:
+        cells = bounds.post_payload
+        prem = cells.prem[k]
+        reach = jnp.maximum(cells.masses[1:] - payload_range[0], payload_range[1] - cells.masses[:-1])  # (C,)
+        post = jnp.minimum(prem, jnp.maximum(reach, 0.0))
+        # the part at the a-priori premise (in post_const and post_gain) less the part at the
+        # period's; a hair less than the difference, so round-off cannot take more
+        cand = cand - (1 - 1e-9) * (payload_part(cells, k, prem, alpha) - payload_part(cells, k, post, alpha))
     tighter = jnp.isfinite(m) & (cand < m_fin)
     d = jnp.where(tighter, m_fin - jnp.where(tighter, cand, m_fin), 0.0)  # no NaN in either branch's gradient
     lo, hi = bounds.eta_lo[k] + d, bounds.eta_hi[k] - d

@@ -11,7 +11,6 @@ Each control period k (``spec.ts``):
   inner loop    ``inner_period``: n_sub plant substeps; two-rate: the inner observer
                 (``observer.predict``/``correct``) and computed torque at every substep;
   monitor       ``record``: containment, eta and w in their bounds, every premise, the tube.
-
 What the stages hand each other and the per-step outputs are the records of ``exjax.records``.
 """
 from __future__ import annotations
@@ -181,7 +180,7 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
         rec = _substep_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
         depths = jnp.append(depths, soil.ground_z - tip_i[1])  # and the true one, for the monitor
-        return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i], depths)  # the tip error vector: contour in record
+        return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i], depths, m_use)  # tip error vector: contour in record
 
     (y1, obs), subs = jax.lax.scan(sub, (y, obs), jnp.arange(spec.n_sub))
     return y1, obs, Substeps(*subs)
@@ -368,7 +367,8 @@ def rollout(model, sample, spec):
         w_prior = model.est.w_support[k]
         depths = (jnp.stack([soil_mod.depth_below(model.soil, jnp.max(subs.depths[:, 0])), soil_mod.depth_below(model.ctrl.soil, jnp.max(
             subs.depths[:, 1]))]) if spec.depth_samples and ctrl.uses_sets else None)  # the period's (A63)
-        dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths)
+        dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths,
+                                      (jnp.min(subs.m_use), jnp.max(subs.m_use)))  # A70
         h_next = cmd.h_next + (dis.w_support - w_prior) if ctrl.uses_sets else cmd.h_next
         cut_empty, rate = jnp.zeros(3, bool), jnp.stack([jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf)])
         if spec.rate_strip and ctrl.uses_sets:  # and by the e_dot interval of the period's 1 ms samples (A61)

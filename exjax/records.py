@@ -46,6 +46,7 @@ class Substeps(NamedTuple):
     tau_cmd: jnp.ndarray  # (n_sub, 3) the commanded torque before saturation
     tip_vec: jnp.ndarray  # (n_sub, 2) the tip error tip - tip_des [m]
     depths: jnp.ndarray  # (n_sub, 3) ground - teeth height [m]: A63's bound for the true state, the estimate's, the true (inf: none)
+    m_use: jnp.ndarray  # (n_sub,) the payload the controller's model took [kg] (A70)
 
 
 class Step(NamedTuple):

@@ -127,6 +127,7 @@ class Bounds:
     post_gain: jnp.ndarray  # (n_steps, 3, 3) [1] (0 where the method has none)
     post_const: jnp.ndarray  # (n_steps, 3) [rad/s^2] (inf where the method has none)
     post_soil: jnp.ndarray  # (n_steps, 2, 3) the soil part per metre of true, estimated depth (A63; 0: none)
+    post_payload: eta_period.PayloadCells  # the payload part of post_gain, post_const per cell (A70; 0: none)
 
 
 @pytree_dataclass
@@ -325,9 +326,9 @@ def build_model(cfg: Config) -> Model:
         d_v = qdk[1:] - qdk[:-1] - ts * qddk[:-1]
         d_shift = np.stack([d_e, d_v], axis=-1)
     lo, hi, dinv = dist.METHODS[cfg.eta_method].base(arm, soil, (q, qd, qdd, m_nom), cfg)
-    post_gain, post_const, post_soil = (eta_period.posterior_affine(arm, soil, (q, qd, qdd, m_nom), cfg, dinv)
-                                        if cfg.eta_method == "structured"
-                                        else (np.zeros((n, 3, 3)), np.full((n, 3), np.inf), np.zeros((n, 2, 3))))
+    post_gain, post_const, post_soil, post_payload = (
+        eta_period.posterior_affine(arm, soil, (q, qd, qdd, m_nom), cfg, dinv) if cfg.eta_method == "structured" else
+        (np.zeros((n, 3, 3)), np.full((n, 3), np.inf), np.zeros((n, 2, 3)), eta_period.no_payload_cells(n)))
     lim = dist.premise_limits(arm, soil, q, m_nom, cfg)
     resp = obs_mod.responses(cfg.observer_alpha, cfg.observer_beta, ts / ns)
     dt_sub = ts / ns
@@ -366,7 +367,7 @@ def build_model(cfg: Config) -> Model:
             payload_error_affine=np.asarray(dist.affine_premise(cfg), float),
             accel_bound=np.asarray(cfg.accel_bound if cfg.eta_method in ("derived", "structured") else (np.inf,) * 3,
                                    float),
-            post_gain=post_gain, post_const=post_const, post_soil=post_soil),
+            post_gain=post_gain, post_const=post_const, post_soil=post_soil, post_payload=post_payload),
     )
     model = _with_gains_jit(model, GainsKey.of(cfg), gains)
     try:

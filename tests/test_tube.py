@@ -452,3 +452,72 @@ def test_tube_split_adds_up_and_its_design_step_is_attained(two_rate_diag, capsy
         assert run_cli(tube_budget.main, bad) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and "Traceback" not in err[0] and says in err[0], err
+
+
+def test_period_payload_part_takes_the_models_own_payload(arm, two_rate_diag):
+    """A70 (exjax.eta_period): with the payload the controller's model took over the period in
+    [lo, hi], the payload part's premise in each cell [m_a, m_b] of true payloads narrows to
+    max(m_b - lo, hi - m_a). (1) At one pose, over random true payloads in [0, cap], model
+    payloads in [lo, hi] with |dm| within the premise and |a| inside alpha, the realised
+    |D(m)^-1 (P a + n_1)| |dm| never exceeds the narrowed part and attains it within 10 % at a
+    corner (the grid's 10 % and the cell's two ends aside); (2) on the default model,
+    period_bound with the range [0, cap] is the bound without it, and a narrow range takes off
+    exactly the difference of the two parts."""
+    import types
+
+    import jax
+    import jax.numpy as jnp
+
+    from exjax import dynamics as dyn
+    from exjax import eta_period as ep
+
+    q, qd = np.array([0.35, -1.6, -1.4]), np.array([0.2, -0.4, 0.9])
+    cfg = types.SimpleNamespace(**{**dataclasses.asdict(two_rate_config()), "n_sub": 1, "eta_window": 0}, n_steps=1)
+    masses = np.linspace(0.0, 1900.0, 17)
+    g, nn = (np.asarray(x) for x in ep._payload_mats(arm, q[None], qd[None], jnp.asarray(masses)))
+    cells = ep.payload_cells(g, nn, masses, np.array([1200.0]), cfg, 1.0)
+    alpha, lo, hi = np.array([12.0, 20.0, 90.0]), 250.0, 400.0
+    post = np.minimum(cells.prem[0], np.maximum(masses[1:] - lo, hi - masses[:-1]))
+    bound = np.asarray(ep.payload_part(cells, 0, jnp.asarray(post), jnp.asarray(alpha)))
+    full = np.asarray(ep.payload_part(cells, 0, jnp.asarray(cells.prem[0]), jnp.asarray(alpha)))
+    p1 = np.asarray(dyn.mass_matrix(arm, q, 1.0) - dyn.mass_matrix(arm, q, 0.0))
+    n1 = np.asarray(dyn.bias_forces(arm, q, qd, 1.0) - dyn.bias_forces(arm, q, qd, 0.0))
+
+    def realised(a, m, m_use):
+        return jnp.abs(jnp.linalg.solve(dyn.mass_matrix(arm, q, m), p1 @ a + n1)) * jnp.abs(m - m_use)
+
+    rng = np.random.default_rng(5)
+    m = rng.uniform(0.0, 1900.0, 6000)
+    m_use = np.clip(rng.uniform(lo, hi, 6000), m - 1200.0, m + 1200.0)  # inside the premise
+    a = rng.uniform(-1, 1, (6000, 3)) * alpha
+    val = np.asarray(jax.vmap(realised)(jnp.asarray(a), jnp.asarray(m), jnp.asarray(m_use)))
+    assert np.all(val <= bound * (1 + 1e-12))
+    assert np.all(bound < 0.75 * full)  # the narrowing is real here: a light model payload, a 1200 kg premise
+    # the corners: each grid payload against the far end of [lo, hi], a at the sign-matched corner
+    for i in range(3):
+        best = 0.0
+        for mm in masses:
+            d_inv = np.linalg.inv(np.asarray(dyn.mass_matrix(arm, q, mm)))
+            a_c = alpha * np.sign((d_inv @ p1)[i]) * np.sign((d_inv @ n1)[i])
+            for mu in (lo, hi):
+                if abs(mm - mu) <= 1200.0:
+                    best = max(best, float(realised(jnp.asarray(a_c), mm, mu)[i]))
+        assert best >= 0.9 * bound[i] / 1.1, (i, best, bound[i])
+    # (2) the default model's cells are the payload share of post_gain and post_const
+    _, model, _ = two_rate_diag
+    b, k = model.bounds, 45
+    sums = np.zeros((3, 3, model.est.normals.shape[0]))
+    w_prior = np.zeros((3, model.est.normals.shape[0]))
+    alpha = np.array([20.0, 30.0, 120.0])
+    cap = float(b.post_payload.masses[-1])
+    base = ep.period_bound(b, w_prior, k, alpha, sums)
+    np.testing.assert_allclose(np.asarray(ep.period_bound(b, w_prior, k, alpha, sums, None, (0.0, cap)).mismatch),
+                               np.asarray(base.mismatch), rtol=1e-9)
+    narrow = ep.period_bound(b, w_prior, k, alpha, sums, None, (lo, hi))
+    c = b.post_payload
+    post = np.minimum(c.prem[k], np.maximum(c.masses[1:] - lo, hi - c.masses[:-1]))
+    drop = np.asarray(ep.payload_part(c, k, c.prem[k], alpha) - ep.payload_part(c, k, jnp.asarray(post), alpha))
+    assert np.all(drop > 0)
+    cand = np.asarray(b.post_const[k] + b.post_gain[k] @ alpha)
+    np.testing.assert_allclose(np.asarray(narrow.mismatch), np.minimum(cand - drop, np.asarray(b.mismatch_bound[k])),
+                               rtol=1e-8)
