@@ -138,6 +138,8 @@ def apriori_section(s, st):
                + (", and by one slab in (e, e_dot) per chosen sample, A62" if s.get("config", {}).get("sample_slabs") else "")
                + ("; and the period's Omega_eta takes its soil part at the depths the samples allow, A63"
                   if "A63" in str(s.get("checked", "")) else "")  # runs since session 19
+               + (", and its payload part at the payload the controller's model used, A70"
+                  if "A70" in str(s.get("checked", "")) else "")  # runs since session 30
                + "; docs/estimator.md, the period's angle samples).</p>" if s.get("config", {}).get("rate_strip") else "")
             + f"<p>Realised cost over its guaranteed bound: median {c.get('median_realised_over_bound', float('nan')):.2g}, "
               f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1)."
