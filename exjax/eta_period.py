@@ -86,7 +86,8 @@ def payload_cells(g_pay, n_pay, masses, pe, cfg: Config, scale: float) -> Payloa
     """The payload part per cell of true payloads (A70) from g_pay (n_mass, n, 3, 3) = |D(m)^-1 P|
     and n_pay (n_mass, n, 3) = |D(m)^-1 n_1| at the ``masses``: each cell takes the larger of
     its two ends, x 1.1 for the grid (as ``cell_max``) x ``scale`` (the margin); the a-priori
-    premise per cell ``payload_cell_premise``. None where a premise is not finite."""
+    premise per cell ``payload_cell_premise``. Where a premise is not finite, zero cells
+    (``no_payload_cells``: the period's bound is then not narrowed by them)."""
     prem = payload_cell_premise(pe, masses, cfg).T  # (n, C)
     if not np.all(np.isfinite(prem)):
         return no_payload_cells(prem.shape[0])
@@ -191,8 +192,8 @@ def period_bound(bounds, w_prior, k, alpha, sums, depths=None, payload_range=Non
         prem = cells.prem[k]
         reach = jnp.maximum(cells.masses[1:] - payload_range[0], payload_range[1] - cells.masses[:-1])  # (C,)
         post = jnp.minimum(prem, jnp.maximum(reach, 0.0))
-        # the part at the a-priori premise (in post_const and post_gain) less the part at the
-        # period's; a hair less than the difference, so round-off cannot take more
+        # the part at the a-priori premise (in post_const and post_gain, the same products taken
+        # in another order: equal to round-off) less the part at the period's, x (1 - 1e-9)
         cand = cand - (1 - 1e-9) * (payload_part(cells, k, prem, alpha) - payload_part(cells, k, post, alpha))
     tighter = jnp.isfinite(m) & (cand < m_fin)
     d = jnp.where(tighter, m_fin - jnp.where(tighter, cand, m_fin), 0.0)  # no NaN in either branch's gradient

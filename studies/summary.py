@@ -100,8 +100,8 @@ def checked_premises(cfg, model, has_tube):
                if cfg.payload_speed_bound else "")
         if cfg.payload_error_affine:
             pe += " and <= {:g} x the true payload + {:g} kg (A68)".format(*cfg.payload_error_affine)
-        m_txt = ("M' (the period's, from the |a| it commanded, A60" + (", the depths its samples allow, A63," if
-                 cfg.rate_strip else "") + " and the payload its model took, A70)") if cfg.eta_method == "structured" else "M"
+        m_txt = ("M' (the period's, from the |a| it commanded, A60" + (", the depths its samples allow, A63" if
+                 cfg.rate_strip else "") + ", and the payload its model took, A70)") if cfg.eta_method == "structured" else "M"
         out.append(f"|a - qdd| <= {m_txt} (every integrator stage of every 1 ms substep), payload error <= {pe}, "
                    f"|a| <= ({acc}) rad/s^2 (every 1 ms substep, at its start; a is held over it)")
         out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step; "
