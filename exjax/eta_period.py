@@ -180,21 +180,38 @@ def period_bound(bounds, w_prior, k, alpha, sums, depths=None, payload_range=Non
     payload_range (lo, hi) (A70): the payloads [kg] the controller's model used over the period.
     With the true payload m in a cell [m_a, m_b] of ``PayloadCells`` and |dm| within its premise,
     |dm| <= max(m_b - lo, hi - m_a) as well: the payload part takes the smaller premise."""
-    m = bounds.mismatch_bound[k]
-    m_fin = jnp.where(jnp.isfinite(m), m, 0.0)
+    cand = candidate(bounds, k, alpha, depths)
+    if payload_range is not None:
+        cells = bounds.post_payload
+        reach = jnp.maximum(cells.masses[1:] - payload_range[0], payload_range[1] - cells.masses[:-1])  # (C,)
+        cand = cand - payload_relief(cells, k, alpha, jnp.minimum(cells.prem[k], jnp.maximum(reach, 0.0)))
+    return narrowed(bounds, w_prior, k, cand, sums)
+
+
+def candidate(bounds, k, alpha, depths=None):
+    """(3,) period k's M(alpha) = post_const + post_gain @ alpha (A60), less the soil part below
+    the envelope's depth where the depths (2,) are given (A63); the payload at its a-priori premise."""
     cand = bounds.post_const[k] + bounds.post_gain[k] @ alpha
     if depths is not None:
         hb = bounds.depth_bound[k]
         short = jnp.where(jnp.isfinite(hb), jnp.maximum(hb - depths, 0.0), 0.0)  # (2,) [m] below the envelope
         cand = cand - short @ bounds.post_soil[k]
-    if payload_range is not None:
-        cells = bounds.post_payload
-        prem = cells.prem[k]
-        reach = jnp.maximum(cells.masses[1:] - payload_range[0], payload_range[1] - cells.masses[:-1])  # (C,)
-        post = jnp.minimum(prem, jnp.maximum(reach, 0.0))
-        # the part at the a-priori premise (in post_const and post_gain, the same products taken
-        # in another order: equal to round-off) less the part at the period's, x (1 - 1e-9)
-        cand = cand - (1 - 1e-9) * (payload_part(cells, k, prem, alpha) - payload_part(cells, k, post, alpha))
+    return cand
+
+
+def payload_relief(cells: PayloadCells, k, alpha, post):
+    """(3,) what the payload part of period k's M falls by with each cell's premise post (C,) in
+    place of the a-priori one (A70). The part at the a-priori premise is in post_const and
+    post_gain, the same products taken in another order (equal to round-off): x (1 - 1e-9)."""
+    return (1 - 1e-9) * (payload_part(cells, k, cells.prem[k], alpha) - payload_part(cells, k, post, alpha))
+
+
+def narrowed(bounds, w_prior, k, cand, sums) -> PeriodBound:
+    """Period k's Omega_eta with M replaced by the candidate bound cand (3,) where that is
+    tighter (``period_bound``): the a-priori [lo, hi] narrowed by M - cand on each side, and
+    B_d of it (``input_response_sums``); the a-priori support ``w_prior`` elsewhere."""
+    m = bounds.mismatch_bound[k]
+    m_fin = jnp.where(jnp.isfinite(m), m, 0.0)
     tighter = jnp.isfinite(m) & (cand < m_fin)
     d = jnp.where(tighter, m_fin - jnp.where(tighter, cand, m_fin), 0.0)  # no NaN in either branch's gradient
     lo, hi = bounds.eta_lo[k] + d, bounds.eta_hi[k] - d
