@@ -12,8 +12,10 @@ one, this probe grants the estimator an oracle: the true payload in [lo (1 - r) 
 [lo, hi] the model's payloads over the period, for r = 0.5, 0.25, 0.1 (d = 30 kg); cells of the
 payload grid outside get no payload error. Each variant is its own batch program (the loop's
 ``eta_period.period_bound`` patched at trace time), on the same samples; the loop's payload
-premise column then reads |m - m_use| / (r m_use + d), so ``oracle_premise_max`` <= 1 says the
-oracle's interval held (per substep, approximately) on these samples.
+premise column then reads |m - m_use| / (r m_use + d): ``oracle_premise_max`` <= 1 would say the
+oracle's interval held (per substep, approximately) on these samples; above 1 the oracle narrowed more
+than a true interval of that width could, and its gain is an upper estimate (session 31: 1.47 / 2.73 /
+5.46 at r = 0.5 / 0.25 / 0.1).
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ from exjax import eta_period, monitor  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
 from exjax.config import two_rate_config  # noqa: E402
+from exjax.records import PREMISES  # noqa: E402
 
 D_KG = 30.0
 KEYS = ("step_eta", "step_eta_halfwidth", "max_premise_ratios", "containment_violations_premise")
@@ -88,7 +91,7 @@ def main():
                  sets_halfwidth_max=hw[name].max(0).tolist(),
                  halfwidth_over_largest_eta_median=np.median(hw[name] / o["step_eta"].max(0), axis=0).tolist())
         if r is not None:
-            v["oracle_premise_max"] = float(o["max_premise_ratios"][:, 1].max())
+            v["oracle_premise_max"] = float(o["max_premise_ratios"][:, PREMISES.index("payload_error")].max())
             v["over_code_median"] = np.median(hw[name] / hw["code (A70)"], axis=0).tolist()
             v["over_code_min"] = (hw[name] / hw["code (A70)"]).min(0).tolist()
         res["variants"][name] = v
