@@ -218,7 +218,65 @@ def check_writable(path):
             raise CliError(f"--out {path}: cannot be written ({e.strerror})") from None
 
 
+_flagged = [False]  # an interrupt since run_cli started the study (its KeyboardInterrupt may have been lost)
+
+
+def _on_interrupt(signum, frame):
+    """Ctrl-C before a study's own handler: flagged, then raised. The raise can be lost: raised
+    inside a garbage-collector callback (JAX's ``_xla_gc_callback``, jax-ml/jax#18246) it is
+    printed and dropped, and the study went on (a CI run, session 32). The flag cannot be
+    lost, and ``checkpoint`` raises it again between stages."""
+    _flagged[0] = True
+    raise KeyboardInterrupt
+
+
+def checkpoint():
+    """Raise KeyboardInterrupt if an interrupt was flagged whose own raise was lost."""
+    if _flagged[0]:
+        raise KeyboardInterrupt
+
+
+class RunSignals:
+    """SIGTERM, and Ctrl-C unless ignored, during a study's run (``install`` ... ``restore``):
+    raised as KeyboardInterrupt at once, or, while ``saving`` (a chunk being written), held
+    until the next ``checkpoint``; flagged either way, so one whose raise was lost is raised by
+    the next ``checkpoint``. ``restore`` puts back the handlers of before."""
+
+    saving = False
+    _old = None
+
+    def _handler(self, signum, frame):
+        _flagged[0] = True
+        if not self.saving:
+            raise KeyboardInterrupt
+
+    def install(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGTERM, self._handler), signal.getsignal(signal.SIGINT)
+            if self._old[1] in (signal.default_int_handler, _on_interrupt):  # an ignored SIGINT stays ignored
+                signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def restore(self):
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGTERM, self._old[0])
+            signal.signal(signal.SIGINT, self._old[1])
+
+
 def run_cli(main, argv=None):
+    import signal
+    import threading
+
+    _flagged[0] = False
+    mine = threading.current_thread() is threading.main_thread() and \
+        signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if mine:
+        signal.signal(signal.SIGINT, _on_interrupt)
     try:
         return main(argv)
     except CliError as e:
@@ -227,6 +285,9 @@ def run_cli(main, argv=None):
     except KeyboardInterrupt:  # before a study's own handler (its run) is in place: no traceback
         print("interrupted (the process ends once a compilation in progress ends)", file=sys.stderr)
         return 130
+    finally:
+        if mine:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def load_config(config_path=None, controller=None, gains_path=None, base=None):

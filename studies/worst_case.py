@@ -32,8 +32,9 @@ import sys
 import time
 
 from studies import _dist, _store
-from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, enable_compile_cache,  # noqa: F401
-                          load_config, mark_latest, nonneg_int, output_dir, positive_int, run_cli, setup_host_devices)
+from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, RunSignals, add_out_options,  # noqa: F401
+                          checkpoint, enable_compile_cache, load_config, mark_latest, nonneg_int, output_dir,
+                          positive_int, run_cli, setup_host_devices)
 from studies.integration import integration_check  # noqa: F401  (the run's integration check)
 
 setup_host_devices()
@@ -196,6 +197,7 @@ def main(argv=None):
     spec = sim.spec_of(cfg)
     build_s = time.perf_counter() - t_build
     print(f"[worst_case] model built in {build_s:.1f} s (IK, Omega_eta)", file=sys.stderr, flush=True)
+    checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost during the build (_cli._on_interrupt)
     devices = jax.devices()
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)
@@ -216,6 +218,7 @@ def main(argv=None):
                 if shard is None or (n_proc > 1 and proc == 0) else None)
     if batch_future is not None:
         batch_future.result()
+    checkpoint()
     k_check = 4 * args.integration_check  # up to K per joint and K for the digging error
     fine_t = {}  # the fine-step program's compile time, filled in by the thread that compiles it
     fine_future = (pool.submit(mc.fine_step_program, model, cfg, spec, seed_key, k_check, timing=fine_t)
@@ -240,39 +243,23 @@ def main(argv=None):
         for k in mc.STEP_KEYS:
             del res[k]
         tmp = path.with_suffix(".part")  # renamed when complete: an interrupt leaves no torn chunk
-        saving[0] = True  # an interrupt now waits for the chunk: raised inside np.savez, it
+        signals.saving = True  # an interrupt now waits for the chunk: raised inside np.savez, it
         try:  # broke the zip's close and ended the run with a traceback instead of exit 130
             with open(tmp, "wb") as f:
                 np.savez(f, index=np.arange(s0, s1), **res)
             tmp.replace(path)
         finally:
-            saving[0] = False
+            signals.saving = False
         done += s1 - s0
         ran += s1 - s0
         failed[0] += int((~res["finite"].astype(bool)).sum())
         progress.update(s1 - s0, f"chunk {ci + 1}/{len(starts)}, {failed[0]} failed so far")
-        if stop[0]:
-            raise KeyboardInterrupt
+        checkpoint()  # one held while the chunk was saved, or one whose raise was lost
 
     # SIGTERM (a batch system's time limit, kill) stops the run like Ctrl-C: the saved chunks
     # stay and the message says how to resume. (A job started in the background by a
     # non-interactive shell ignores SIGINT, so this is its way to stop cleanly.)
-    import signal
-    import threading
-
-    saving, stop = [False], [False]
-
-    def on_term(signum, frame):
-        if saving[0]:
-            stop[0] = True  # raised once the chunk is saved (finish)
-        else:
-            raise KeyboardInterrupt
-
-    on_main = threading.current_thread() is threading.main_thread()
-    old_term = signal.signal(signal.SIGTERM, on_term) if on_main else None
-    old_int = signal.getsignal(signal.SIGINT) if on_main else None
-    if on_main and old_int is signal.default_int_handler:  # Ctrl-C the same way (an ignored SIGINT stays ignored)
-        signal.signal(signal.SIGINT, on_term)
+    signals = RunSignals().install()
     try:
         for ci in mine:
             s0, s1, path = starts[ci], min(starts[ci] + chunk, n), paths[ci]
@@ -294,9 +281,7 @@ def main(argv=None):
               file=sys.stderr)
         return 130
     finally:
-        if on_main:
-            signal.signal(signal.SIGTERM, old_term)
-            signal.signal(signal.SIGINT, old_int)
+        signals.restore()
     progress.close()
     if n_proc > 1:  # process 0 goes on when every process has saved its chunks
         _dist.barrier("exjax: chunks saved", n_proc)

@@ -611,6 +611,50 @@ def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("interrupted"), err[-500:]
 
 
+def test_an_interrupt_lost_in_a_gc_callback_is_raised_at_the_next_checkpoint(capsys, monkeypatch):
+    """JAX runs ``_xla_gc_callback`` at every garbage collection. A Ctrl-C whose handler runs
+    inside a gc callback raises KeyboardInterrupt there, and Python prints and drops it
+    (jax-ml/jax#18246): in a CI run (session 32) the study went on through its build and run and
+    the Ctrl-C test timed out. run_cli's handler also flags it, so the study's next
+    ``checkpoint`` raises it: exit 130, and nothing after the checkpoint runs."""
+    import gc
+    import signal
+    import sys
+    import threading
+
+    from studies import _cli
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can only be set from the main thread")
+
+    def lossy(phase, info):
+        if phase == "start":
+            signal.raise_signal(signal.SIGINT)  # its handler runs here, inside the callback
+
+    reached, dropped = [], []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+
+    def study(argv):
+        gc.callbacks.append(lossy)
+        try:
+            gc.collect()
+        finally:
+            gc.callbacks.remove(lossy)
+        reached.append("past the lost interrupt")  # where the CI run went on
+        _cli.checkpoint()
+        reached.append("past the checkpoint")
+        return 0
+
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        assert _cli.run_cli(study, []) == 130
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert dropped == [KeyboardInterrupt] and reached == ["past the lost interrupt"]  # dropped, then raised
+    assert capsys.readouterr().err.startswith("interrupted")
+    assert signal.getsignal(signal.SIGINT) is old  # run_cli restored the handler
+
+
 @pytest.mark.slow
 def test_zigzag_study_tells_the_relay_from_the_fix(tmp_path):
     """studies.zigzag on the default run's worst bucket sample: the baseline's bucket error
