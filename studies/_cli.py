@@ -222,10 +222,12 @@ _flagged = [False]  # an interrupt since run_cli started the study (its Keyboard
 
 
 def _on_interrupt(signum, frame):
-    """Ctrl-C before a study's own handler: flagged, then raised. The raise can be lost: raised
-    inside a garbage-collector callback (JAX's ``_xla_gc_callback``, jax-ml/jax#18246) it is
-    printed and dropped, and the study went on (a CI run, session 32). The flag cannot be
-    lost, and ``checkpoint`` raises it again between stages."""
+    """Ctrl-C before a study's own handler: flagged, then raised. The raise can be lost: JAX's
+    tracing runs bare ``except:`` clauses for every dimension and argument (``core.is_constant_dim``,
+    ``api._is_ref``), which swallow it silently, and raised inside a garbage-collector callback
+    (JAX's ``_xla_gc_callback``, jax-ml/jax#18246) it is printed and dropped; a CI run went on
+    through its build and run (session 32). The flag cannot be lost, and ``checkpoint`` raises
+    it again between stages."""
     _flagged[0] = True
     raise KeyboardInterrupt
 
@@ -283,11 +285,25 @@ def run_cli(main, argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # before a study's own handler (its run) is in place: no traceback
-        print("interrupted (the process ends once a compilation in progress ends)", file=sys.stderr)
+        print("interrupted", file=sys.stderr)
         return 130
     finally:
         if mine:
             signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def exit_process(rc):
+    """A study's ``__main__``: sys.exit(rc), but after an interrupt (rc 130) stdout and stderr are
+    flushed and the process ends at once (``os._exit``). After a KeyboardInterrupt inside JAX's
+    tracing or compilation the interpreter's teardown crashed with SIGSEGV (exit -11) in 9 of 29
+    interrupted builds here (session 32), and a compilation in progress on another thread need
+    not be waited for (it kept an interrupted run alive for up to 17 s, session 26). Every file
+    a study keeps is closed before it returns 130."""
+    if rc == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(rc)
 
 
 def load_config(config_path=None, controller=None, gains_path=None, base=None):

@@ -330,4 +330,6 @@ def summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, rep
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -7,7 +7,6 @@ from __future__ import annotations
 import html
 import json
 import pathlib
-import sys
 
 import numpy as np
 
@@ -255,4 +254,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -180,4 +180,6 @@ def plot(out_dir, bound, real_r, real_a, cfg):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import pathlib
 import shutil
-import sys
 
 from studies._cli import CliError, Parser, add_out_options, output_dir, run_cli
 
@@ -70,4 +69,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -6,7 +6,6 @@ Without --out each run writes a new reports/nominal/<date>-<time>-<tag>/ (latest
 """
 from __future__ import annotations
 
-import sys
 
 import jax
 
@@ -147,4 +146,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

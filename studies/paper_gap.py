@@ -218,4 +218,6 @@ def readings_main(args, prov, base, t0):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -171,4 +171,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

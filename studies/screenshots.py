@@ -10,7 +10,6 @@ error, the verdict on the first screen), and a page that fails is named, not sho
 from __future__ import annotations
 
 import pathlib
-import sys
 
 from studies._cli import CliError, Parser, run_cli
 
@@ -59,4 +58,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import sys
 
 from studies._cli import JOINTS, CliError, Parser, check_writable, positive_int, run_cli
 
@@ -113,4 +112,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -12,7 +12,6 @@ delta_a as one rollout. Reported: area(ours) / area(exact) and the e-widths, per
 from __future__ import annotations
 
 import json
-import sys
 
 import jax
 
@@ -105,4 +104,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -251,4 +251,6 @@ def tune_verdict(summary):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

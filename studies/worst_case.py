@@ -202,7 +202,7 @@ def main(argv=None):
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)
     # The batch program compiles on a second thread while this one compiles the worst trace's; the
-    # integration check's then compiles there during the run (findings: an interrupt waits for it).
+    # integration check's then compiles there during the run (an interrupt ends the process at once: exit_process).
     from concurrent.futures import ThreadPoolExecutor
 
     starts = list(range(0, n, chunk))
@@ -276,8 +276,7 @@ def main(argv=None):
     except KeyboardInterrupt:
         progress.close()
         how = ("in one process, without --distributed " if n_proc > 1 else "")
-        wait = "" if fine_future is None or fine_future.done() else " (exits once a compilation in progress ends)"
-        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun {how}with --resume --out {out_dir}{wait}",
+        print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun {how}with --resume --out {out_dir}",
               file=sys.stderr)
         return 130
     finally:
@@ -382,4 +381,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(run_cli(main))
+    from studies._cli import exit_process
+
+    exit_process(run_cli(main))

@@ -550,9 +550,9 @@ def test_sigterm_while_a_chunk_is_written_waits_for_it(tmp_path, monkeypatch, ca
     assert len(chunks) == 1 and len(np.load(chunks[0])["index"]) == 4
 
 
-def _signal_when(cmd, env, ready, sig, poll_s):
-    """Start ``cmd`` in the repository, send ``sig`` once ``ready()`` holds (or after 120 s, or
-    when it has ended), and return (exit code, stderr)."""
+def _signal_when(cmd, env, ready, sig, poll_s, delay_s=0.0):
+    """Start ``cmd`` in the repository, send ``sig`` ``delay_s`` after ``ready()`` holds (or after
+    120 s, or when it has ended), and return (exit code, stderr)."""
     import subprocess
     import time
 
@@ -562,6 +562,7 @@ def _signal_when(cmd, env, ready, sig, poll_s):
         deadline = time.time() + 120
         while not ready() and time.time() < deadline and p.poll() is None:
             time.sleep(poll_s)
+        time.sleep(delay_s)
         p.send_signal(sig)
         err = p.communicate(timeout=60)[1]
     finally:
@@ -592,10 +593,13 @@ def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
     assert json.loads((out / "summary.json").read_text())["samples"] == 400
 
 
-def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
+@pytest.mark.parametrize("delay_s", [0.0, 1.5])
+def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path, delay_s):
     """Ctrl-C before the run's own handler is in place (the model's build, the compilations)
     gets one line and exit 130, not a traceback (it was KeyboardInterrupt's, exit -2). The
-    signal is sent once the run's chunk folder is written, just before the build."""
+    signal is sent once the run's chunk folder is written, just before the build, and again
+    1.5 s into it: there, before ``_cli.exit_process``, the interpreter's teardown after the
+    interrupt crashed with SIGSEGV in about a third of the tries (exit -11, session 32)."""
     import os
     import signal
     import sys
@@ -606,17 +610,18 @@ def test_ctrl_c_during_the_build_exits_130_without_a_traceback(tmp_path):
     cmd = [sys.executable, "-c", "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
            f"sys.argv = {argv!r}; runpy.run_module('studies.worst_case', run_name='__main__')"]
     rc, err = _signal_when(cmd, dict(os.environ, EXJAX_CACHE="off"), (out / "chunks" / "meta.json").exists,
-                           signal.SIGINT, 0.05)
+                           signal.SIGINT, 0.05, delay_s)
     assert rc == 130, err[-500:]
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith("interrupted"), err[-500:]
 
 
 def test_an_interrupt_lost_in_a_gc_callback_is_raised_at_the_next_checkpoint(capsys, monkeypatch):
-    """JAX runs ``_xla_gc_callback`` at every garbage collection. A Ctrl-C whose handler runs
-    inside a gc callback raises KeyboardInterrupt there, and Python prints and drops it
-    (jax-ml/jax#18246): in a CI run (session 32) the study went on through its build and run and
-    the Ctrl-C test timed out. run_cli's handler also flags it, so the study's next
-    ``checkpoint`` raises it: exit 130, and nothing after the checkpoint runs."""
+    """A KeyboardInterrupt can be lost before the study sees it: JAX's tracing swallows it in bare
+    ``except:`` clauses, and one raised inside a garbage-collector callback (JAX's
+    ``_xla_gc_callback`` runs at every collection) is printed and dropped (jax-ml/jax#18246); in a
+    CI run (session 32) the study went on through its build and run and the Ctrl-C test timed
+    out. This reproduces the second way. run_cli's handler flags the interrupt before raising it,
+    so the study's next ``checkpoint`` raises it: exit 130, and nothing after the checkpoint runs."""
     import gc
     import signal
     import sys
