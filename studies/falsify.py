@@ -22,8 +22,8 @@ import sys
 import time
 
 from studies import _dist, _store
-from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, enable_compile_cache, mark_latest,
-                          output_dir, positive_int, run_cli, setup_host_devices)
+from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, checkpoint, enable_compile_cache,
+                          mark_latest, output_dir, positive_int, run_cli, setup_host_devices)
 
 setup_host_devices()
 
@@ -234,6 +234,7 @@ def _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces,
                     ", not falsified")
                 progress.update(1, f"{oname} / {method} run {r + 1}/{args.runs}: {res.best_value:.6g} {obj.unit}"
                                    f"{fals} ({res.sims_used:.0f} sims, {res.wall_s:.1f} s)")
+                checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost (_cli._on_interrupt): the run is saved
             if args.n_proc == 1:
                 results.append(summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, replay_fn,
                                                baseline, traces))

@@ -15,8 +15,8 @@ import pathlib
 import sys
 import time
 
-from studies._cli import (CliError, Parser, Progress, add_out_options, enable_compile_cache, mark_latest, output_dir,
-                          nonneg_int, positive_int, run_cli, setup_host_devices)
+from studies._cli import (CliError, Parser, Progress, add_out_options, checkpoint, enable_compile_cache, mark_latest,
+                          output_dir, nonneg_int, positive_int, run_cli, setup_host_devices)
 
 setup_host_devices()
 
@@ -136,6 +136,7 @@ def main(argv=None):
         finite = all(np.isfinite(list(terms.values()))) and np.isfinite(float(gnorm))
         history.append(dict(iter=it, grad_norm=float(gnorm), seconds=time.perf_counter() - t1, **terms))
         progress.update(1, f"loss {terms['loss']:.4g} |grad| {float(gnorm):.3g}")
+        checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost (_cli._on_interrupt)
         if not finite:
             print("[tune] non-finite loss or gradient: stopping, keeping the best gains so far", file=sys.stderr)
             break
