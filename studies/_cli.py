@@ -219,6 +219,13 @@ def check_writable(path):
 
 
 _flagged = [False]  # an interrupt since run_cli started the study (its KeyboardInterrupt may have been lost)
+_hint = [""]  # what run_cli says after "interrupted" (``on_interrupt_say``)
+
+
+def on_interrupt_say(text: str):
+    """From here on, an interrupt that reaches run_cli prints "interrupted: <text>" (how to
+    finish what is saved)."""
+    _hint[0] = text
 
 
 def _on_interrupt(signum, frame):
@@ -274,7 +281,7 @@ def run_cli(main, argv=None):
     import signal
     import threading
 
-    _flagged[0] = False
+    _flagged[0], _hint[0] = False, ""
     mine = threading.current_thread() is threading.main_thread() and \
         signal.getsignal(signal.SIGINT) is signal.default_int_handler
     if mine:
@@ -285,7 +292,7 @@ def run_cli(main, argv=None):
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # before a study's own handler (its run) is in place: no traceback
-        print("interrupted", file=sys.stderr)
+        print("interrupted" + (f": {_hint[0]}" if _hint[0] else ""), file=sys.stderr)
         return 130
     finally:
         if mine:

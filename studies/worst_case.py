@@ -33,8 +33,8 @@ import time
 
 from studies import _dist, _store
 from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, RunSignals, add_out_options,  # noqa: F401
-                          checkpoint, enable_compile_cache, load_config, mark_latest, nonneg_int, output_dir,
-                          positive_int, run_cli, setup_host_devices)
+                          checkpoint, enable_compile_cache, load_config, mark_latest, nonneg_int, on_interrupt_say,
+                          output_dir, positive_int, run_cli, setup_host_devices)
 from studies.integration import integration_check  # noqa: F401  (the run's integration check)
 
 setup_host_devices()
@@ -290,6 +290,7 @@ def main(argv=None):
             return 0
         ran = n
     run_s = time.perf_counter() - t_run  # the chunk loop's wall time, saving included (all processes')
+    on_interrupt_say(f"every sample is saved in {chunk_dir}; rerun with --resume --out {out_dir} for the summary")
     if args.shard is not None:  # a shard stops at its chunks: studies.merge makes the summary
         shard_argv = strip_shard_args(sys.argv[1:] if argv is None else list(argv))
         (out_dir / "shard.json").write_text(json.dumps(dict(

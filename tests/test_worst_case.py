@@ -660,6 +660,26 @@ def test_an_interrupt_lost_in_a_gc_callback_is_raised_at_the_next_checkpoint(cap
     assert signal.getsignal(signal.SIGINT) is old  # run_cli restored the handler
 
 
+def test_an_interrupt_after_the_run_says_how_to_finish(capsys):
+    """An interrupt after worst_case's chunks are all saved (the summary, the searches, the
+    report) names --resume, which finishes from the saved chunks; a new study starts silent."""
+    from studies import _cli
+
+    def study(argv):
+        _cli.on_interrupt_say("every sample is saved in D; rerun with --resume --out D for the summary")
+        raise KeyboardInterrupt
+
+    assert _cli.run_cli(study, []) == 130
+    assert capsys.readouterr().err.strip() == \
+        "interrupted: every sample is saved in D; rerun with --resume --out D for the summary"
+
+    def other(argv):
+        raise KeyboardInterrupt
+
+    assert _cli.run_cli(other, []) == 130
+    assert capsys.readouterr().err.strip() == "interrupted"
+
+
 @pytest.mark.slow
 def test_zigzag_study_tells_the_relay_from_the_fix(tmp_path):
     """studies.zigzag on the default run's worst bucket sample: the baseline's bucket error
