@@ -91,7 +91,7 @@ def main():
             t0 = time.perf_counter()
             f = program(model, cfg, spec, args.steps, layout).lower(idx).compile()
             compile_s = time.perf_counter() - t0
-            if not np.all(np.isfinite(np.asarray(f(idx)))):  # a state lost to the open-loop torque would time nothing real
+            if not np.all(np.isfinite(np.asarray(f(idx)))):  # a lost state would time nothing real
                 raise SystemExit(f"batch {b}: a non-finite state; shorten --steps")
             runs = []
             for _ in range(5):

@@ -6,7 +6,6 @@ Without --out each run writes a new reports/nominal/<date>-<time>-<tag>/ (latest
 """
 from __future__ import annotations
 
-
 import jax
 
 from studies._cli import JOINTS, Parser, add_out_options, mark_latest, output_dir, run_cli
