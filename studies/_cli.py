@@ -219,7 +219,10 @@ def check_writable(path):
 
 
 _flagged = [False]  # an interrupt since run_cli started the study (its KeyboardInterrupt may have been lost)
+_seen = [True]  # the last flagged interrupt reached an ``except KeyboardInterrupt`` (``interrupt_seen``)
 _hint = [""]  # what run_cli says after "interrupted" (``on_interrupt_say``)
+_repeater = [None]  # (thread or None, stop event, lock) while run_cli runs a study
+REPEAT_S = 1.0  # a flagged interrupt not yet seen is raised again this often
 
 
 def on_interrupt_say(text: str):
@@ -228,15 +231,58 @@ def on_interrupt_say(text: str):
     _hint[0] = text
 
 
+def interrupt_seen():
+    """The first statement of every ``except KeyboardInterrupt`` that handles a study's
+    interrupt (run_cli's, and a study's own that saves what is done): the flagged interrupt has
+    arrived, so the repeater stops raising it."""
+    _seen[0] = True
+
+
+def _repeat(signum, stop, lock):
+    import _thread
+
+    while not stop.wait(REPEAT_S):
+        with lock:  # never after run_cli has stopped the repeater
+            if stop.is_set() or _seen[0]:
+                return
+            _thread.interrupt_main(signum)  # the main thread's handler for signum runs as for the signal
+
+
+def _flag(signum):
+    """Record an interrupt, and while run_cli runs a study, start the repeater: until the
+    interrupt is seen by an ``except KeyboardInterrupt``, it is raised again every REPEAT_S
+    seconds (a raise lost inside JAX's tracing, or held while a chunk is written, is not lost
+    for good, in every study, with or without ``checkpoint`` calls)."""
+    import threading
+
+    _flagged[0], _seen[0] = True, False
+    rep = _repeater[0]
+    if rep is not None and rep[0] is None:
+        thread = threading.Thread(target=_repeat, args=(signum, *rep[1:]), name="exjax-interrupt", daemon=True)
+        _repeater[0] = (thread, *rep[1:])
+        thread.start()
+
+
 def _on_interrupt(signum, frame):
     """Ctrl-C before a study's own handler: flagged, then raised. The raise can be lost: JAX's
     tracing runs bare ``except:`` clauses for every dimension and argument (``core.is_constant_dim``,
     ``api._is_ref``), which swallow it silently, and raised inside a garbage-collector callback
     (JAX's ``_xla_gc_callback``, jax-ml/jax#18246) it is printed and dropped; a CI run went on
-    through its build and run (session 32). The flag cannot be lost, and ``checkpoint`` raises
-    it again between stages."""
-    _flagged[0] = True
+    through its build and run (session 32). The flag cannot be lost: ``checkpoint`` raises it
+    again between stages, and the repeater (``_flag``) every REPEAT_S seconds until it is seen."""
+    _flag(signum)
     raise KeyboardInterrupt
+
+
+def flag_interrupts():
+    """Ctrl-C flagged (``_on_interrupt``) from now on, where it would raise KeyboardInterrupt
+    (Python's handler, in the main thread); ``import studies`` calls it."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _on_interrupt)
 
 
 def checkpoint():
@@ -255,7 +301,7 @@ class RunSignals:
     _old = None
 
     def _handler(self, signum, frame):
-        _flagged[0] = True
+        _flag(signum)
         if not self.saving:
             raise KeyboardInterrupt
 
@@ -281,22 +327,39 @@ def run_cli(main, argv=None):
     import signal
     import threading
 
-    _flagged[0], _hint[0] = False, ""
-    mine = threading.current_thread() is threading.main_thread() and \
-        signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    main_thread = threading.current_thread() is threading.main_thread()
+    before = signal.getsignal(signal.SIGINT)
+    mine = main_thread and before in (signal.default_int_handler, _on_interrupt)
+    if _flagged[0] and not _seen[0]:  # while the study's modules imported, its raise lost (flag_interrupts)
+        _flagged[0], _seen[0] = False, True
+        print("interrupted", file=sys.stderr)
+        return 130
+    _flagged[0], _seen[0], _hint[0] = False, True, ""
+    stop, lock = threading.Event(), threading.Lock()
+    if main_thread:  # the repeater can only interrupt the main thread
+        _repeater[0] = (None, stop, lock)
     if mine:
         signal.signal(signal.SIGINT, _on_interrupt)
     try:
-        return main(argv)
-    except CliError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # before a study's own handler (its run) is in place: no traceback
+        try:
+            return main(argv)
+        except CliError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:  # before a study's own handler (its run) is in place: no traceback
+            interrupt_seen()
+            print("interrupted" + (f": {_hint[0]}" if _hint[0] else ""), file=sys.stderr)
+            return 130
+        finally:
+            with lock:
+                stop.set()
+            _repeater[0] = None
+            _flagged[0], _seen[0] = False, True  # one the study swallowed and outran is not the next one's
+            if mine:
+                signal.signal(signal.SIGINT, before)
+    except KeyboardInterrupt:  # a repeat the study's own except clause did not see, arriving as it ended
         print("interrupted" + (f": {_hint[0]}" if _hint[0] else ""), file=sys.stderr)
         return 130
-    finally:
-        if mine:
-            signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def exit_process(rc):

@@ -23,7 +23,7 @@ import time
 
 from studies import _dist, _store
 from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, add_out_options, checkpoint, enable_compile_cache,
-                          mark_latest, output_dir, positive_int, run_cli, setup_host_devices)
+                          interrupt_seen, mark_latest, output_dir, positive_int, run_cli, setup_host_devices)
 
 setup_host_devices()
 
@@ -160,6 +160,7 @@ def main(argv=None):
     try:
         search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces)
     except KeyboardInterrupt:  # keep what is finished: the entries done so far are written below
+        interrupt_seen()
         if args.n_proc > 1:  # the others wait for it in a collective: leave at once, not at shutdown
             print(f"[falsify] process {args.proc}: interrupted; the other processes stop when JAX's "
                   "coordination service misses it (its heartbeat, about 100 s); rerun the search",

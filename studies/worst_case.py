@@ -33,8 +33,8 @@ import time
 
 from studies import _dist, _store
 from studies._cli import (OBJ_NAMES, CliError, Parser, Progress, RunSignals, add_out_options,  # noqa: F401
-                          checkpoint, enable_compile_cache, load_config, mark_latest, nonneg_int, on_interrupt_say,
-                          output_dir, positive_int, run_cli, setup_host_devices)
+                          checkpoint, enable_compile_cache, interrupt_seen, load_config, mark_latest, nonneg_int,
+                          on_interrupt_say, output_dir, positive_int, run_cli, setup_host_devices)
 from studies.integration import integration_check  # noqa: F401  (the run's integration check)
 
 setup_host_devices()
@@ -274,6 +274,7 @@ def main(argv=None):
         if pending is not None:
             finish(pending)
     except KeyboardInterrupt:
+        interrupt_seen()
         progress.close()
         how = ("in one process, without --distributed " if n_proc > 1 else "")
         print(f"interrupted: {done}/{n} samples kept in {chunk_dir}; rerun {how}with --resume --out {out_dir}",

@@ -660,6 +660,75 @@ def test_an_interrupt_lost_in_a_gc_callback_is_raised_at_the_next_checkpoint(cap
     assert signal.getsignal(signal.SIGINT) is old  # run_cli restored the handler
 
 
+def test_a_lost_interrupt_is_raised_again_in_a_study_without_checkpoints(capsys):
+    """Most studies call no ``checkpoint``: an interrupt whose raise was swallowed (here by a bare
+    ``except``, as JAX's tracing does) is raised again by run_cli's repeater within REPEAT_S
+    seconds until an ``except KeyboardInterrupt`` sees it. Without the repeater this study runs
+    its 10 s and returns 0. A study that sees its interrupt (``interrupt_seen``) and goes on to
+    save its work is not interrupted again."""
+    import signal
+    import threading
+    import time
+
+    from studies import _cli
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can only be set from the main thread")
+    reached = []
+
+    def busy(seconds):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            time.sleep(0.01)
+
+    def lossy(argv):
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except:  # noqa: E722  (what JAX's tracing does)
+            pass
+        reached.append("past the lost interrupt")
+        busy(10.0)
+        reached.append("finished")
+        return 0
+
+    def saving(argv):
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            _cli.interrupt_seen()
+            busy(2.5 * _cli.REPEAT_S)  # writing what is done
+            reached.append("saved")
+        return 130
+
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        t0 = time.monotonic()
+        assert _cli.run_cli(lossy, []) == 130
+        took = time.monotonic() - t0
+        assert _cli.run_cli(saving, []) == 130
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert reached == ["past the lost interrupt", "saved"] and took < 3 * _cli.REPEAT_S
+    assert capsys.readouterr().err.strip() == "interrupted"
+    time.sleep(_cli.REPEAT_S + 0.3)  # the repeaters stop when run_cli returns
+    assert not [t for t in threading.enumerate() if t.name == "exjax-interrupt" and t.is_alive()]
+
+
+def test_an_interrupt_lost_while_the_study_imported_ends_it_before_it_starts(capsys):
+    """``import studies`` flags Ctrl-C before jax imports (``_cli.flag_interrupts``); one whose
+    raise was then dropped (in jax's garbage-collector callback: a study ran to its end in 2 of
+    10 tries 0.5-0.8 s after its start, session 33) ends the study in run_cli, before it runs."""
+    import signal
+
+    from studies import _cli
+
+    ran = []
+    _cli._flag(signal.SIGINT)  # what _on_interrupt does before its raise, here lost
+    assert _cli.run_cli(lambda argv: ran.append(1) or 0, []) == 130
+    assert ran == [] and capsys.readouterr().err.strip() == "interrupted"
+    assert _cli.run_cli(lambda argv: ran.append(1) or 0, []) == 0 and ran == [1]  # the next study runs
+
+
 def test_an_interrupt_after_the_run_says_how_to_finish(capsys):
     """An interrupt after worst_case's chunks are all saved (the summary, the searches, the
     report) names --resume, which finishes from the saved chunks; a new study starts silent."""
