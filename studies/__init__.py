@@ -2,7 +2,7 @@
 command-line layer)."""
 import sys
 
-from studies import _cli
+from studies import _signals
 
 
 def _interrupted_while_importing(exc_type, exc, tb, _default=sys.excepthook):
@@ -18,8 +18,8 @@ def _interrupted_while_importing(exc_type, exc, tb, _default=sys.excepthook):
 def _flagged_interrupt_unraisable(unraisable, _default=sys.unraisablehook):
     """A flagged Ctrl-C raised where Python can only drop it (JAX's garbage-collector callback,
     jax-ml/jax#18246) is not printed as a traceback: run_cli, ``checkpoint`` or the repeater
-    raises it again (``studies._cli``). Everything else is printed as before."""
-    if not (issubclass(unraisable.exc_type, KeyboardInterrupt) and _cli._flagged[0]):
+    raises it again (``studies._signals``). Everything else is printed as before."""
+    if not (issubclass(unraisable.exc_type, KeyboardInterrupt) and _signals._flagged[0]):
         _default(unraisable)
 
 
@@ -28,4 +28,4 @@ sys.unraisablehook = _flagged_interrupt_unraisable
 # Ctrl-C is flagged from here on, before jax imports: raised inside the garbage-collector callback
 # that importing jax installs, it was dropped, and the study ran to its end (session 33, 2 of 10
 # tries 0.5-0.8 s after the start); run_cli then sees the flag and ends the study at once.
-_cli.flag_interrupts()
+_signals.flag_interrupts()

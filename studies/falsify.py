@@ -235,7 +235,7 @@ def _search_all(fz, ev, args, model, spec, replay_fn, baseline, results, traces,
                     ", not falsified")
                 progress.update(1, f"{oname} / {method} run {r + 1}/{args.runs}: {res.best_value:.6g} {obj.unit}"
                                    f"{fals} ({res.sims_used:.0f} sims, {res.wall_s:.1f} s)")
-                checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost (_cli._on_interrupt): the run is saved
+                checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost (_signals._on_interrupt): the run is saved
             if args.n_proc == 1:
                 results.append(summarise_entry(fz, obj, method, runs, args, grad_cost, ev, model, spec, replay_fn,
                                                baseline, traces))

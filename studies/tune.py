@@ -136,7 +136,7 @@ def main(argv=None):
         finite = all(np.isfinite(list(terms.values()))) and np.isfinite(float(gnorm))
         history.append(dict(iter=it, grad_norm=float(gnorm), seconds=time.perf_counter() - t1, **terms))
         progress.update(1, f"loss {terms['loss']:.4g} |grad| {float(gnorm):.3g}")
-        checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost (_cli._on_interrupt)
+        checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost (_signals._on_interrupt)
         if not finite:
             print("[tune] non-finite loss or gradient: stopping, keeping the best gains so far", file=sys.stderr)
             break

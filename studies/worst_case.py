@@ -197,7 +197,7 @@ def main(argv=None):
     spec = sim.spec_of(cfg)
     build_s = time.perf_counter() - t_build
     print(f"[worst_case] model built in {build_s:.1f} s (IK, Omega_eta)", file=sys.stderr, flush=True)
-    checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost during the build (_cli._on_interrupt)
+    checkpoint()  # a Ctrl-C whose KeyboardInterrupt was lost during the build (_signals._on_interrupt)
     devices = jax.devices()
     seed_key = jax.random.key(args.seed)
     n, chunk = args.samples, min(args.chunk, args.samples)

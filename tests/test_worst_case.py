@@ -670,7 +670,7 @@ def test_a_lost_interrupt_is_raised_again_in_a_study_without_checkpoints(capsys)
     import threading
     import time
 
-    from studies import _cli
+    from studies import _cli, _signals
 
     if threading.current_thread() is not threading.main_thread():
         pytest.skip("signal handlers can only be set from the main thread")
@@ -696,7 +696,7 @@ def test_a_lost_interrupt_is_raised_again_in_a_study_without_checkpoints(capsys)
             signal.raise_signal(signal.SIGINT)
         except KeyboardInterrupt:
             _cli.interrupt_seen()
-            busy(2.5 * _cli.REPEAT_S)  # writing what is done
+            busy(2.5 * _signals.REPEAT_S)  # writing what is done
             reached.append("saved")
         return 130
 
@@ -708,22 +708,22 @@ def test_a_lost_interrupt_is_raised_again_in_a_study_without_checkpoints(capsys)
         assert _cli.run_cli(saving, []) == 130
     finally:
         signal.signal(signal.SIGINT, old)
-    assert reached == ["past the lost interrupt", "saved"] and took < 3 * _cli.REPEAT_S
+    assert reached == ["past the lost interrupt", "saved"] and took < 3 * _signals.REPEAT_S
     assert capsys.readouterr().err.strip() == "interrupted"
-    time.sleep(_cli.REPEAT_S + 0.3)  # the repeaters stop when run_cli returns
+    time.sleep(_signals.REPEAT_S + 0.3)  # the repeaters stop when run_cli returns
     assert not [t for t in threading.enumerate() if t.name == "exjax-interrupt" and t.is_alive()]
 
 
 def test_an_interrupt_lost_while_the_study_imported_ends_it_before_it_starts(capsys):
-    """``import studies`` flags Ctrl-C before jax imports (``_cli.flag_interrupts``); one whose
+    """``import studies`` flags Ctrl-C before jax imports (``_signals.flag_interrupts``); one whose
     raise was then dropped (in jax's garbage-collector callback: a study ran to its end in 2 of
     10 tries 0.5-0.8 s after its start, session 33) ends the study in run_cli, before it runs."""
     import signal
 
-    from studies import _cli
+    from studies import _cli, _signals
 
     ran = []
-    _cli._flag(signal.SIGINT)  # what _on_interrupt does before its raise, here lost
+    _signals._flag(signal.SIGINT)  # what _on_interrupt does before its raise, here lost
     assert _cli.run_cli(lambda argv: ran.append(1) or 0, []) == 130
     assert ran == [] and capsys.readouterr().err.strip() == "interrupted"
     assert _cli.run_cli(lambda argv: ran.append(1) or 0, []) == 0 and ran == [1]  # the next study runs
