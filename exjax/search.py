@@ -257,7 +257,7 @@ def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
 
 
 def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, red_random,
-                     stepmax=None, extra=None, top_e: int = 4, batch: int = 32):
+                     stepmax=None, extra=None, top_e: int = 4, batch: int = 32, eta_both_signs: bool = False):
     """Constructed noise (``exjax.worst_noise``) on the samples worst at each target, their
     soil, initial error and the rest of their noise kept:
     - eta: at every control step k >= 1 and joint j, the sample with the largest |eta_j| in
@@ -306,6 +306,8 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     for key, q in (("step_eta", "eta"), ("step_edot", "edot")):
         best = rand[key][1]
         plan += [(ids[int(best[k, j])], q, k, None) for k in range(1, spec.n_steps) for j in range(3)]
+        if q == "eta" and eta_both_signs:  # also against the sign eta had at the target
+            plan += [(ids[int(best[k, j])], q, k, "flip") for k in range(1, spec.n_steps) for j in range(3)]
     # e: one joint at a time and both signs (through the arm's coupling and the soil, a pattern
     # on every joint at once, or the sign e had at the target, added less in trials)
     plan += [(ids[int(i)], "e", None, (j, sg)) for j in range(3) for i in np.argsort(-pe[:, j], kind="stable")[:top_e]
@@ -343,8 +345,9 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
             sgn = np.full(3, one[1])
         else:
             t, sgn = wn.targets(base_q[b][q], k)
+            sgn = -sgn if one == "flip" else sgn
         noise = wn.construct(base_s[b].noise, taps[q], t, sgn, np.asarray(model.noise_true),
-                             (0, 1, 2) if one is None else (one[0],))
+                             (0, 1, 2) if one in (None, "flip") else (one[0],))
         realisations.append(dataclasses.replace(base_s[b], noise=noise))
     stack = jax.tree_util.tree_map(lambda *a: np.stack(a), *realisations)
     ev = Evaluator(model, cfg, spec, batch=batch, starts=1)
