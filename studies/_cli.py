@@ -227,21 +227,21 @@ def run_cli(main, argv=None):
     import signal
     import threading
 
-    from studies._signals import _flagged, _hint, _on_interrupt, _repeater, _seen
+    from studies import _signals
 
-    main_thread = threading.current_thread() is threading.main_thread()
+    def interrupted():
+        interrupt_seen()
+        print("interrupted" + (f": {_signals._hint[0]}" if _signals._hint[0] else ""), file=sys.stderr)
+        return 130
+
     before = signal.getsignal(signal.SIGINT)
-    mine = main_thread and before in (signal.default_int_handler, _on_interrupt)
-    if _flagged[0] and not _seen[0]:  # while the study's modules imported, its raise lost (flag_interrupts)
-        _flagged[0], _seen[0] = False, True
+    mine = threading.current_thread() is threading.main_thread() and \
+        before in (signal.default_int_handler, _signals._on_interrupt)
+    if not _signals.begin_run():  # an interrupt dropped while the study's modules imported
         print("interrupted", file=sys.stderr)
         return 130
-    _flagged[0], _seen[0], _hint[0] = False, True, ""
-    stop, lock = threading.Event(), threading.Lock()
-    if main_thread:  # the repeater can only interrupt the main thread
-        _repeater[0] = (None, stop, lock)
     if mine:
-        signal.signal(signal.SIGINT, _on_interrupt)
+        signal.signal(signal.SIGINT, _signals._on_interrupt)
     try:
         try:
             return main(argv)
@@ -249,19 +249,17 @@ def run_cli(main, argv=None):
             print(f"error: {e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:  # before a study's own handler (its run) is in place: no traceback
-            interrupt_seen()
-            print("interrupted" + (f": {_hint[0]}" if _hint[0] else ""), file=sys.stderr)
-            return 130
+            return interrupted()
         finally:
-            with lock:
-                stop.set()
-            _repeater[0] = None
-            _flagged[0], _seen[0] = False, True  # one the study swallowed and outran is not the next one's
+            run, _signals._run[0] = _signals._run[0], None  # no call here: no handler runs before it
+            _signals.end_run(run)
             if mine:
                 signal.signal(signal.SIGINT, before)
-    except KeyboardInterrupt:  # a repeat the study's own except clause did not see, arriving as it ended
-        print("interrupted" + (f": {_hint[0]}" if _hint[0] else ""), file=sys.stderr)
-        return 130
+    except KeyboardInterrupt:  # a real Ctrl-C while it ended: the same, once more
+        _signals.end_run(None)
+        if mine:
+            signal.signal(signal.SIGINT, before)
+        return interrupted()
 
 
 def load_config(config_path=None, controller=None, gains_path=None, base=None):

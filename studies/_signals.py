@@ -8,8 +8,10 @@ import sys
 
 _flagged = [False]  # an interrupt since run_cli started the study (its KeyboardInterrupt may have been lost)
 _seen = [True]  # the last flagged interrupt reached an ``except KeyboardInterrupt`` (``interrupt_seen``)
+_dropped = [False]  # a flagged KeyboardInterrupt that Python dropped (``dropped``: studies/__init__.py)
 _hint = [""]  # what run_cli says after "interrupted" (``on_interrupt_say``)
-_repeater = [None]  # (thread or None, stop event, lock) while run_cli runs a study
+_run = [None]  # while run_cli runs a study: [stop event, lock, repeater thread or None]
+_token = [False]  # the repeater's call of the main thread's handler is pending (not a real signal)
 REPEAT_S = 1.0  # a flagged interrupt not yet seen is raised again this often
 
 
@@ -22,33 +24,86 @@ def on_interrupt_say(text: str):
 def interrupt_seen():
     """The first statement of every ``except KeyboardInterrupt`` that handles a study's
     interrupt (run_cli's, and a study's own that saves what is done): the flagged interrupt has
-    arrived, so the repeater stops raising it."""
+    arrived, so the repeater stops raising it (a repeat already on its way is dropped by the
+    handler, which decides in the main thread: ``_arrived``)."""
     _seen[0] = True
 
 
-def _repeat(signum, stop, lock):
-    import _thread
+def dropped():
+    """Python dropped a KeyboardInterrupt that ``_on_interrupt`` flagged (it was raised where it can
+    only be printed: jax's garbage-collector callback, jax-ml/jax#18246); run_cli then ends the study
+    before it starts, if the study's modules were still importing."""
+    _dropped[0] = True
 
+
+def _ours(handler) -> bool:
+    return getattr(handler, "__func__", handler) in (_on_interrupt, RunSignals._handler)
+
+
+def _repeat(signum, run):
+    import _thread
+    import signal
+
+    stop, lock = run[0], run[1]
     while not stop.wait(REPEAT_S):
         with lock:  # never after run_cli has stopped the repeater
-            if stop.is_set() or _seen[0]:
+            if stop.is_set():
                 return
-            _thread.interrupt_main(signum)  # the main thread's handler for signum runs as for the signal
+            if _seen[0]:
+                continue
+            # SIGINT unless it is ignored (a background job): then the signal that came (SIGTERM)
+            sig = signal.SIGINT if _ours(signal.getsignal(signal.SIGINT)) else signum
+            if _ours(signal.getsignal(sig)):  # never Python's own or a default action
+                _token[0] = True
+                _thread.interrupt_main(sig)  # the main thread's handler for sig runs as for the signal
 
 
-def _flag(signum):
-    """Record an interrupt, and while run_cli runs a study, start the repeater: until the
-    interrupt is seen by an ``except KeyboardInterrupt``, it is raised again every REPEAT_S
-    seconds (a raise lost inside JAX's tracing, or held while a chunk is written, is not lost
-    for good, in every study, with or without ``checkpoint`` calls)."""
+def _arrived(signum) -> bool:
+    """In a handler, in the main thread: False for a repeat that is no longer wanted (its interrupt
+    seen, or run_cli ending, since the repeater called); else the interrupt is flagged (a real
+    one; while run_cli runs a study, the repeater starts) and True: raise it."""
     import threading
 
+    if _token[0]:
+        _token[0] = False
+        if _seen[0] or _run[0] is None:
+            return False
     _flagged[0], _seen[0] = True, False
-    rep = _repeater[0]
-    if rep is not None and rep[0] is None:
-        thread = threading.Thread(target=_repeat, args=(signum, *rep[1:]), name="exjax-interrupt", daemon=True)
-        _repeater[0] = (thread, *rep[1:])
-        thread.start()
+    run = _run[0]
+    if run is not None and run[2] is None:
+        run[2] = threading.Thread(target=_repeat, args=(signum, run), name="exjax-interrupt", daemon=True)
+        run[2].start()
+    return True
+
+
+_EXTENSIONS = ("jax", "jaxlib", "numpy", "scipy")  # packages whose import runs C++ extension initialisers
+_deferred = [False]  # a deferral thread is waiting for their imports to finish
+
+
+def _initialising() -> bool:
+    """One of _EXTENSIONS is being imported (importlib marks a module's spec ``_initializing``
+    while it executes, as it does for its "partially initialized module" errors)."""
+    return any(getattr(getattr(sys.modules.get(name), "__spec__", None), "_initializing", False)
+               for name in _EXTENSIONS)
+
+
+def _defer(signum):
+    """Raise the flagged interrupt once those imports have finished (a thread, then the main
+    thread's handler, as the repeater does)."""
+    import threading
+    import time
+
+    def wait():
+        import _thread
+
+        while _initialising():
+            time.sleep(0.02)
+        _deferred[0] = False
+        _thread.interrupt_main(signum)
+
+    if not _deferred[0]:
+        _deferred[0] = True
+        threading.Thread(target=wait, name="exjax-interrupt-import", daemon=True).start()
 
 
 def _on_interrupt(signum, frame):
@@ -57,9 +112,44 @@ def _on_interrupt(signum, frame):
     ``api._is_ref``), which swallow it silently, and raised inside a garbage-collector callback
     (JAX's ``_xla_gc_callback``, jax-ml/jax#18246) it is printed and dropped; a CI run went on
     through its build and run (session 32). The flag cannot be lost: ``checkpoint`` raises it
-    again between stages, and the repeater (``_flag``) every REPEAT_S seconds until it is seen."""
-    _flag(signum)
-    raise KeyboardInterrupt
+    again between stages, and while run_cli runs a study the repeater raises it every REPEAT_S
+    seconds until an ``except KeyboardInterrupt`` sees it (``interrupt_seen``)."""
+    if _arrived(signum):
+        if _initialising():  # raised inside jaxlib's initialiser it aborted the process (std::terminate,
+            _defer(signum)  # exit -6) or broke numpy's import (an ImportError): raised after the import
+            return
+        raise KeyboardInterrupt
+
+
+_runs = [0]  # run_cli calls in this process
+
+
+def begin_run() -> bool:
+    """run_cli, before the study: False (the study is then not run) if an interrupt was dropped by
+    Python since the last study, or flagged and never seen before the process's first study (while
+    its modules imported: a raise swallowed there is lost silently); else the state of this run,
+    and True. (Interactively, a Ctrl-C handled before the first run_cli ends that one: a nuisance
+    the command line cannot tell from a lost interrupt.)"""
+    import threading
+
+    first, _runs[0] = _runs[0] == 0, _runs[0] + 1
+    if _dropped[0] or (first and _flagged[0] and not _seen[0]):
+        _dropped[0], _flagged[0], _seen[0] = False, False, True
+        return False
+    _flagged[0], _seen[0], _hint[0], _token[0] = False, True, "", False
+    if threading.current_thread() is threading.main_thread():  # the repeater can only interrupt it
+        _run[0] = [threading.Event(), threading.Lock(), None]
+    return True
+
+
+def end_run(run):
+    """run_cli, after the study (``run``: what ``_run`` held; idempotent): the repeater stopped under
+    its lock, so no repeat comes after this, and the flags reset (one the study swallowed and outran
+    is not the next study's)."""
+    if run is not None:
+        with run[1]:
+            run[0].set()
+    _flagged[0], _seen[0], _dropped[0] = False, True, False
 
 
 def flag_interrupts():
@@ -89,8 +179,7 @@ class RunSignals:
     _old = None
 
     def _handler(self, signum, frame):
-        _flag(signum)
-        if not self.saving:
+        if _arrived(signum) and not self.saving:
             raise KeyboardInterrupt
 
     def install(self):

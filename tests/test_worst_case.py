@@ -715,18 +715,139 @@ def test_a_lost_interrupt_is_raised_again_in_a_study_without_checkpoints(capsys)
 
 
 def test_an_interrupt_lost_while_the_study_imported_ends_it_before_it_starts(capsys):
-    """``import studies`` flags Ctrl-C before jax imports (``_signals.flag_interrupts``); one whose
-    raise was then dropped (in jax's garbage-collector callback: a study ran to its end in 2 of
-    10 tries 0.5-0.8 s after its start, session 33) ends the study in run_cli, before it runs."""
+    """``import studies`` flags Ctrl-C before jax imports (``_signals.flag_interrupts``: checked in
+    a fresh interpreter); one whose raise Python then dropped (in jax's garbage-collector callback:
+    a study ran to its end in 2 of 10 tries 0.5-0.8 s after its start, session 33) ends the study in
+    run_cli, before it runs. A Ctrl-C that someone else handled (a REPL, a notebook) does not."""
     import signal
+    import subprocess
+    import sys
+    import types
 
+    import studies
     from studies import _cli, _signals
 
+    code = "import signal, studies; assert signal.getsignal(signal.SIGINT) is studies._signals._on_interrupt"
+    root = pathlib.Path(__file__).resolve().parents[1]
+    assert subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True).returncode == 0
     ran = []
-    _signals._flag(signal.SIGINT)  # what _on_interrupt does before its raise, here lost
+    _signals._arrived(signal.SIGINT)  # what _on_interrupt does before its raise, here dropped:
+    studies._flagged_interrupt_unraisable(types.SimpleNamespace(exc_type=KeyboardInterrupt))
+    assert capsys.readouterr().err == ""  # no traceback printed for it
     assert _cli.run_cli(lambda argv: ran.append(1) or 0, []) == 130
     assert ran == [] and capsys.readouterr().err.strip() == "interrupted"
     assert _cli.run_cli(lambda argv: ran.append(1) or 0, []) == 0 and ran == [1]  # the next study runs
+    _signals._arrived(signal.SIGINT)  # raised and handled elsewhere: flagged, not dropped
+    assert _cli.run_cli(lambda argv: ran.append(2) or 0, []) == 0 and ran == [1, 2]
+
+
+def test_an_interrupt_while_an_extension_imports_is_raised_after_it(monkeypatch):
+    """Ctrl-C while jax, jaxlib, numpy or scipy import is flagged and raised once the import has
+    finished: raised inside jaxlib's initialiser it aborted the process (std::terminate, exit -6),
+    inside numpy's it became an ImportError with a traceback (session 33, SIGINT 0.1-0.15 s into a
+    study). A stand-in module marked as initialising, as importlib marks one."""
+    import signal
+    import sys
+    import threading
+    import time
+    import types
+
+    from studies import _signals
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can only be set from the main thread")
+    spec = types.SimpleNamespace(_initializing=True)
+    monkeypatch.setitem(sys.modules, "exjax_stand_in_ext", types.SimpleNamespace(__spec__=spec))
+    monkeypatch.setattr(_signals, "_EXTENSIONS", ("exjax_stand_in_ext",))
+    old = signal.signal(signal.SIGINT, _signals._on_interrupt)
+    try:
+        try:
+            _signals._on_interrupt(signal.SIGINT, None)  # the signal, during the import: not raised
+        except KeyboardInterrupt:
+            pytest.fail("raised during the extension's import")
+        assert _signals._flagged[0] and _signals._deferred[0]
+        raised = None
+        t0 = time.monotonic()
+        try:
+            while time.monotonic() - t0 < 3.0:
+                time.sleep(0.01)
+                if time.monotonic() - t0 > 0.3:
+                    spec._initializing = False  # the import finishes
+        except KeyboardInterrupt:
+            raised = time.monotonic() - t0
+    finally:
+        signal.signal(signal.SIGINT, old)
+        _signals.end_run(None)
+    assert raised is not None and 0.3 <= raised < 1.5
+
+
+def test_the_repeater_never_outlives_run_cli_nor_cuts_a_cleanup(capsys, monkeypatch):
+    """Races of the repeater (found in review, session 33), each window widened by a repeater
+    that takes 0.3 s inside its lock before its call reaches the main thread: (i) a study that
+    swallowed its interrupt returns while a repeat is on its way: nothing reaches run_cli's
+    caller, and the handler and the state are restored; (ii) a study that sees its interrupt
+    (``interrupt_seen``) and saves for 0.5 s is not cut short by a repeat sent just before; (iii)
+    a second Ctrl-C lost during that saving is raised again (the repeater runs until run_cli ends)."""
+    import _thread
+    import signal
+    import threading
+    import time
+
+    from studies import _cli, _signals
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can only be set from the main thread")
+    real = _thread.interrupt_main
+    monkeypatch.setattr(_thread, "interrupt_main", lambda signum: (time.sleep(0.3), real(signum)))
+    done = []
+
+    def busy(seconds):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            time.sleep(0.01)
+
+    def lost(argv):
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except:  # noqa: E722  (what JAX's tracing does)
+            pass
+        busy(1.1)  # returns while the repeat is on its way (1.0-1.3 s)
+        return 0
+
+    def cleanup(argv, second=False, save_s=0.5):
+        try:
+            try:
+                signal.raise_signal(signal.SIGINT)
+            except:  # noqa: E722
+                pass
+            busy(1.1)
+            _cli.checkpoint()  # worst_case's shape: raised here, seen, then its work saved
+        except KeyboardInterrupt:
+            _cli.interrupt_seen()
+            busy(save_s)
+            done.append("saved")
+            if second:
+                try:
+                    signal.raise_signal(signal.SIGINT)
+                except:  # noqa: E722  (the second Ctrl-C, lost too)
+                    pass
+                busy(8.0)
+                done.append("ran on")
+            return 130
+
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        rc = _cli.run_cli(lost, [])
+        busy(1.0)  # a repeat that outlived run_cli would raise here, in its caller
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler and _signals._run[0] is None
+        assert _cli.run_cli(cleanup, []) == 130 and done == ["saved"]
+        t0 = time.monotonic()
+        # saving past the repeater's tick at 2 s, where it sees the first one seen (it must run on)
+        assert _cli.run_cli(lambda argv: cleanup(argv, second=True, save_s=1.5), []) == 130
+        took = time.monotonic() - t0  # the second at 2.6 s, repeated at the tick at 3 s (+ 0.3)
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert rc in (0, 130) and done == ["saved", "saved"] and took < 6.0
 
 
 def test_an_interrupt_after_the_run_says_how_to_finish(capsys):
