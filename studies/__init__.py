@@ -5,41 +5,16 @@ import sys
 from studies import _signals
 
 
-_said = [False]
-
-
-def _by_interrupt(exc) -> bool:
-    """The exception is a KeyboardInterrupt, or was raised while handling one."""
-    seen = set()
-    while exc is not None and id(exc) not in seen:
-        if isinstance(exc, KeyboardInterrupt):
-            return True
-        seen.add(id(exc))
-        exc = exc.__cause__ or exc.__context__
-    return False
-
-
 def _interrupted_while_importing(exc_type, exc, tb, _default=sys.excepthook):
     """A Ctrl-C before a study's ``run_cli`` is in place (the seconds in which jax and the
-    model's modules import) prints one line, not a traceback, and the process ends by SIGINT, as
-    Python ends it after a KeyboardInterrupt (a shell reads it as exit 130). So does an ImportError
-    after a flagged Ctrl-C that was never seen: an extension whose initialisation the interrupt
-    broke raises one without it in its chain (numpy's multiarray, then jaxlib's, 0.1 s into a
-    study). Every other uncaught exception as before."""
-    flagged = _signals._flagged[0] and not _signals._seen[0]
-    if not (_by_interrupt(exc) or (flagged and issubclass(exc_type, ImportError))):
-        _default(exc_type, exc, tb)
-        return
-    if not _said[0]:  # numpy prints the KeyboardInterrupt that broke its import through this hook
+    model's modules import; raised between two imports, ``studies._signals._defer``) prints one
+    line, not a traceback; the process then ends by SIGINT, as Python ends it after a
+    KeyboardInterrupt (a shell reads it as exit 130). Every other uncaught exception as before."""
+    if issubclass(exc_type, KeyboardInterrupt):
+        _signals.interrupt_seen()
         print("interrupted", file=sys.stderr)
-        _said[0] = True
-    if not issubclass(exc_type, KeyboardInterrupt):  # Python itself would exit 1 after this one
-        import os
-        import signal
-
-        sys.stderr.flush()
-        signal.signal(signal.SIGINT, signal.SIG_DFL)
-        os.kill(os.getpid(), signal.SIGINT)
+    else:
+        _default(exc_type, exc, tb)
 
 
 def _flagged_interrupt_unraisable(unraisable, _default=sys.unraisablehook):

@@ -237,12 +237,20 @@ def run_cli(main, argv=None):
     before = signal.getsignal(signal.SIGINT)
     mine = threading.current_thread() is threading.main_thread() and \
         before in (signal.default_int_handler, _signals._on_interrupt)
-    if not _signals.begin_run():  # an interrupt dropped while the study's modules imported
-        print("interrupted", file=sys.stderr)
-        return 130
-    if mine:
-        signal.signal(signal.SIGINT, _signals._on_interrupt)
+    run = None
+
+    def end():
+        _signals._run[0] = None
+        _signals.end_run(run)
+        if mine:
+            signal.signal(signal.SIGINT, before)
+
     try:
+        if not _signals.begin_run():  # an interrupt lost while the study's modules imported
+            return interrupted()
+        run = _signals._run[0]
+        if mine:
+            signal.signal(signal.SIGINT, _signals._on_interrupt)
         try:
             return main(argv)
         except CliError as e:
@@ -251,14 +259,11 @@ def run_cli(main, argv=None):
         except KeyboardInterrupt:  # before a study's own handler (its run) is in place: no traceback
             return interrupted()
         finally:
-            run, _signals._run[0] = _signals._run[0], None  # no call here: no handler runs before it
-            _signals.end_run(run)
-            if mine:
-                signal.signal(signal.SIGINT, before)
-    except KeyboardInterrupt:  # a real Ctrl-C while it ended: the same, once more
-        _signals.end_run(None)
-        if mine:
-            signal.signal(signal.SIGINT, before)
+            _signals._run[0] = None  # first, with no call before it: a repeat on its way is dropped
+            end()
+    except KeyboardInterrupt:  # a real Ctrl-C as it began or ended: the same, once more
+        run = run or _signals._run[0]
+        end()
         return interrupted()
 
 

@@ -76,34 +76,35 @@ def _arrived(signum) -> bool:
     return True
 
 
-_EXTENSIONS = ("jax", "jaxlib", "numpy", "scipy")  # packages whose import runs C++ extension initialisers
-_deferred = [False]  # a deferral thread is waiting for their imports to finish
+_deferred = [False, None]  # a raise waits for an import to finish: [pending, its thread]
 
 
 def _initialising() -> bool:
-    """One of _EXTENSIONS is being imported (importlib marks a module's spec ``_initializing``
-    while it executes, as it does for its "partially initialized module" errors)."""
-    return any(getattr(getattr(sys.modules.get(name), "__spec__", None), "_initializing", False)
-               for name in _EXTENSIONS)
+    """A module is being imported (importlib marks its spec ``_initializing`` while it executes, as
+    it does for its "partially initialized module" errors): raised inside an extension's
+    initialiser, a KeyboardInterrupt aborted the process (jaxlib's: std::terminate, exit -6) or
+    broke the import (numpy's: an ImportError and its traceback), session 33."""
+    return any(getattr(getattr(m, "__spec__", None), "_initializing", False) for m in list(sys.modules.values()))
 
 
 def _defer(signum):
-    """Raise the flagged interrupt once those imports have finished (a thread, then the main
-    thread's handler, as the repeater does)."""
+    """Raise the flagged interrupt once no import is running (a thread, then the main thread's
+    handler, as the repeater does); ``end_run`` or a test cancels a pending one."""
     import threading
     import time
 
     def wait():
         import _thread
 
-        while _initialising():
+        while _initialising() and _deferred[0]:
             time.sleep(0.02)
-        _deferred[0] = False
-        _thread.interrupt_main(signum)
+        if _deferred[0]:
+            _deferred[0] = False
+            _thread.interrupt_main(signum)
 
-    if not _deferred[0]:
-        _deferred[0] = True
-        threading.Thread(target=wait, name="exjax-interrupt-import", daemon=True).start()
+    _deferred[0] = True
+    _deferred[1] = threading.Thread(target=wait, name="exjax-interrupt-import", daemon=True)
+    _deferred[1].start()
 
 
 def _on_interrupt(signum, frame):
@@ -114,10 +115,12 @@ def _on_interrupt(signum, frame):
     through its build and run (session 32). The flag cannot be lost: ``checkpoint`` raises it
     again between stages, and while run_cli runs a study the repeater raises it every REPEAT_S
     seconds until an ``except KeyboardInterrupt`` sees it (``interrupt_seen``)."""
+    again = _deferred[0]
     if _arrived(signum):
-        if _initialising():  # raised inside jaxlib's initialiser it aborted the process (std::terminate,
-            _defer(signum)  # exit -6) or broke numpy's import (an ImportError): raised after the import
+        if _initialising() and not again:  # raised after the import (a second Ctrl-C: at once)
+            _defer(signum)
             return
+        _deferred[0] = False
         raise KeyboardInterrupt
 
 
@@ -149,7 +152,7 @@ def end_run(run):
     if run is not None:
         with run[1]:
             run[0].set()
-    _flagged[0], _seen[0], _dropped[0] = False, True, False
+    _flagged[0], _seen[0], _dropped[0], _deferred[0] = False, True, False, False
 
 
 def flag_interrupts():

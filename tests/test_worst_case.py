@@ -727,7 +727,8 @@ def test_an_interrupt_lost_while_the_study_imported_ends_it_before_it_starts(cap
     import studies
     from studies import _cli, _signals
 
-    code = "import signal, studies; assert signal.getsignal(signal.SIGINT) is studies._signals._on_interrupt"
+    code = ("import signal; signal.signal(signal.SIGINT, signal.default_int_handler); import studies; "
+            "assert signal.getsignal(signal.SIGINT) is studies._signals._on_interrupt")
     root = pathlib.Path(__file__).resolve().parents[1]
     assert subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True).returncode == 0
     ran = []
@@ -742,10 +743,10 @@ def test_an_interrupt_lost_while_the_study_imported_ends_it_before_it_starts(cap
 
 
 def test_an_interrupt_while_an_extension_imports_is_raised_after_it(monkeypatch):
-    """Ctrl-C while jax, jaxlib, numpy or scipy import is flagged and raised once the import has
-    finished: raised inside jaxlib's initialiser it aborted the process (std::terminate, exit -6),
-    inside numpy's it became an ImportError with a traceback (session 33, SIGINT 0.1-0.15 s into a
-    study). A stand-in module marked as initialising, as importlib marks one."""
+    """Ctrl-C while a module imports is flagged and raised once no import runs: raised inside
+    jaxlib's initialiser it aborted the process (std::terminate, exit -6), inside numpy's it became
+    an ImportError with a traceback (session 33, SIGINT 0.1-0.15 s into a study). A stand-in
+    module marked as initialising, as importlib marks one."""
     import signal
     import sys
     import threading
@@ -758,7 +759,6 @@ def test_an_interrupt_while_an_extension_imports_is_raised_after_it(monkeypatch)
         pytest.skip("signal handlers can only be set from the main thread")
     spec = types.SimpleNamespace(_initializing=True)
     monkeypatch.setitem(sys.modules, "exjax_stand_in_ext", types.SimpleNamespace(__spec__=spec))
-    monkeypatch.setattr(_signals, "_EXTENSIONS", ("exjax_stand_in_ext",))
     old = signal.signal(signal.SIGINT, _signals._on_interrupt)
     try:
         try:
@@ -776,6 +776,10 @@ def test_an_interrupt_while_an_extension_imports_is_raised_after_it(monkeypatch)
         except KeyboardInterrupt:
             raised = time.monotonic() - t0
     finally:
+        _signals._deferred[0] = False  # cancel a raise still waiting (a failure above): it would stop pytest
+        spec._initializing = False
+        if _signals._deferred[1] is not None:
+            _signals._deferred[1].join(timeout=5.0)
         signal.signal(signal.SIGINT, old)
         _signals.end_run(None)
     assert raised is not None and 0.3 <= raised < 1.5
