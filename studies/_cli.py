@@ -234,9 +234,11 @@ def run_cli(main, argv=None):
         print("interrupted" + (f": {_signals._hint[0]}" if _signals._hint[0] else ""), file=sys.stderr)
         return 130
 
+    main_thread = threading.current_thread() is threading.main_thread()
     before = signal.getsignal(signal.SIGINT)
-    mine = threading.current_thread() is threading.main_thread() and \
-        before in (signal.default_int_handler, _signals._on_interrupt)
+    mine = main_thread and before in (signal.default_int_handler, _signals._on_interrupt)
+    # SIGTERM (a batch system's time limit, kill) as Ctrl-C: the study keeps what it has finished
+    term = main_thread and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     run = None
 
     def end():
@@ -244,6 +246,8 @@ def run_cli(main, argv=None):
         _signals.end_run(run)
         if mine:
             signal.signal(signal.SIGINT, before)
+        if term:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
     try:
         if not _signals.begin_run():  # an interrupt lost while the study's modules imported
@@ -251,6 +255,8 @@ def run_cli(main, argv=None):
         run = _signals._run[0]
         if mine:
             signal.signal(signal.SIGINT, _signals._on_interrupt)
+        if term:
+            signal.signal(signal.SIGTERM, _signals._on_interrupt)
         try:
             return main(argv)
         except CliError as e:

@@ -854,6 +854,36 @@ def test_the_repeater_never_outlives_run_cli_nor_cuts_a_cleanup(capsys, monkeypa
     assert rc in (0, 130) and done == ["saved", "saved"] and took < 6.0
 
 
+def test_sigterm_ends_any_study_as_ctrl_c_does(capsys):
+    """SIGTERM (a batch system's time limit) reaches every study as Ctrl-C does, so one that saves
+    its finished work on KeyboardInterrupt (falsify, tune) does so on SIGTERM too: one line, exit
+    130, and SIGTERM's default action back afterwards."""
+    import signal
+    import threading
+
+    from studies import _cli
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers can only be set from the main thread")
+    saved = []
+
+    def study(argv):
+        try:
+            signal.raise_signal(signal.SIGTERM)
+        except KeyboardInterrupt:
+            _cli.interrupt_seen()
+            saved.append("finished entries written")
+            return 130
+        return 0
+
+    old = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        assert _cli.run_cli(study, []) == 130 and saved == ["finished entries written"]
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
 def test_an_interrupt_after_the_run_says_how_to_finish(capsys):
     """An interrupt after worst_case's chunks are all saved (the summary, the searches, the
     report) names --resume, which finishes from the saved chunks; a new study starts silent."""
