@@ -31,8 +31,8 @@ def interrupt_seen():
 
 def dropped():
     """Python dropped a KeyboardInterrupt that ``_on_interrupt`` flagged (it was raised where it can
-    only be printed: jax's garbage-collector callback, jax-ml/jax#18246); run_cli then ends the study
-    before it starts, if the study's modules were still importing."""
+    only be printed: jax's garbage-collector callback, jax-ml/jax#18246). Within a run the repeater
+    raises it again; otherwise (while the study's modules import) run_cli does not start the study."""
     _dropped[0] = True
 
 
@@ -108,7 +108,7 @@ def _defer(signum):
 
 
 def _on_interrupt(signum, frame):
-    """Ctrl-C before a study's own handler: flagged, then raised. The raise can be lost: JAX's
+    """Ctrl-C (and, while run_cli runs a study, SIGTERM) before a study's own handler: flagged, then raised. The raise can be lost: JAX's
     tracing runs bare ``except:`` clauses for every dimension and argument (``core.is_constant_dim``,
     ``api._is_ref``), which swallow it silently, and raised inside a garbage-collector callback
     (JAX's ``_xla_gc_callback``, jax-ml/jax#18246) it is printed and dropped; a CI run went on

@@ -660,6 +660,25 @@ def test_an_interrupt_lost_in_a_gc_callback_is_raised_at_the_next_checkpoint(cap
     assert signal.getsignal(signal.SIGINT) is old  # run_cli restored the handler
 
 
+def _busy(seconds):
+    """Work in Python for ``seconds`` (a repeat can land in it, as in a study's loop)."""
+    import time
+
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < seconds:
+        time.sleep(0.01)
+
+
+def _lose_a_ctrl_c():
+    """Ctrl-C, its KeyboardInterrupt swallowed by a bare ``except``, as JAX's tracing does."""
+    import signal
+
+    try:
+        signal.raise_signal(signal.SIGINT)
+    except:  # noqa: E722
+        pass
+
+
 def test_a_lost_interrupt_is_raised_again_in_a_study_without_checkpoints(capsys):
     """Most studies call no ``checkpoint``: an interrupt whose raise was swallowed (here by a bare
     ``except``, as JAX's tracing does) is raised again by run_cli's repeater within REPEAT_S
@@ -676,18 +695,10 @@ def test_a_lost_interrupt_is_raised_again_in_a_study_without_checkpoints(capsys)
         pytest.skip("signal handlers can only be set from the main thread")
     reached = []
 
-    def busy(seconds):
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < seconds:
-            time.sleep(0.01)
-
     def lossy(argv):
-        try:
-            signal.raise_signal(signal.SIGINT)
-        except:  # noqa: E722  (what JAX's tracing does)
-            pass
+        _lose_a_ctrl_c()
         reached.append("past the lost interrupt")
-        busy(10.0)
+        _busy(10.0)
         reached.append("finished")
         return 0
 
@@ -696,7 +707,7 @@ def test_a_lost_interrupt_is_raised_again_in_a_study_without_checkpoints(capsys)
             signal.raise_signal(signal.SIGINT)
         except KeyboardInterrupt:
             _cli.interrupt_seen()
-            busy(2.5 * _signals.REPEAT_S)  # writing what is done
+            _busy(2.5 * _signals.REPEAT_S)  # writing what is done
             reached.append("saved")
         return 130
 
@@ -805,44 +816,30 @@ def test_the_repeater_never_outlives_run_cli_nor_cuts_a_cleanup(capsys, monkeypa
     monkeypatch.setattr(_thread, "interrupt_main", lambda signum: (time.sleep(0.3), real(signum)))
     done = []
 
-    def busy(seconds):
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < seconds:
-            time.sleep(0.01)
-
     def lost(argv):
-        try:
-            signal.raise_signal(signal.SIGINT)
-        except:  # noqa: E722  (what JAX's tracing does)
-            pass
-        busy(1.1)  # returns while the repeat is on its way (1.0-1.3 s)
+        _lose_a_ctrl_c()
+        _busy(1.1)  # returns while the repeat is on its way (1.0-1.3 s)
         return 0
 
     def cleanup(argv, second=False, save_s=0.5):
         try:
-            try:
-                signal.raise_signal(signal.SIGINT)
-            except:  # noqa: E722
-                pass
-            busy(1.1)
+            _lose_a_ctrl_c()
+            _busy(1.1)
             _cli.checkpoint()  # worst_case's shape: raised here, seen, then its work saved
         except KeyboardInterrupt:
             _cli.interrupt_seen()
-            busy(save_s)
+            _busy(save_s)
             done.append("saved")
             if second:
-                try:
-                    signal.raise_signal(signal.SIGINT)
-                except:  # noqa: E722  (the second Ctrl-C, lost too)
-                    pass
-                busy(8.0)
+                _lose_a_ctrl_c()
+                _busy(8.0)
                 done.append("ran on")
             return 130
 
     old = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         rc = _cli.run_cli(lost, [])
-        busy(1.0)  # a repeat that outlived run_cli would raise here, in its caller
+        _busy(1.0)  # a repeat that outlived run_cli would raise here, in its caller
         assert signal.getsignal(signal.SIGINT) is signal.default_int_handler and _signals._run[0] is None
         assert _cli.run_cli(cleanup, []) == 130 and done == ["saved"]
         t0 = time.monotonic()
