@@ -99,7 +99,8 @@ def loss_terms(model: sim.Model, cfg: Config, spec: sim.LoopSpec, params: TunePa
 
 def make_step(model, cfg, spec, optimizer, obj: Objective = Objective()):
     """(step, init): a jitted optax step (params, opt_state, batch) -> (params, opt_state,
-    terms, grad_norm), and ``init(params)`` for its optimizer state.
+    terms, grads), ``terms`` and ``grads`` (the gradient before clipping) at the given
+    params, and ``init(params)`` for its optimizer state.
 
     The gradient is clipped to global norm 10 first (``optax.clip_by_global_norm``):
     rare spikes from the long rollout would otherwise dominate Adam's scale estimate.
@@ -116,7 +117,7 @@ def make_step(model, cfg, spec, optimizer, obj: Objective = Objective()):
     def step(params, opt_state, batch):
         (_, terms), grads = jax.value_and_grad(loss, has_aux=True)(params, batch)
         updates, opt_state = optimizer.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, terms, optax.tree.norm(grads)
+        return optax.apply_updates(params, updates), opt_state, terms, grads
 
     return step, optimizer.init
 

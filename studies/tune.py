@@ -108,6 +108,7 @@ def main(argv=None):
     enable_compile_cache()
     import jax.numpy as jnp
     import numpy as np
+    import optax
 
     from exjax import montecarlo as mc
     from exjax import simulate as sim
@@ -131,7 +132,8 @@ def main(argv=None):
     progress = Progress(args.iters, "tune", unit="iteration", every=10.0)
     for it in range(args.iters):
         t1 = time.perf_counter()
-        new, opt_state, terms, gnorm = step(params, opt_state, batch)
+        new, opt_state, terms, grads = step(params, opt_state, batch)
+        gnorm = optax.tree.norm(grads)
         terms = {k: float(v) for k, v in terms.items()}
         finite = all(np.isfinite(list(terms.values()))) and np.isfinite(float(gnorm))
         history.append(dict(iter=it, grad_norm=float(gnorm), seconds=time.perf_counter() - t1, **terms))

@@ -58,51 +58,6 @@ def test_saved_realisation_reruns_bit_for_bit(short, tmp_path):
     assert float(jnp.max(jnp.abs(u.noise))) <= 1.0
 
 
-@pytest.mark.slow
-def test_objective_gradients_match_finite_differences(short):
-    cfg, model, spec = short
-    mid, half = fz.box(cfg, model, spec)
-    # the single-premise objectives share one form (smooth_max of one premise_ratios column):
-    # one of them stands for the rest, which keeps the reverse-mode Jacobian's cost as it was
-    names = [k for k in fz.OBJECTIVES if not k.startswith("premise_") or k == "premise_accel"]
-
-    def scores(u):
-        out = sim.rollout(model, fz.from_unit(mid, half, u), spec)
-        return jnp.stack([fz.OBJECTIVES[k].smooth(out) for k in names])
-
-    def scores_exact(u):  # the smooth scores and the exact values, from one rollout
-        out = sim.rollout(model, fz.from_unit(mid, half, u), spec)
-        red = mc.reduce_rollout(out)
-        return (jnp.stack([fz.OBJECTIVES[k].smooth(out) for k in names]),
-                jnp.stack([fz.OBJECTIVES[k].exact(red) for k in ("eta_profile", "edot_profile")]))
-
-    key = jax.random.key(5)
-    s = mc.sample_one(model, cfg, key, 0, spec)
-    u = jax.tree_util.tree_map(lambda a: 0.8 * a, fz.to_unit(mid, half, s))  # strictly inside the box
-    leaves, tree = jax.tree_util.tree_flatten(u)
-    ks = jax.random.split(jax.random.key(6), len(leaves))
-    d = jax.tree_util.tree_unflatten(tree, [jax.random.normal(k, jnp.shape(x)) for k, x in zip(ks, leaves)])
-    jac = jax.jit(jax.jacrev(scores))(u)
-    ad = sum(jnp.tensordot(j, x, axes=x.ndim) for j, x in zip(jax.tree_util.tree_leaves(jac),
-                                                              jax.tree_util.tree_leaves(d)))
-    f = jax.jit(scores_exact)
-    h = 1e-6
-    plus = f(jax.tree_util.tree_map(lambda a, b: a + h * b, u, d))[0]
-    minus = f(jax.tree_util.tree_map(lambda a, b: a - h * b, u, d))[0]
-    fd = (plus - minus) / (2 * h)
-    for i, k in enumerate(names):
-        assert np.isfinite(float(ad[i])), k
-        np.testing.assert_allclose(float(ad[i]), float(fd[i]), rtol=2e-3, atol=1e-6 * (1 + abs(float(fd[i]))),
-                                   err_msg=k)
-    assert np.all(np.abs(np.asarray(ad)[[names.index(k) for k in ("bucket", "containment", "eta", "observer",
-                                                                   "eta_profile", "edot_profile")]])
-                  > 0), "the objectives must depend on the realisation"
-    # the profile objectives' surrogates are their exact values (a mean of logs is smooth)
-    smooth, exact = f(u)
-    np.testing.assert_allclose(np.asarray(exact), np.asarray(smooth)[[names.index("eta_profile"),
-                                                                      names.index("edot_profile")]], rtol=1e-12)
-
-
 class _Recording(fz.Evaluator):
     """An evaluator that records every realisation it is asked to run."""
 
@@ -119,11 +74,72 @@ class _Recording(fz.Evaluator):
         return super().grad(objective, u)
 
 
-@pytest.mark.slow
-def test_every_searched_realisation_stays_in_its_ranges(short):
+@pytest.fixture(scope="module")
+def evaluator(short):
+    """One recording evaluator for this file's tests of the searches' gradient program: its
+    single-premise program (``fz.PREMISE_PROGRAM``) compiles once."""
     cfg, model, spec = short
     ev = _Recording(model, cfg, spec, batch=4, starts=2)
-    ev.grad_cost = 3.0  # fixed here: the budget split is not what this test measures
+    ev.grad_cost = 3.0  # fixed here: the budget split is not what these tests measure
+    return ev
+
+
+@pytest.mark.slow
+def test_objective_gradients_match_finite_differences(short, evaluator):
+    """Every objective's smooth score differentiated along a random direction, against central
+    differences. Forward mode (one jvp program for all objectives, its primal output the
+    differences' values: compiling a reverse-mode Jacobian of them all took most of this
+    test's 87 s); the search's own reverse-mode program (``Evaluator.grad``) is then held to
+    the same directional derivative, to round-off, for the single-premise objectives."""
+    cfg, model, spec = short
+    mid, half = fz.box(cfg, model, spec)
+    names = list(fz.OBJECTIVES)
+
+    def scores_exact(u):  # the smooth scores and the profiles' exact values, from one rollout
+        out = sim.rollout(model, fz.from_unit(mid, half, u), spec)
+        red = mc.reduce_rollout(out)
+        return (jnp.stack([fz.OBJECTIVES[k].smooth(out) for k in names]),
+                jnp.stack([fz.OBJECTIVES[k].exact(red) for k in ("eta_profile", "edot_profile")]))
+
+    key = jax.random.key(5)
+    s = mc.sample_one(model, cfg, key, 0, spec)
+    u = jax.tree_util.tree_map(lambda a: 0.8 * a, fz.to_unit(mid, half, s))  # strictly inside the box
+    leaves, tree = jax.tree_util.tree_flatten(u)
+    ks = jax.random.split(jax.random.key(6), len(leaves))
+    d = jax.tree_util.tree_unflatten(tree, [jax.random.normal(k, jnp.shape(x)) for k, x in zip(ks, leaves)])
+    f = jax.jit(lambda u: jax.jvp(scores_exact, (u,), (d,)))
+    (smooth, exact), (ad, _) = f(u)
+    h = 1e-6
+    plus = f(jax.tree_util.tree_map(lambda a, b: a + h * b, u, d))[0][0]
+    minus = f(jax.tree_util.tree_map(lambda a, b: a - h * b, u, d))[0][0]
+    fd = (plus - minus) / (2 * h)
+    for i, k in enumerate(names):
+        assert np.isfinite(float(ad[i])), k
+        np.testing.assert_allclose(float(ad[i]), float(fd[i]), rtol=2e-3, atol=1e-6 * (1 + abs(float(fd[i]))),
+                                   err_msg=k)
+    assert np.all(np.abs(np.asarray(ad)[[names.index(k) for k in ("bucket", "containment", "eta", "observer",
+                                                                   "eta_profile", "edot_profile")]])
+                  > 0), "the objectives must depend on the realisation"
+    # the profile objectives' surrogates are their exact values (a mean of logs is smooth)
+    np.testing.assert_allclose(np.asarray(exact), np.asarray(smooth)[[names.index("eta_profile"),
+                                                                      names.index("edot_profile")]], rtol=1e-12)
+    # reverse mode, as the search runs it: the gradient of two starts (u and another point)
+    # dotted with d is the jvp's directional derivative, for each single-premise objective
+    both = jax.tree_util.tree_map(lambda a: jnp.stack([a, -0.5 * a]), u)
+    premises = [k for k in names if fz.OBJECTIVES[k].column is not None]
+    assert len(premises) >= 4
+    for k in premises:
+        val, _, g = evaluator.grad(fz.OBJECTIVES[k], both)
+        rev = sum(jnp.vdot(x[0], y) for x, y in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(d)))
+        np.testing.assert_allclose(val[0], float(smooth[names.index(k)]), rtol=1e-12, err_msg=k)
+        np.testing.assert_allclose(float(rev), float(ad[names.index(k)]), rtol=1e-9, atol=1e-12, err_msg=k)
+    assert len(evaluator._grad) == 1
+
+
+@pytest.mark.slow
+def test_every_searched_realisation_stays_in_its_ranges(short, evaluator):
+    ev = evaluator
+    ev.seen_forward.clear(), ev.seen_unit.clear()  # this test's calls only
     obj = fz.OBJECTIVES["premise_accel"]
     for method, budget in (("gradient", 26), ("cmaes", 12), ("random", 8)):
         res = search.RUNNERS[method](ev, obj, budget, seed=0, lr=0.5)

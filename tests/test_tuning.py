@@ -32,17 +32,30 @@ def test_gains_parametrisation_round_trip(model):
         np.testing.assert_allclose(getattr(g, k), getattr(model.ctrl.gains, k), rtol=1e-12)
 
 
+@pytest.fixture(scope="module")
+def tuner(cfg, model, short):
+    """The tuner's own jitted step (studies.tune's), one program for both tests below: its
+    gradient, its loss at any params, and its descent."""
+    spec, _ = short
+    return tu.make_step(model, cfg, spec, optax.adam(0.05))
+
+
 @pytest.mark.slow
-def test_gradient_matches_finite_differences(cfg, model, short):
-    spec, batch = short
+def test_gradient_matches_finite_differences(model, short, tuner):
+    _, batch = short
+    step, init = tuner
     p = tu.params_from_gains(model.ctrl.gains)
-    loss = jax.jit(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"])
+    state = init(p)
+
+    def loss(q):  # the step's loss at q (the terms are evaluated at its input, before the update)
+        return step(q, state, batch)[2]["loss"]
+
     # jitted, as the tuner runs it. Until session 19 the min-max's gradient depended on the
     # last bit of its repeated vertices (tests/test_sets.py::test_min_max_gradient_with_
     # repeated_vertices): eager and compiled code, or two forms of the strip cut, gave 0.947
     # and 0.768 for the first direction here, where the loss is smooth (central, forward and
     # backward differences agree to 1e-6 for steps of 1e-4 to 1e-6)
-    g = jax.jit(jax.grad(lambda q: tu.loss_terms(model, cfg, spec, q, batch)["loss"]))(p)
+    g = step(p, state, batch)[3]
     rng = np.random.default_rng(0)
     leaves, tree = jax.tree_util.tree_flatten(p)
     for _ in range(2):
@@ -57,11 +70,10 @@ def test_gradient_matches_finite_differences(cfg, model, short):
 
 
 @pytest.mark.slow
-def test_few_iterations_lower_the_objective(cfg, model, short):
-    spec, batch = short
-    opt = optax.adam(0.05)
+def test_few_iterations_lower_the_objective(model, short, tuner):
+    _, batch = short
+    step, init = tuner
     p = tu.params_from_gains(model.ctrl.gains)
-    step, init = tu.make_step(model, cfg, spec, opt)
     state = init(p)
     losses = []
     for _ in range(6):
