@@ -163,9 +163,9 @@ class Config:
         if self.integrator not in INTEGRATORS:
             raise ValueError(f"unknown integrator {self.integrator!r}; choose from {', '.join(INTEGRATORS)}")
         for name in ("kc_range", "rho_range"):
-            lo, hi = getattr(self, name)
-            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
-                raise ValueError(f"{name} must be an increasing pair of positive numbers, got {(lo, hi)!r}")
+            pair = getattr(self, name)
+            if len(pair) != 2 or not (math.isfinite(pair[0]) and math.isfinite(pair[1]) and 0 < pair[0] < pair[1]):
+                raise ValueError(f"{name} must be an increasing pair of positive numbers, got {pair!r}")
         for name in ("kp", "kv", "p11", "p22", "r"):
             vals = getattr(self, name)
             if len(vals) != 3 or not all(math.isfinite(v) and v > 0 for v in vals):

@@ -173,12 +173,37 @@ def fine_step_program(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_ke
     return compiled
 
 
+_PROGRAMS: dict = {}  # compiled programs of this process, by everything they were traced from
+
+
+def _signature(tree):
+    """What a compiled program taking ``tree`` as an argument depends on: its structure,
+    shapes and dtypes, not its values."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves)
+
+
+def trace_program(model: sim.Model, spec: sim.LoopSpec, sample: sim.Sample):
+    """The compiled single-realisation rollout ``(model, sample) -> outputs`` (the worst
+    sample's trace). Compiled once per process for models and samples of one signature:
+    a second run in the same process (a test, a study's further runs) neither traces nor
+    lowers it again."""
+    key = ("trace", spec, _signature(model), _signature(sample))
+    if key not in _PROGRAMS:
+        _PROGRAMS[key] = jax.jit(sim.rollout, static_argnums=2).lower(model, sample, spec).compile()
+    compiled = _PROGRAMS[key]
+    return lambda m, s: compiled(m, s)
+
+
 class BatchRunner:
     """A compiled, sharded batch: samples [s0, s1) of a seed -> per-sample worst figures.
 
     The batch axis is spread over ``jax.devices()`` (on CPU, one host device per core
     when the entry point asks XLA for them); one compilation serves every chunk of the
     same size, padded to a multiple of the device count with the chunk's last sample.
+    The program takes the model as an argument, so within one process it is traced and
+    compiled once for every model of one signature with the same configuration, loop,
+    seed and chunk (``_PROGRAMS``: the tuner's validations, a test's repeated runs).
     """
 
     def __init__(self, model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, chunk: int,
@@ -204,10 +229,13 @@ class BatchRunner:
             return jax.vmap(one)(idx)
 
         t0 = time.perf_counter()
-        proto = jax.device_put(jnp.arange(self.padded), self.sharding)
-        self._lowered = jax.jit(run).lower(model, proto)
+        self._key = ("batch", cfg, spec, self.padded, tuple(d.id for d in devices),
+                     np.asarray(jax.random.key_data(seed_key)).tobytes(), _signature(model))
+        self.compiled = _PROGRAMS.get(self._key)
+        if self.compiled is None:
+            proto = jax.device_put(jnp.arange(self.padded), self.sharding)
+            self._lowered = jax.jit(run).lower(model, proto)
         self.compile_s = time.perf_counter() - t0
-        self.compiled = None
         if compile_now:
             self.compile()
 
@@ -216,9 +244,10 @@ class BatchRunner:
         trace or compile meanwhile). ``compile_s`` covers tracing and compiling."""
         import time
 
-        t0 = time.perf_counter()
-        self.compiled = self._lowered.compile()
-        self.compile_s += time.perf_counter() - t0
+        if self.compiled is None:
+            t0 = time.perf_counter()
+            self.compiled = _PROGRAMS[self._key] = self._lowered.compile()
+            self.compile_s += time.perf_counter() - t0
         return self
 
     def dispatch(self, s0: int, s1: int):

@@ -214,8 +214,7 @@ def main(argv=None):
     pool = ThreadPoolExecutor(1)
     batch_future = pool.submit(runner.compile) if need_batch else None
     proto = mc.sample_one(model, cfg, seed_key, 0)
-    trace_fn = (jax.jit(sim.rollout, static_argnums=2).lower(model, proto, spec).compile()
-                if shard is None or (n_proc > 1 and proc == 0) else None)
+    trace_fn = mc.trace_program(model, spec, proto) if shard is None or (n_proc > 1 and proc == 0) else None
     if batch_future is not None:
         batch_future.result()
     checkpoint()

@@ -29,10 +29,10 @@ def test_vmap_equals_loop_of_single_rollouts(two_rate, batched_rollout):
     # amplifies round-off differences between fused batched and single programs); even the
     # 1 ms loop through the soil amplifies them to ~1e-9 relative, hence rtol 1e-7.
     model, spec = two_rate
-    batch = make_batch(model, 3, seed=1, spec=spec)
+    batch = make_batch(model, 4, seed=1, spec=spec)  # 4: the batch program of test_two_rate_sound and others
     out = as_np(batched_rollout(model, batch, spec))
     single = jax.jit(sim.rollout, static_argnums=2)
-    for i in range(3):
+    for i in range(4):
         s = jax.tree_util.tree_map(lambda a: a[i], batch)
         one = as_np(single(model, s, spec))
         for k in ("q", "tau", "cost_bound", "set_support", "delta_a"):

@@ -139,7 +139,7 @@ def test_bad_output_path_one_line_exit_2(where, capsys, tmp_path):
         assert out.read_text() == "keep me"
 
 
-@pytest.mark.parametrize("body", ["kc_range = [245000.0, 117600.0]", "this is not toml = =",
+@pytest.mark.parametrize("body", ["kc_range = [245000.0, 117600.0]", "rho_range = [1800.0]", "this is not toml = =",
                                   "controller = 'nope'", "unknown_key = 1", "ts = nan", "kp = [1.0, -1.0, 1.0]",
                                   "eta_method = 'guess'", "eta_method = 'derived'",  # derived needs two-rate
                                   "structure = 'two_rate'\npayload_estimate = 'weighed'",
@@ -160,6 +160,8 @@ def test_bad_config_one_line_exit_2(body, capsys, tmp_path):
     assert run(["--config", f, "--out", tmp_path / "o"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error:") and "\n" not in err
+    if "_range = " in body:  # a range's message names it (a one-element range said "not enough values to unpack")
+        assert body.split(" = ")[0] in err, err
 
 
 def test_broken_assumptions_are_counted_per_sample():
