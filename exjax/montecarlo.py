@@ -183,15 +183,16 @@ def _signature(tree):
     return treedef, tuple((jnp.shape(x), jnp.result_type(x)) for x in leaves)
 
 
-def trace_program(model: sim.Model, spec: sim.LoopSpec, sample: sim.Sample):
+def trace_program(model: sim.Model, spec: sim.LoopSpec, sample: sim.Sample, reuse: bool = False):
     """The compiled single-realisation rollout ``(model, sample) -> outputs`` (the worst
-    sample's trace). Compiled once per process for models and samples of one signature:
-    a second run in the same process (a test, a study's further runs) neither traces nor
-    lowers it again."""
+    sample's trace). ``reuse``: take the program this process compiled for models and
+    samples of the same signature, if any (a second run in one process neither traces nor
+    lowers it again). Valid unless the traced code changed in between: the A/B benchmarks,
+    which patch the loop's functions, leave it off."""
     key = ("trace", spec, _signature(model), _signature(sample))
-    if key not in _PROGRAMS:
-        _PROGRAMS[key] = jax.jit(sim.rollout, static_argnums=2).lower(model, sample, spec).compile()
-    compiled = _PROGRAMS[key]
+    compiled = _PROGRAMS.get(key) if reuse else None
+    if compiled is None:
+        compiled = _PROGRAMS[key] = jax.jit(sim.rollout, static_argnums=2).lower(model, sample, spec).compile()
     return lambda m, s: compiled(m, s)
 
 
@@ -201,13 +202,14 @@ class BatchRunner:
     The batch axis is spread over ``jax.devices()`` (on CPU, one host device per core
     when the entry point asks XLA for them); one compilation serves every chunk of the
     same size, padded to a multiple of the device count with the chunk's last sample.
-    The program takes the model as an argument, so within one process it is traced and
-    compiled once for every model of one signature with the same configuration, loop,
-    seed and chunk (``_PROGRAMS``: the tuner's validations, a test's repeated runs).
+    The program takes the model as an argument: with ``reuse``, a runner takes the program
+    this process compiled for a model of the same signature, configuration, loop, seed and
+    chunk, if any (``_PROGRAMS``: the tuner's validations, a test's repeated runs); valid
+    unless the traced code changed in between (the A/B benchmarks patch it: off there).
     """
 
     def __init__(self, model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, chunk: int,
-                 compile_now: bool = True):
+                 compile_now: bool = True, reuse: bool = False):
         import time
 
         from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -231,7 +233,7 @@ class BatchRunner:
         t0 = time.perf_counter()
         self._key = ("batch", cfg, spec, self.padded, tuple(d.id for d in devices),
                      np.asarray(jax.random.key_data(seed_key)).tobytes(), _signature(model))
-        self.compiled = _PROGRAMS.get(self._key)
+        self.compiled = _PROGRAMS.get(self._key) if reuse else None
         if self.compiled is None:
             proto = jax.device_put(jnp.arange(self.padded), self.sharding)
             self._lowered = jax.jit(run).lower(model, proto)

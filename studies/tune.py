@@ -51,7 +51,7 @@ def validate(model, cfg, gains, n, seed, chunk=500, adversarial=0, budget=1000.0
     from exjax.tuning import TORQUE_LIMITS  # the A49 limits the validation counts against
 
     m = jax.jit(sim.with_gains, static_argnums=1)(model, cfg, gains)
-    runner = mc.BatchRunner(m, cfg, sim.spec_of(cfg), jax.random.key(seed), min(chunk, n))
+    runner = mc.BatchRunner(m, cfg, sim.spec_of(cfg), jax.random.key(seed), min(chunk, n), reuse=True)
     parts = [runner(s0, min(s0 + runner.padded, n)) for s0 in range(0, n, runner.padded)]
     a = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     ok = a["finite"].astype(bool)

@@ -210,11 +210,11 @@ def main(argv=None):
     paths = {ci: chunk_dir / f"chunk_{starts[ci]:08d}_{min(starts[ci] + chunk, n):08d}.npz" for ci in mine}
     need_batch = any(not p.exists() for p in paths.values())  # a merge (or a finished resume) runs none
     t_programs = time.perf_counter()
-    runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk, compile_now=False)
+    runner = mc.BatchRunner(model, cfg, spec, seed_key, chunk, compile_now=False, reuse=True)
     pool = ThreadPoolExecutor(1)
     batch_future = pool.submit(runner.compile) if need_batch else None
     proto = mc.sample_one(model, cfg, seed_key, 0)
-    trace_fn = mc.trace_program(model, spec, proto) if shard is None or (n_proc > 1 and proc == 0) else None
+    trace_fn = mc.trace_program(model, spec, proto, reuse=True) if shard is None or (n_proc > 1 and proc == 0) else None
     if batch_future is not None:
         batch_future.result()
     checkpoint()

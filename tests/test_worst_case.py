@@ -507,6 +507,30 @@ def test_falsify_runs_split_over_two_processes(four, tmp_path):
     assert (tmp_path / "d" / "report.html").read_text().startswith("<!DOCTYPE html>")
 
 
+def test_batch_runner_reuses_a_program_for_other_values_never_for_other_inputs(four):
+    """BatchRunner(reuse=True), as worst_case runs it, takes the program this process compiled
+    for a model of the same signature (``four``'s: the model is an argument, not a constant);
+    another model's values give what a fresh compile gives; another seed is another program."""
+    import dataclasses
+
+    from exjax import montecarlo as mc
+    from exjax import simulate as sim
+    from studies._cli import load_config
+
+    cfg = load_config(LITERAL)
+    model, spec, key = sim.build_model(cfg), sim.spec_of(cfg), jax.random.key(3)
+    first = mc.BatchRunner(model, cfg, spec, key, 4, reuse=True)
+    other = sim.with_gains(model, cfg, dataclasses.replace(model.ctrl.gains, kp=model.ctrl.gains.kp * 2.0))
+    reused = mc.BatchRunner(other, cfg, spec, key, 4, reuse=True)
+    fresh = mc.BatchRunner(other, cfg, spec, key, 4)
+    assert reused.compiled is first.compiled and fresh.compiled is not first.compiled
+    a, b, c = first(0, 4), reused(0, 4), fresh(0, 4)
+    for k in b:
+        np.testing.assert_array_equal(b[k], c[k], err_msg=k)
+    assert not np.array_equal(a["max_e"], b["max_e"])  # the gains reached the reused program
+    assert mc.BatchRunner(model, cfg, spec, jax.random.key(4), 4, compile_now=False, reuse=True).compiled is None
+
+
 def test_integration_check_agrees_or_says_not(four):
     """The integration check re-runs the run's worst samples by its fine-step program: a
     fine step that changes nothing agrees; one that moves a maximum past the tolerance is a
