@@ -570,7 +570,9 @@ def test_sigterm_while_a_chunk_is_written_waits_for_it(tmp_path, monkeypatch, ca
 
     monkeypatch.setattr(np, "savez", savez_with_term)
     out = tmp_path / "o"
-    assert run(["--samples", 8, "--chunk", 4, "--config", LITERAL, "--integration-check", 0, "--out", out]) == 130
+    # seed 3 and chunks of 4: ``four``'s batch program, reused in this process (BatchRunner reuse)
+    assert run(["--samples", 8, "--chunk", 4, "--seed", 3, "--config", LITERAL, "--integration-check", 0,
+                "--out", out]) == 130
     assert "rerun with --resume" in capsys.readouterr().err
     chunks = list((out / "chunks").glob("chunk_*.npz"))
     assert len(chunks) == 1 and len(np.load(chunks[0])["index"]) == 4
@@ -605,17 +607,18 @@ def test_sigterm_keeps_the_saved_chunks_and_resume_finishes(tmp_path):
     import sys
 
     out = tmp_path / "o"
-    cmd = [sys.executable, "-m", "studies.worst_case", "--samples", "400", "--chunk", "4", "--config", str(LITERAL),
-           "--integration-check", "0", "--out", str(out)]
-    # this process's devices: the batch program is the ``four`` fixture's, found in the cache
+    cmd = [sys.executable, "-m", "studies.worst_case", "--samples", "400", "--chunk", "4", "--seed", "3",
+           "--config", str(LITERAL), "--integration-check", "0", "--out", str(out)]
+    # this process's devices and four's seed and chunk: the batch program is the ``four`` fixture's, found in
+    # the cache (the seed's key is a constant of the program: with another seed it was compiled again)
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={len(jax.local_devices())}")
     rc, err = _signal_when(cmd, env, lambda: len(list((out / "chunks").glob("chunk_*.npz"))) >= 2, signal.SIGTERM, 0.2)
     assert rc == 130, err[-500:]
     assert "rerun with --resume" in err
     kept = len(list((out / "chunks").glob("chunk_*.npz")))
     assert 2 <= kept < 100 and not (out / "summary.json").exists()
-    assert run(["--samples", 400, "--chunk", 4, "--config", LITERAL, "--integration-check", 0, "--out", out,
-                "--resume"]) == 0
+    assert run(["--samples", 400, "--chunk", 4, "--seed", 3, "--config", LITERAL, "--integration-check", 0, "--out", out,
+                "--resume"]) == 0  # four's program, reused in this process
     assert json.loads((out / "summary.json").read_text())["samples"] == 400
 
 
