@@ -193,7 +193,7 @@ def trace_program(model: sim.Model, spec: sim.LoopSpec, sample: sim.Sample, reus
     compiled = _PROGRAMS.get(key) if reuse else None
     if compiled is None:
         compiled = _PROGRAMS[key] = jax.jit(sim.rollout, static_argnums=2).lower(model, sample, spec).compile()
-    return lambda m, s: compiled(m, s)
+    return compiled
 
 
 class BatchRunner:

@@ -365,4 +365,3 @@ def test_contact_length_is_drawn_in_its_range_and_leaves_the_other_draws(model, 
     mid, half = fz.box(wide, model, spec)
     assert float(mid.contact_length) == pytest.approx(0.0125) and float(half.contact_length) == pytest.approx(0.0075)
     assert all(fz.inside(mid, half, jax.tree_util.tree_map(lambda x: x[i], b)) for i in range(0, 400, 57))
-
