@@ -27,12 +27,12 @@ import numpy as np  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 from exjax import config as C  # noqa: E402
-from exjax import loop, plant  # noqa: E402
+from exjax import loop, monitor, plant  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
 from exjax.config import PayloadEstimate  # noqa: E402
 
-ORIG = dict(ctc=loop._ctc, rec=loop._substep_record, depths=loop.sample_depths, step=plant.step)
+ORIG = dict(ctc=loop._ctc, rec=monitor.substep, depths=loop.sample_depths, step=plant.step)
 
 
 def free_step(arm, soil, knots_x, kc, rho, y, tau, dt, *a, **k):
@@ -59,7 +59,7 @@ VARIANTS = {"base": ({}, {}), "free_plant": ({}, dict(step=free_step)), "cheap_c
 
 
 def patch(p):
-    loop._ctc, loop._substep_record = p.get("ctc", ORIG["ctc"]), p.get("rec", ORIG["rec"])
+    loop._ctc, monitor.substep = p.get("ctc", ORIG["ctc"]), p.get("rec", ORIG["rec"])
     loop.sample_depths, plant.step = p.get("depths", ORIG["depths"]), p.get("step", ORIG["step"])
 
 

@@ -1,7 +1,7 @@
 """One place for every setting of a run: the paper's values and the documented defaults.
 
 ``Config`` is a plain frozen dataclass of Python numbers and strings (hashable, so it
-can be read from TOML and compared); ``simulate.build_model`` turns it into the traced
+can be read from TOML and compared); ``build.build_model`` turns it into the traced
 pytrees. Static choices (controller, structure, step counts) change the program and
 recompile; the numbers become array leaves.
 """
@@ -128,10 +128,10 @@ class Config:
     eta_depth_margin: float = 0.05  # envelope: cut depth allowed beyond the planned one [m]
     payload_factor: float = 1.0  # derived: |D^-1| bounded over payloads up to this x the plan's
     payload_error: float = 0.0  # derived: assumed bound on |true - estimated payload| [kg]
-    payload_speed_bound: float = 0.0  # > 0: the payload error also <= rho_max b this int h_env dt per period [m/s] (A54)
+    payload_speed_bound: float = 0.0  # > 0: |payload error| also <= rho_max b this int h_env dt per period [m/s] (A54)
     payload_error_affine: tuple = ()  # (c, d): the payload error also <= c x the true payload + d [kg] (A68); (): none
     accel_bound: tuple = (math.inf, math.inf, math.inf)  # derived: assumed bound on |a| [rad/s^2]
-    observer_angle_bound_deg: tuple = (1.5, 1.5, 6.0)  # structured: stated bound on |th - q| of the inner observer [deg]
+    observer_angle_bound_deg: tuple = (1.5, 1.5, 6.0)  # structured: stated bound on the inner observer's |th - q| [deg]
     observer_rate_bound_deg: tuple = (60.0, 100.0, 360.0)  # structured: the same for |thd - qd| [deg/s]
     # what the Monte-Carlo samples (may break the controller's assumptions on purpose)
     sample_range_scale: float = 1.0  # true k_c, rho_s ranges widened about their middle by this factor
@@ -187,7 +187,8 @@ class Config:
             raise ValueError(f"unknown eta_method {self.eta_method!r}; choose from {', '.join(ETA_METHODS)}")
         lim, exc = self.torque_limit, self.torque_excess_bound
         if len(lim) != 3 or not all(v > 0 for v in lim) or len(exc) != 3 or not all(0 <= v < math.inf for v in exc):
-            raise ValueError("torque_limit must be three numbers > 0 (inf: off) and torque_excess_bound three finite numbers >= 0")
+            raise ValueError("torque_limit must be three numbers > 0 (inf: off) and torque_excess_bound three "
+                             "finite numbers >= 0")
         if any(v > 0 for v in exc) and (self.eta_method != "structured" or not all(math.isfinite(v) for v in lim)):
             raise ValueError("torque_excess_bound > 0 needs finite torque limits and the structured Omega_eta (A49)")
         for name, kind in (("payload_estimate", PayloadEstimate), ("payload_model", PayloadModel),
@@ -198,13 +199,15 @@ class Config:
         if not (isinstance(spread, (int, float)) and math.isfinite(spread) and spread >= 1):
             raise ValueError(f"contact_length_spread must be a finite number >= 1, got {spread!r}")
         if spread > 1 and self.soil_contact != "elastic":
-            raise ValueError("contact_length_spread > 1 needs soil_contact = 'elastic' (the fade has no contact length)")
+            raise ValueError("contact_length_spread > 1 needs soil_contact = 'elastic' (the fade has no contact "
+                             "length)")
         if not self.contact_length / spread >= 0.005 * (1 - 1e-12):
             raise ValueError(f"contact_length / contact_length_spread must be >= 0.005 m (the shortest measured to "
                              f"converge at a 1 ms step, A58), got {self.contact_length / spread!r}")
         if self.soil_contact == "elastic" and self.ts / self.n_sub / self.plant_steps > 1e-3 * (1 + 1e-9):
             raise ValueError(f"soil_contact = 'elastic' needs a plant step <= 1 ms (its spring and relaxation, A58); "
-                             f"this one is {1e3 * self.ts / self.n_sub / self.plant_steps:g} ms: raise n_sub or plant_steps")
+                             f"this one is {1e3 * self.ts / self.n_sub / self.plant_steps:g} ms: raise n_sub or "
+                             "plant_steps")
         if self.payload_estimate == "estimated" and self.structure != "two_rate":
             raise ValueError("payload_estimate = 'estimated' needs structure = 'two_rate'")
         if self.eta_method in ("derived", "structured") and self.structure != "two_rate":
@@ -222,7 +225,8 @@ class Config:
         aff = self.payload_error_affine
         if aff and not (len(aff) == 2 and all(math.isfinite(v) and v >= 0 for v in aff) and aff[1] > 0
                         and self.eta_method in ("derived", "structured")):
-            raise ValueError(f"payload_error_affine must be empty or (c >= 0, d > 0) finite, with eta_method = 'derived' "
+            raise ValueError(f"payload_error_affine must be empty or (c >= 0, d > 0) finite, with eta_method = "
+                             f"'derived' "
                              f"or 'structured' (it is their premise), got {aff!r}")
         if len(self.accel_bound) != 3 or not all(v > 0 for v in self.accel_bound):
             raise ValueError("accel_bound must be three positive numbers")
@@ -247,88 +251,19 @@ class Config:
         return int(round(10.0 / self.ts))
 
 
-LOOP, KIN, GAINS, LIMITS, INNER, ARM, UNC, INIT, ETA, PREM, SAMPLER = (
-    "loop structure", "kinematic control (dig path, IK)", "gains and cost", "limits", "two-rate inner loop",
-    "arm and soil model", "uncertainty the controller assumes", "initial information set",
-    "Omega_eta (disturbance bound)", "premises stated for Omega_eta", "what the Monte-Carlo samples")
-FIELD_INFO = dict(
-    controller=(LOOP, "", "paper: CTC + min-max delta_a; ctc: without delta_a; pd: no sets"),
-    structure=(LOOP, "", "single: everything at Ts; two_rate: CTC at the substep rate"),
-    ts=(LOOP, "s", "control (estimator, delta_a) period"),
-    n_sub=(LOOP, "", "plant substeps per control period (two-rate: the inner controller's too)"),
-    integrator=(LOOP, "", "the plant's integrator over one substep: rk4, heun, midpoint, ralston3, symplectic_euler"),
-    plant_steps=(LOOP, "", "integrator steps per substep under the held torque (> 1: a fine-step reference)"),
-    n_dirs=(LOOP, "", "template directions of the information sets"),
-    rate_strip=(LOOP, "", "two-rate: also cut each prediction by the e_dot interval of the period's 1 ms angle samples (A61)"),
-    sample_slabs=(LOOP, "", "with rate_strip: also by one slab in (e, e_dot) per chosen 1 ms sample (A62)"),
-    mode=(KIN, "", "digging mode of the dig path"),
-    ik_lambda=(KIN, "", "Tikhonov regularisation of the inverse kinematics"),
-    kp=(GAINS, "1/s^2", "K_p per joint (boom, stick, bucket)"),
-    kv=(GAINS, "1/s", "K_v per joint"),
-    p11=(GAINS, "", "cost matrix P, entry (1,1), per joint"),
-    p12=(GAINS, "", "cost matrix P, entry (1,2), per joint"),
-    p22=(GAINS, "", "cost matrix P, entry (2,2), per joint"),
-    r=(GAINS, "", "cost weight R of delta_a, per joint"),
-    pd_wn=(GAINS, "rad/s", "pd controller: natural frequency, scaled by D(q0) into torque gains"),
-    da_limit=(LIMITS, "rad/s^2", "|delta_a| limit (Omega_u of (17))"),
-    torque_limit=(LIMITS, "N m", "torque saturation per joint in the loop"),
-    torque_excess_bound=(PREM, "N m", "|command| - limit per joint (structured Omega_eta covers saturation up to it)"),
-    observer_alpha=(INNER, "", "alpha of the inner alpha-beta observer"),
-    observer_beta=(INNER, "", "beta of the inner alpha-beta observer"),
-    observer_vel_bound=(INNER, "rad/s", "assumed bound on its velocity error (corner, envelope methods)"),
-    comp_speed_eps=(INNER, "m/s", "tip speed below which the soil-force estimate fades"),
-    payload_estimate=(INNER, "", "plan: payload along the desired path; estimated: along the observer's path"),
-    soil_ff=(INNER, "", "direction of the CTC's soil-force estimate: estimated tip velocity (paper) or planned (A48)"),
-    com_fraction=(ARM, "", "link centre of mass as a fraction of its length"),
-    inertia_about=(ARM, "", "link inertia taken about"),
-    friction_scale=(ARM, "", "viscous joint friction, times the default"),
-    width=(ARM, "m", "bucket width b"),
-    psi=(ARM, "", "ratio of normal to tangential cutting force"),
-    bucket_volume=(ARM, "m^3", "bucket capacity: the payload stops at rho_s x this (0: none)"),
-    payload_model=(ARM, "", "front: soil enters as the teeth cut past the cut front; speed: rho b h |v_tip| (A55)"),
-    soil_contact=(ARM, "", "elastic: the cutting force builds up over contact_length of travel; fade: quasi-static (A58)"),
-    contact_length=(ARM, "m", "elastic contact: travel over which the cutting force builds up (the nominal)"),
-    contact_length_spread=(SAMPLER, "", "elastic contact: each sample's length log-uniform in [nominal / this, nominal x this]"),
-    speed_eps=(ARM, "m/s", "fade contact: tip speed over which the cutting force fades in (and the speed payload rule's)"),
-    ground_z=(ARM, "m", "ground height"),
-    knots_x=(ARM, "m", "soil profile knots along x"),
-    kc_range=(UNC, "N/m^2", "specific cutting resistance k_c"),
-    rho_range=(UNC, "kg/m^3", "soil density rho_s"),
-    noise_deg=(UNC, "deg", "angle measurement noise bound"),
-    init_e_deg=(INIT, "deg", "|e| at t = 0"),
-    init_edot_deg=(INIT, "deg/s", "|e_dot| at t = 0"),
-    eta_method=(ETA, "", "corner | envelope | derived | structured (docs/estimator.md)"),
-    eta_margin=(ETA, "", "relative inflation"),
-    eta_floor=(ETA, "rad/s^2", "absolute inflation"),
-    eta_window=(ETA, "periods", "+- periods the bound is maximised over"),
-    eta_depth_margin=(ETA, "m", "cut depth allowed beyond the plan's (envelope)"),
-    payload_factor=(ETA, "", "|D^-1| bounded over payloads up to this times the plan's"),
-    payload_error=(PREM, "kg", "|true - estimated payload|"),
-    payload_error_affine=(PREM, "-, kg", "(c, d): and |true - estimated payload| <= c x the true payload + d"),
-    payload_speed_bound=(PREM, "m/s", "and |true - estimated payload| <= rho_max b this x the envelope depth's integral so far"),
-    accel_bound=(PREM, "rad/s^2", "|a| per joint"),
-    observer_angle_bound_deg=(PREM, "deg", "inner observer's |theta - q|"),
-    observer_rate_bound_deg=(PREM, "deg/s", "inner observer's |theta_dot - q_dot|"),
-    sample_range_scale=(SAMPLER, "", "true k_c, rho_s ranges widened about their middle by this factor"),
-    mass_mismatch=(SAMPLER, "", "true link masses in (1 +- this) x nominal"),
-    noise_sample_scale=(SAMPLER, "", "true angle noise in +- this x noise_deg"),
-    init_error_sample_scale=(SAMPLER, "", "true initial error in +- this x the initial set (0: zero, the paper's Fig. 6)"),
-)
-"""Per Config field: (topic, unit, meaning), for the reports' configuration tables
-(tests check that every field has one)."""
-
-
 TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3, eta_method="structured",
                 eta_margin=0.1, eta_depth_margin=0.3, payload_estimate="estimated", payload_error=1200.0,
                 payload_error_affine=(), payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 72.0, 300.0),
-                observer_angle_bound_deg=(1.5, 1.5, 6.0), observer_rate_bound_deg=(60.0, 100.0, 360.0), soil_contact="elastic",
+                observer_angle_bound_deg=(1.5, 1.5, 6.0), observer_rate_bound_deg=(60.0, 100.0, 360.0),
+                soil_contact="elastic",
                 contact_length_spread=2.0, rate_strip=True)
 """The two-rate structure (MODEL.md "Rates"; docs/assumptions.md A13, A25-A28, A39-A41 and the
 raises A52-A67; A68 withdrawn, A69): CTC on its own 1 ms angle samples with a 30 rad/s critically damped loop, the
 payload estimated along the observer's path, and the structured Omega_eta (docs/estimator.md):
 the soil torque's mismatch in any direction at the envelope's depth (plan + 30 cm, A64), the
 payload error (at most 1200 kg, A56, and the bucket's capacity, A55; A68's 0.9 x the true
-payload + 100 kg was broken by a search, A69) under |a| <= accel_bound (A65, A66), the rigid-body and friction terms at the stated observer error (A65), margin 0.1,
+payload + 100 kg was broken by a search, A69) under |a| <= accel_bound (A65, A66), the rigid-body
+and friction terms at the stated observer error (A65), margin 0.1,
 plus the observer's part; every premise checked at every 1 ms substep. The plant: RK4 at 1 ms
 (A21, A47) with the elastic soil contact (A58), its contact length drawn per sample in [0.5,
 2] cm (A59)."""

@@ -8,9 +8,13 @@ Each control period k (``spec.ts``):
   controller    ``CONTROLLERS[spec.controller]``, chosen once: its ``estimate`` (the
                 posterior; pd: finite differences) and ``command`` (the outer feedback,
                 delta_a on the predicted set, the estimator's prediction for k + 1);
-  inner loop    ``inner_period``: n_sub plant substeps; two-rate: the inner observer
-                (``observer.predict``/``correct``) and computed torque at every substep;
-  monitor       ``record``: containment, eta and w in their bounds, every premise, the tube.
+  inner loop    ``inner_period``: n_sub plant substeps (``plant.step``); two-rate, at every
+                substep, ``inner_control``: the inner observer (``observer.predict``/``correct``),
+                computed torque at its estimate, the payload estimate;
+  monitor       ``monitor.substep`` at every substep, ``monitor.record`` over the period:
+                containment, eta and w in their bounds, every premise, the tube;
+  estimator     ``close_period``: the prediction for k + 1 with the period's own Omega_eta
+                (A60, A63, A70), cut by its 1 ms angle samples (A61, A62).
 What the stages hand each other and the per-step outputs are the records of ``exjax.records``.
 """
 from __future__ import annotations
@@ -22,7 +26,6 @@ import jax
 import jax.numpy as jnp
 
 from exjax import control as ctl
-from exjax import dynamics as dyn
 from exjax import eta_period
 from exjax import estimator as est
 from exjax import kinematics as kin
@@ -124,8 +127,8 @@ class PDController:
                        saturate(model, tau0), tau0)
 
 
-CONTROLLERS = {Controller.PAPER: SetController(ctl.correction_minmax), Controller.CTC: SetController(ctl.correction_none),
-               Controller.PD: PDController()}
+CONTROLLERS = {Controller.PAPER: SetController(ctl.correction_minmax),
+               Controller.CTC: SetController(ctl.correction_none), Controller.PD: PDController()}
 """Each controller's estimate and command stages, chosen once per rollout (at trace time)."""
 
 
@@ -140,10 +143,35 @@ def _ctc(model, spec, i, qh, qdh, a, payload_hat):
     return ctl.computed_torque(model.arm_nom, model.ctrl.soil, model.ctrl.kc_nom, qh, qdh, a, payload_hat, qd_soil)
 
 
+def inner_control(model, spec, obs, q_meas, i, da, m_k, dt):
+    """One 1 ms step of the two-rate inner loop on its angle sample ``q_meas``: the inner
+    observer's predict and correct, the acceleration it commands, computed torque at its
+    estimate (before saturation), the payload estimate and A63's depth bounds (``m_k``: the
+    period's |a - qdd| bound). Returns (obs, a, tau_cmd, the payload the torque took, depths)."""
+    g = model.ctrl.gains
+    th, thd, a_prev, m_hat, front_hat = obs
+    th, thd = obs_mod.correct(*obs_mod.predict(th, thd, a_prev, dt), q_meas, model.ctrl.obs_alpha,
+                              model.ctrl.obs_beta, dt)
+    a = model.ref.qdd[i] + g.kp * (model.ref.q[i] - th) + g.kv * (model.ref.qd[i] - thd) + da
+    if spec.payload_estimate is PayloadEstimate.ESTIMATED:
+        # payload swept along the estimated tip path, nominal rho (explicit Euler)
+        tip_h = kin.tip_position(model.arm_nom, th)
+        v_h = kin.tip_jacobian(model.arm_nom, th) @ thd
+        m_use = m_hat
+        dm, dfront = soil_mod.payload_rates(model.soil, tip_h, v_h, model.ctrl.rho_nom, front_hat, m_hat,
+                                            spec.payload_model)
+        m_hat, front_hat = m_hat + dt * dm, front_hat + dt * dfront
+    else:
+        m_use = model.ref.payload[i]
+    tau_cmd = _ctc(model, spec, i, th, thd, a, m_use)
+    depths = sample_depths(model, q_meas, th, thd, a, m_k, dt) if spec.depth_samples else jnp.full(2, jnp.inf)
+    return (th, thd, a, m_hat, front_hat), a, tau_cmd, m_use, depths
+
+
 def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inner_loop: bool):
     """The period's n_sub plant substeps. Two-rate: the inner observer and computed torque
     at every substep on their own angle samples; single-rate and pd: the held torque."""
-    g, soil, dt = model.ctrl.gains, model.soil, spec.ts / spec.n_sub
+    soil, dt = model.soil, spec.ts / spec.n_sub
     soil_true = true_soil(model, sample)
     inner = spec.two_rate and inner_loop
     m_k = model.bounds.mismatch_bound[i0 // spec.n_sub]
@@ -152,35 +180,20 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
         y, obs = sc
         i = i0 + j
         if inner:
-            th, thd, a_prev, m_hat, front_hat = obs
-            th, thd = obs_mod.correct(*obs_mod.predict(th, thd, a_prev, dt), y.q + noise[j],
-                                      model.ctrl.obs_alpha, model.ctrl.obs_beta, dt)
-            a = model.ref.qdd[i] + g.kp * (model.ref.q[i] - th) + g.kv * (model.ref.qd[i] - thd) + cmd.da
-            if spec.payload_estimate is PayloadEstimate.ESTIMATED:
-                # payload swept along the estimated tip path, nominal rho (explicit Euler)
-                tip_h = kin.tip_position(model.arm_nom, th)
-                v_h = kin.tip_jacobian(model.arm_nom, th) @ thd
-                m_use = m_hat
-                dm, dfront = soil_mod.payload_rates(soil, tip_h, v_h, model.ctrl.rho_nom, front_hat, m_hat,
-                                                    spec.payload_model)
-                m_hat, front_hat = m_hat + dt * dm, front_hat + dt * dfront
-            else:
-                m_use = model.ref.payload[i]
-            tau_cmd = _ctc(model, spec, i, th, thd, a, m_use)
+            obs, a, tau_cmd, m_use, depths = inner_control(model, spec, obs, y.q + noise[j], i, cmd.da, m_k, dt)
             tau = saturate(model, tau_cmd)
-            obs = (th, thd, a, m_hat, front_hat)
-            depths = sample_depths(model, y.q + noise[j], th, thd, a, m_k, dt) if spec.depth_samples else jnp.full(2, jnp.inf)
         else:
             a, tau, tau_cmd = cmd.acc, cmd.tau0, cmd.tau0_cmd
             m_use = model.ref.payload[i]
             depths = jnp.full(2, jnp.inf)
-        y_next, (qdd, tl, tip_i, qdd_range) = plant.step(arm, soil_true, model.knots_x, sample.kc, sample.rho, y, tau,
-                                                            dt, spec.integrator, spec.plant_steps, spec.payload_model,
-                                                            spec.soil_contact)
+        y_next, (qdd, tl, tip_i, qdd_range) = plant.step(arm, soil_true, model.knots_x, sample.kc, sample.rho, y,
+                                                            tau, dt, spec.integrator, spec.plant_steps,
+                                                            spec.payload_model, spec.soil_contact)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
-        rec = _substep_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
+        rec = mon.substep(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
         depths = jnp.append(depths, soil.ground_z - tip_i[1])  # and the true one, for the monitor
-        return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i], depths, m_use)  # tip error vector: contour in record
+        # the tip error as a vector: the monitor's record takes the contour error from it
+        return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i], depths, m_use)
 
     (y1, obs), subs = jax.lax.scan(sub, (y, obs), jnp.arange(spec.n_sub))
     return y1, obs, Substeps(*subs)
@@ -197,7 +210,8 @@ def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
     arm = model.arm_nom
     reach = jnp.cumsum(arm.length[::-1])[::-1]  # (3,) links from joint m to the teeth, end to end
     r = reach[jnp.maximum(jnp.arange(3)[:, None], jnp.arange(3)[None, :])]
-    delta = model.ctrl.noise + dt * (jnp.abs(thd) + model.bounds.premise_scale[1]) + 0.5 * dt**2 * (jnp.abs(a) + m_bound)
+    delta = (model.ctrl.noise + dt * (jnp.abs(thd) + model.bounds.premise_scale[1])
+             + 0.5 * dt**2 * (jnp.abs(a) + m_bound))
     joints = kin.joint_positions(arm, q_meas)
     dz_dq = joints[-1, 0] - joints[:3, 0]  # the teeth's height per joint angle (tip_jacobian's second row)
     rise = jnp.abs(dz_dq) @ delta + 0.5 * delta @ r @ delta
@@ -205,125 +219,36 @@ def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
                       model.ctrl.soil.ground_z - kin.tip_position(arm, th)[1]])
 
 
-def _substep_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, da):
-    """The monitor at one substep: eta, the mismatch (at the start, and the largest |a - qdd| over
-    every integrator stage: A61's premise), the tube and the premises."""
-    g, soil = model.ctrl.gains, model.soil
-    mismatch = a - qdd  # commanded minus realised acceleration
-    e_i = model.ref.q[i] - y.q
-    v_i = model.ref.qd[i] - y.qd
-    # the a-priori tube at this instant (inf where none: ratio 0)
-    tube_r = jnp.stack([jnp.abs(e_i) / model.bounds.tube_e[i], jnp.abs(v_i) / model.bounds.tube_edot[i]])
-    if spec.two_rate:
-        # eta of the continuous design model (8): e_dd = -Kp e - Kv e_dot - da + eta,
-        # = mismatch + the inner observer's error seen through (Kp, Kv)
-        eta = model.ref.qdd[i] - qdd + g.kp * e_i + g.kv * v_i + da
-    else:
-        eta = mismatch  # eta(s) = a_k - qdd(s) of the sampled-data model
-    tip_err_i = jnp.linalg.norm(tip_i - model.ref.tip[i])
-    # premises checked at every substep: the observer's error (two-rate), the payload
-    # error (in kg, and over its premise at the true payload), the true cut depth, the elastic contact's |shear| <= 1 (its force within
-    # k_c b h, A58; 0 for the fade); with diagnostics, the mismatch split into the soil
-    # torque's and the friction's part (through the true D^-1) and the rest
-    # (payload and the rigid-body terms at the estimated state)
-    prem = jnp.stack([jnp.abs(th_i - y.q), jnp.abs(thd_i - y.qd),
-                      mon.payload_premise(model.bounds, i // spec.n_sub, y.payload, m_use),
-                      jnp.broadcast_to(jnp.maximum(soil_mod.cut_depth(soil, tip_i), soil_mod.cut_depth(
-                          soil, kin.tip_position(model.arm_nom, th_i))), (3,)),
-                      jnp.broadcast_to(jnp.linalg.norm(y.shear), (3,))])
-    if spec.diagnostics:
-        d_true = dyn.mass_matrix(arm, y.q, y.payload)
-        qd_soil = model.ref.qd[i] if spec.soil_ff is SoilFeedforward.PLAN else thd_i  # as _ctc
-        tl_hat = soil_mod.load_torque(model.arm_nom, model.ctrl.soil, th_i, qd_soil, model.ctrl.kc_nom)
-        m_soil = dyn.solve3(d_true, tl - tl_hat)
-        m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
-        prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric), jnp.abs(mismatch - m_soil - m_fric),
-                                                 v_i, th_i - y.q, thd_i - y.qd])])
-    return eta, mismatch, jnp.maximum(a - qdd_range[0], qdd_range[1] - a), tau, tl, a, e_i, tip_err_i, tube_r, prem
 
-
-def cost_floor(b_dt, p, eta, da, r):
-    """(3,) a lower bound on the guaranteed cost bound of ANY set of the paper's form whose
-    Omega_eta is an interval at every instant holding 0 and the realised eta (even one
-    chosen for this very sample): such a prediction set holds a point plus the reach
-    R = {sum_i b_dt[i] u_i : |u_i| <= |eta_i| / 2}, symmetric, and for every r in R the
-    max of x' P x over it is at least r' P r. Evaluated at the two points of R extreme in e
-    and in e_dot. b_dt: (3, n_sub, 2) the design model's input response times the substep
-    (eta held over each substep); eta: (n_sub, 3). docs/estimator.md, "The cost's floor"."""
-    h = 0.5 * jnp.abs(eta).T  # (3, n_sub)
-    sgn = jnp.sign(b_dt)  # (3, n_sub, 2): the bang-bang input extreme in e, in e_dot
-    pts = jnp.einsum("jn,jna,jnc->jca", h, b_dt, sgn)  # (3, 2 points, 2 coordinates)
-    quad = jnp.einsum("jca,jab,jcb->jc", pts, p, pts)
-    return jnp.max(quad, axis=-1) + r * da**2
-
-
-def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Measurement, post: est.Posterior,
-           contained, margin, cmd: Command, s: Substeps, dis: eta_period.PeriodBound, cut_empty=False, rate=None):
-    """The monitor over the period, and every per-step output (``Step``); eta and w are held
-    against the period's Omega_eta ``dis`` as the estimator used it."""
-    g, b = model.ctrl.gains, model.bounds
-    da = cmd.da
-    prem_peak = jnp.max(s.premise[:, :8], axis=0)
-    x_next = jnp.stack([model.ref.q[i0 + spec.n_sub] - y1.q, model.ref.qd[i0 + spec.n_sub] - y1.qd], axis=-1)
-    # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
-    # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
-    eta_ratio = jnp.max(jnp.maximum(s.eta / dis.hi, s.eta / dis.lo), axis=0)
-    cost = jnp.einsum("ji,jil,jl->j", x_next, p, x_next) + g.r * da**2
-    w_true = x_next - jnp.einsum("jab,jb->ja", model.est.phi, x_true) - cmd.c0 + model.est.gam * da[:, None]
-    tip = kin.tip_position(arm, y.q)
-    tip_des = kin.tip_position(model.arm_nom, model.ref.q[i0])
-    finite = jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.qd)) & jnp.all(jnp.abs(y1.q) < 1e3)
-    mis_peak = jnp.max(s.mismatch_stages, 0)  # |a - qdd| at every integrator stage (A61)
-    # each stated premise's largest realised value over its bound, in records.PREMISES' order
-    prem_ratios = jnp.stack([jnp.max(prem_peak[0] / b.premise_scale[0]), jnp.max(prem_peak[1] / b.premise_scale[1]),
-                             prem_peak[2, 1], prem_peak[3, 0] / b.depth_bound[k],
-                             jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound), jnp.max(mis_peak / dis.mismatch),
-                             y1.payload / b.payload_cap])
-    cut = jax.lax.dynamic_slice_in_dim(model.ref.in_cut, i0, spec.n_sub)
-    # the contour error (kin.contour_error) over the period's substeps at once
-    normals = jax.lax.dynamic_slice_in_dim(model.ref.tip_normal, i0, spec.n_sub)
-    contour = jax.vmap(kin.contour_error)(s.tip_vec, normals)
-    out = dict(
-        t=k * spec.ts, q=y.q, qd=y.qd, q_des=model.ref.q[i0], q_meas=meas.q_meas, tau=s.tau[0],
-        tau_peak=jnp.max(jnp.abs(s.tau), 0), tau_chatter=jnp.sum(jnp.diff(s.tau, axis=0) ** 2, axis=0),
-        payload_hat=obs[3], tau_load=s.tau_load[0], depth=soil_mod.cut_depth(model.soil, tip), payload=y.payload,
-        tip=tip, tip_des=tip_des, tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1],
-        x_hat=post.x_hat, delta_a=da, cost_bound=cmd.cost_bound, cost=cost,
-        cost_floor=cost_floor(b_dt, p, s.eta, da, g.r), contained=contained,
-        eta_in=mon.eta_in(s.eta, dis.lo, dis.hi), eta_halfwidth=jnp.maximum(-dis.lo, dis.hi),
-        w_in=mon.disturbance_in(tmpl, dis.w_support, w_true, spec.containment_tol),
-        eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= dis.mismatch,
-        accel_peak=jnp.max(jnp.abs(s.accel), 0),
-        payload_err=y.payload - (obs[3] if spec.payload_estimate is PayloadEstimate.ESTIMATED
-                                 else model.ref.payload[i0]),
-        observer_peak=jnp.max(jnp.abs(s.eta - s.mismatch), 0), set_support=post.h, track_bound=post.track_bound,
-        edot_halfwidth=post.edot_halfwidth, empty=post.empty | cut_empty, rate_interval=rate, finite=finite, noise_in=meas.noise_in, e_sub=s.e,
-        tip_err_sub=s.tip_err, tip_err_peak=jnp.max(s.tip_err),
-        e_peak=jnp.maximum(jnp.max(jnp.abs(s.e), axis=0), jnp.abs(x_next[:, 0])), margin=margin,
-        eta_ratio=eta_ratio, tube_ratio=jnp.max(s.tube, axis=0), eps_peak=prem_peak[:2],
-        payload_err_peak=prem_peak[2, 0], payload_err_ratio=prem_peak[2, 1],
-        depth_peak=prem_peak[3, 0],
-        # within the envelope, and (A63) the true depth at every substep within its sample's bound
-        depth_in=~(prem_peak[3, 0] > b.depth_bound[k]) & ~jnp.any(s.depths[:, 2] > s.depths[:, 0] + 1e-12),
-        contact_in=~(prem_peak[4, 0] > 1.0 + 1e-9),  # the cutting force within k_c b h (A58)
-        payload_in=~(y1.payload > b.payload_cap),  # NaN (a failed sample) is counted as failed, not here
-        # the largest realised value over its stated premise (above 1: the premise broke). Not the
-        # contact's |shear| (contact_in checks it): it sits at 1 in steady cutting by the contact's
-        # construction (A58), and in this max it hid every other premise from the premise search
-        premise_ratio=jnp.max(prem_ratios), premise_ratios=prem_ratios,
-        da_in=~(jnp.abs(da) > b.da_bound[k] * (1 + 1e-9)),
-        observer_ratio=b.free_space[k] * jnp.max(jnp.abs(s.eta - s.mismatch), 0) / b.observer_noise_bound,
-        # Omega_eta and the tube cover saturation up to the stated excess (0: none)
-        torque_in=~jnp.any(jnp.abs(s.tau_cmd) > (model.ctrl.torque_limit + model.ctrl.torque_excess) * (1 + 1e-12), axis=0),
-        tau_cmd_peak=jnp.max(jnp.abs(s.tau_cmd), 0),
-        e_cut_peak=jnp.max(jnp.where(cut[:, None], jnp.abs(s.e), 0.0), 0),
-        tip_cut_peak=jnp.max(jnp.where(cut, s.tip_err, 0.0)), contour_cut_peak=jnp.max(jnp.where(cut, contour, 0.0)),
-    )
-    if spec.diagnostics:
-        out.update(m_soil_peak=prem_peak[5], m_fric_peak=prem_peak[6], m_rest_peak=prem_peak[7],
-                   edot_sub=s.premise[:, 8], eps_sub=s.premise[:, 9:11], tau_sub=s.tau, tau_load_sub=s.tau_load,
-                   eta_sub=s.eta)
-    return Step(**out)
+def close_period(model, spec, tmpl, sums, k, i0, noise, cmd: Command, subs: Substeps, uses_sets: bool):
+    """The estimator at the end of period k, with what its substeps showed: the period's
+    Omega_eta from the |a| it commanded (A60), the depths its angle samples allow (A63) and the
+    payload its model took (A70); the prediction for k + 1 with it, cut by the e_dot interval of
+    the period's 1 ms samples (A61) and by their slabs (A62). Returns (the prediction's supports,
+    the period's bound, the cuts' empty flags, the e_dot interval (2, 3))."""
+    dt = spec.ts / spec.n_sub
+    w_prior = model.est.w_support[k]
+    depths = None
+    if spec.depth_samples and uses_sets:  # ground - teeth over the period, true and estimated (A63)
+        depths = jnp.stack([soil_mod.depth_below(model.soil, jnp.max(subs.depths[:, 0])),
+                            soil_mod.depth_below(model.ctrl.soil, jnp.max(subs.depths[:, 1]))])
+    dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths,
+                                  (jnp.min(subs.m_use), jnp.max(subs.m_use)))
+    h_next = cmd.h_next + (dis.w_support - w_prior) if uses_sets else cmd.h_next
+    cut_empty, rate = jnp.zeros(3, bool), jnp.stack([jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf)])
+    if spec.rate_strip and uses_sets:
+        plan_q, plan_qd = (jax.lax.dynamic_slice_in_dim(x, i0, spec.n_sub + 1) for x in (model.ref.q, model.ref.qd))
+        e_meas = subs.e - noise  # the period's 1 ms angle samples, as errors
+        lo_v, hi_v = est.rate_interval(e_meas, subs.accel, plan_q, plan_qd, dt, model.ctrl.noise, dis.mismatch,
+                                       ROUND_OUT)
+        h_next, cut_empty = est.cut_rate(tmpl, h_next, lo_v, hi_v)
+        rate = jnp.stack([lo_v, hi_v])
+        if spec.sample_slabs:
+            slabs = est.sample_slabs(e_meas, subs.accel, plan_q, plan_qd, dt, model.ctrl.noise, dis.mismatch,
+                                     ROUND_OUT)
+            h_next, empty2 = est.cut_slabs(tmpl, h_next, *slabs)
+            cut_empty = cut_empty | empty2
+    return h_next, dis, cut_empty, rate
 
 
 def check_agree(model, spec):
@@ -363,27 +288,9 @@ def rollout(model, sample, spec):
         post, contained, margin = ctrl.estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
         cmd = ctrl.command(model, spec, tmpl, p, post, meas, k, i0, h_pred)
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
-        # the period's Omega_eta from the |a| it commanded (A60), and the prediction with it
-        w_prior = model.est.w_support[k]
-        depths = (jnp.stack([soil_mod.depth_below(model.soil, jnp.max(subs.depths[:, 0])), soil_mod.depth_below(model.ctrl.soil, jnp.max(
-            subs.depths[:, 1]))]) if spec.depth_samples and ctrl.uses_sets else None)  # the period's (A63)
-        dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths,
-                                      (jnp.min(subs.m_use), jnp.max(subs.m_use)))  # A70
-        h_next = cmd.h_next + (dis.w_support - w_prior) if ctrl.uses_sets else cmd.h_next
-        cut_empty, rate = jnp.zeros(3, bool), jnp.stack([jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf)])
-        if spec.rate_strip and ctrl.uses_sets:  # and by the e_dot interval of the period's 1 ms samples (A61)
-            plan_q, plan_qd = (jax.lax.dynamic_slice_in_dim(x, i0, spec.n_sub + 1) for x in (model.ref.q, model.ref.qd))
-            lo_v, hi_v = est.rate_interval(subs.e - noise, subs.accel, plan_q, plan_qd, spec.ts / spec.n_sub,
-                                           model.ctrl.noise, dis.mismatch, ROUND_OUT)
-            h_next, cut_empty = est.cut_rate(tmpl, h_next, lo_v, hi_v)
-            rate = jnp.stack([lo_v, hi_v])
-            if spec.sample_slabs:
-                h_next, e2 = est.cut_slabs(tmpl, h_next, *est.sample_slabs(subs.e - noise, subs.accel, plan_q, plan_qd,
-                                                                        spec.ts / spec.n_sub, model.ctrl.noise,
-                                                                        dis.mismatch, ROUND_OUT))
-                cut_empty = cut_empty | e2
-        out = record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin, cmd, subs,
-                     dis, cut_empty, rate)
+        h_next, dis, cut_empty, rate = close_period(model, spec, tmpl, sums, k, i0, noise, cmd, subs, ctrl.uses_sets)
+        out = mon.record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin,
+                         cmd, subs, dis, cut_empty, rate)
         return (y1, h_next, meas.q_meas, obs1), out
 
     q0 = model.ref.q[0] - sample.x0[:, 0]

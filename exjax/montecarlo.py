@@ -27,7 +27,8 @@ def sample_ranges(cfg: Config):
     e0, v0 = np.deg2rad(cfg.init_e_deg), np.deg2rad(cfg.init_edot_deg)
     c, spread = cfg.contact_length, cfg.contact_length_spread
     return dict(kc=_widen(cfg.kc_range, cfg.sample_range_scale), rho=_widen(cfg.rho_range, cfg.sample_range_scale),
-                x0=(-np.array([e0, v0]) * cfg.init_error_sample_scale, np.array([e0, v0]) * cfg.init_error_sample_scale),
+                x0=(-np.array([e0, v0]) * cfg.init_error_sample_scale,
+                    np.array([e0, v0]) * cfg.init_error_sample_scale),
                 mass_scale=(1.0 - cfg.mass_mismatch, 1.0 + cfg.mass_mismatch),
                 contact_length=(c / spread, c * spread))
 
@@ -57,7 +58,8 @@ def sample_one(model: sim.Model, cfg: Config, seed_key, index, spec: sim.LoopSpe
     return sim.Sample(kc=kc, rho=rho, noise=noise, x0=x0, mass_scale=scale, contact_length=contact)
 
 
-STEP_KEYS = ("step_eta", "step_edot", "step_edot_halfwidth", "step_eta_halfwidth")  # per-step (n, 3), reduced over samples
+# per-step (n, 3), reduced over samples
+STEP_KEYS = ("step_eta", "step_edot", "step_edot_halfwidth", "step_eta_halfwidth")
 
 
 def step_maxima(red):
@@ -116,7 +118,7 @@ def reduce_rollout(out):
         empty_sets=jnp.sum(out.empty, axis=(-2, -1)),
         peak_tau=jnp.max(out.tau_peak, axis=-2),  # delivered (saturated) torque
         peak_tau_cmd=jnp.max(out.tau_cmd_peak, axis=-2),  # commanded, before saturation
-        torque_excess_periods=jnp.sum(~out.torque_in, axis=-2),  # (3,) periods with the command past limit + stated excess
+        torque_excess_periods=jnp.sum(~out.torque_in, axis=-2),  # (3,) periods with the command past limit + excess
         final_payload=out.payload[..., -1],
         # the falsification objectives (exjax.falsify), exact, at the plant's rate
         peak_e_sub=jnp.max(out.e_peak, axis=-2),  # (3,) [rad], every 1 ms state
@@ -137,7 +139,7 @@ def reduce_rollout(out):
         max_tube_ratio_after=jnp.max(out.tube_ratio[..., 1:, :, :], axis=-3),  # from t = Ts on
         da_violations=jnp.sum(~out.da_in, axis=(-2, -1)),
         median_cost_ratio=jnp.nanmedian(ratio, axis=(-2, -1)),
-        # the cost's floor (loop.cost_floor): what the best interval Omega_eta could reach
+        # the cost's floor (monitor.cost_floor): what the best interval Omega_eta could reach
         median_cost_floor_ratio=jnp.nanmedian(out.cost / out.cost_floor, axis=(-2, -1)),
         median_bound_over_floor=jnp.nanmedian(out.cost_bound / out.cost_floor, axis=(-2, -1)),
         # a check that can fail: while eta is inside Omega_eta, a bound below the floor means

@@ -45,7 +45,8 @@ class Substeps(NamedTuple):
     premise: jnp.ndarray  # (n_sub, P, 3) the premises' realised values (and diagnostics)
     tau_cmd: jnp.ndarray  # (n_sub, 3) the commanded torque before saturation
     tip_vec: jnp.ndarray  # (n_sub, 2) the tip error tip - tip_des [m]
-    depths: jnp.ndarray  # (n_sub, 3) ground - teeth height [m]: A63's bound for the true state, the estimate's, the true (inf: none)
+    # (n_sub, 3) ground - teeth height [m]: A63's bound for the true state, the estimate's, the true (inf: none)
+    depths: jnp.ndarray
     m_use: jnp.ndarray  # (n_sub,) the payload the controller's model took [kg] (A70)
 
 
@@ -74,7 +75,7 @@ class Step(NamedTuple):
     delta_a: jnp.ndarray  # (3,) the outer correction [rad/s^2]
     cost_bound: jnp.ndarray  # (3,) the guaranteed cost bound (nan without sets)
     cost: jnp.ndarray  # (3,) the realised cost of the step
-    cost_floor: jnp.ndarray  # (3,) what any interval Omega_eta holding 0 and the realised eta would bound it by, at least
+    cost_floor: jnp.ndarray  # (3,) the least bound any interval Omega_eta holding 0 and the realised eta gives
     contained: jnp.ndarray  # (3,) the true state inside Omega_r
     eta_in: jnp.ndarray  # (3,) every substep's eta inside the period's Omega_eta (as the estimator used it, A60)
     eta_halfwidth: jnp.ndarray  # (3,) that Omega_eta's half-width [rad/s^2]
@@ -88,8 +89,10 @@ class Step(NamedTuple):
     set_support: jnp.ndarray  # (3, M) support values of Omega_r
     track_bound: jnp.ndarray  # (3,) the posterior set's bound on |e| [rad]
     edot_halfwidth: jnp.ndarray  # (3,) Omega_r's e_dot half-width [rad/s]
-    rate_interval: jnp.ndarray  # (2, 3) [lo; hi] of e_dot at step k + 1 from the period's 1 ms samples (A61; +-inf: none) [rad/s]
-    empty: jnp.ndarray  # (3,) Omega_r empty, or the e_dot cut of the prediction for k + 1 (A61): data contradicting the bounds
+    # (2, 3) [lo; hi] of e_dot at step k + 1 from the period's 1 ms samples (A61; +-inf: none) [rad/s]
+    rate_interval: jnp.ndarray
+    # (3,) Omega_r empty, or the e_dot cut of the prediction for k + 1 (A61): data contradicting the bounds
+    empty: jnp.ndarray
     finite: jnp.ndarray  # () the state finite and |q| < 1e3
     noise_in: jnp.ndarray  # () every noise value of the period inside its bound
     e_sub: jnp.ndarray  # (n_sub, 3) e at every substep [rad]
@@ -101,7 +104,7 @@ class Step(NamedTuple):
     tube_ratio: jnp.ndarray  # (2, 3) largest |e|, |e_dot| over the a-priori tube (above 1: outside; 0 where none)
     eps_peak: jnp.ndarray  # (2, 3) largest inner-observer error |th - q|, |thd - qd| over the substeps
     payload_err_peak: jnp.ndarray  # () largest payload error over the substeps [kg]
-    payload_err_ratio: jnp.ndarray  # () the largest payload error over its premise at any substep (above 1: broken; A54, A68)
+    payload_err_ratio: jnp.ndarray  # () largest payload error over its premise at any substep (> 1: broken; A54, A68)
     depth_peak: jnp.ndarray  # () deepest cut of the true and the estimated tip over the substeps [m]
     depth_in: jnp.ndarray  # () depth_peak within the envelope's depth
     contact_in: jnp.ndarray  # () the elastic contact's |shear| <= 1 at every substep (force <= k_c b h, A58)

@@ -85,8 +85,8 @@ def _fmt_value(v):
 
 
 def config_table(config: dict):
-    """The configuration (a Config as a dict) grouped by topic with units (exjax.config.FIELD_INFO)."""
-    from exjax.config import FIELD_INFO
+    """The configuration (a Config as a dict) grouped by topic with units (exjax.config_fields.FIELD_INFO)."""
+    from exjax.config_fields import FIELD_INFO
 
     groups = {}
     for key, value in config.items():

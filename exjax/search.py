@@ -330,7 +330,8 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     chunks = [bases[i:i + batch] for i in range(0, len(bases), batch)]
     base_q = {}
     for c in chunks:
-        s = jax.tree_util.tree_map(lambda *a: jnp.asarray(np.stack(a)), *[base_s[b] for b in c + [c[-1]] * (batch - len(c))])
+        padded = c + [c[-1]] * (batch - len(c))
+        s = jax.tree_util.tree_map(lambda *a: jnp.asarray(np.stack(a)), *[base_s[b] for b in padded])
         q = {k: np.asarray(v) for k, v in replay_fn(s).items()}
         for n, b in enumerate(c):
             base_q[b] = {k: v[n] for k, v in q.items()}

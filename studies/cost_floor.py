@@ -17,7 +17,7 @@ Whether the true state stayed in the re-run sets is checked (``lost_steps``).
 
 Any prediction set of the paper's form sound for these samples holds, for each, a point plus
 R = {int b u : |u(s)| <= (max_n eta_n(s) - min_n eta_n(s)) / 2}, so its cost bound is at least
-max_{r in R} r' P r + r_w delta_a^2 (the same proof as loop.cost_floor). The envelope over N
+max_{r in R} r' P r + r_w delta_a^2 (the same proof as monitor.cost_floor). The envelope over N
 samples lies inside the envelope over all admissible ones, so the floor computed here is a
 lower bound of the floor any a-priori interval class must pay; its realised-over-floor median
 bounds from above the median realised / bound any such set can reach.
@@ -46,7 +46,8 @@ from exjax import monitor as mon  # noqa: E402
 from exjax import montecarlo as mc  # noqa: E402
 from exjax import sets  # noqa: E402
 from exjax import simulate as sim  # noqa: E402
-from exjax.loop import ROUND_OUT, _feedback, cost_floor  # noqa: E402
+from exjax.loop import ROUND_OUT, _feedback  # noqa: E402
+from exjax.monitor import cost_floor  # noqa: E402
 from studies.summary import edot_ratio  # noqa: E402
 
 
@@ -286,7 +287,7 @@ def main(argv=None):
         target="median realised / bound >= 0.1 (issue 11)",
         meaning="apriori: the floor of any set whose Omega_eta is an interval at every 1 ms instant holding every one "
                 "of these samples' eta (a set fixed before the samples run must hold at least that); oracle: the "
-                "per-sample floor of loop.cost_floor (an interval holding 0 and the sample's own eta); "
+                "per-sample floor of monitor.cost_floor (an interval holding 0 and the sample's own eta); "
                 "by_envelope_samples: the a-priori floor from the envelope of the first N samples only (it widens "
                 "with N, so the ratio falls); ours_reach: the same reach with our Omega_eta's half-width, so "
                 "bound = (bound / ours_reach) x (ours_reach / floor) x floor splits our bound's excess into the "

@@ -55,7 +55,7 @@ def assumption_masks(a, cfg):
 
 
 def cost_floor_facts(a, sel, sets_on):
-    """The cost's floor (``loop.cost_floor``): the median over samples of each sample's median
+    """The cost's floor (``monitor.cost_floor``): the median over samples of each sample's median
     over steps and joints of the realised cost over the floor, which bounds from above what
     any interval Omega_eta holding 0 and the realised eta could reach; the bound over the
     floor; and the steps where the bound fell below the floor while eta was inside

@@ -86,7 +86,7 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     obs_pad = (np.asarray(model.bounds.eta_hi) - np.asarray(model.bounds.eta_hi_base)) - (np.asarray(model.bounds.mismatch_bound) - base)
     assert np.all(out["observer_peak"] <= obs_pad) and np.all(obs_pad > 0)
     assert out["observer_peak"].max() > 0.1 * obs_pad.min()  # a bound of the right order, not vacuous
-    # the cost's floor (loop.cost_floor): positive, and never above our bound while eta is
+    # the cost's floor (monitor.cost_floor): positive, and never above our bound while eta is
     # inside Omega_eta (ours is one of the interval classes the floor covers)
     assert np.all(out["cost_floor"] > 0)
     assert np.all(out["cost_floor"] <= out["cost_bound"] * (1 + 1e-3))
@@ -182,7 +182,7 @@ def test_sample_slabs_keep_the_state_and_narrow_the_posterior(two_rate, batched_
 
 
 def test_cost_floor_is_the_reach_of_the_half_interval_class():
-    """loop.cost_floor against an independent reference: for eta = 2h held constant, the
+    """monitor.cost_floor against an independent reference: for eta = 2h held constant, the
     point of the reach {int b u : |u| <= h} extreme in e has e = h int_0^Ts |[expm(A s) B]_e| ds
     (scipy's quad and expm, not the design model's quadrature)."""
     import jax.numpy as jnp
@@ -190,7 +190,7 @@ def test_cost_floor_is_the_reach_of_the_half_interval_class():
     import scipy.linalg
 
     from exjax import control as ctl
-    from exjax.loop import cost_floor
+    from exjax.monitor import cost_floor
 
     kp, kv, ts, n_sub = np.array([30.0, 100.0, 400.0]), np.array([11.0, 20.0, 40.0]), 0.1, 100
     b_dt = ctl.design_model(jnp.asarray(kp), jnp.asarray(kv), ts, True, n_quad=n_sub)[2] * (ts / n_sub)

@@ -293,7 +293,8 @@ def test_report_frame_provenance_and_configuration(four):
 def test_every_config_field_has_a_topic_and_unit():
     import dataclasses
 
-    from exjax.config import FIELD_INFO, Config
+    from exjax.config import Config
+    from exjax.config_fields import FIELD_INFO
 
     assert set(FIELD_INFO) == {f.name for f in dataclasses.fields(Config)}
     assert all(len(v) == 3 and v[0] and v[2] for v in FIELD_INFO.values())
