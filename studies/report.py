@@ -41,15 +41,22 @@ def page_verdict(s):
         text = text.replace("; " + ic["remark"], "")
     if "; checked and inside their ranges: " in text:
         text = text.split("; checked and inside their ranges: ")[0] + "."
+    lead, _, rest = text.partition(": ")
+    if rest and head.lower().startswith(lead.lower()):  # the headline says it already
+        text = rest[0].upper() + rest[1:]
+    elif s["controller"] == "pd":  # "no guarantee claimed (...)": the headline, word for word
+        text = None
     worst = {j: s["tracking_error_deg"][j]["max"] for j in JOINTS}
     n_wn = (adv or {}).get("per_objective", {}).get("worst_noise", {}).get("k", 0)
-    searched = ("" if not adv else f" and {adv['k'] - n_wn} searched realisations" if not n_wn
-                else f", {adv['k'] - n_wn} searched and {n_wn} constructed (worst_noise) realisations")
-    details = [text,
-               f"{s['samples']} random samples (seed {s['seed']}, controller {s['controller']}, structure "
-               f"{s['structure']}){searched}; "
-               f"{s['failed_samples']} failed (NaN or diverged) samples: counted, marked in the plots, never dropped.",
-               paper_accuracy(worst, s["digging_error"]["max_cm"], "worst of the random samples at the control steps")]
+    n_s = (adv or {}).get("k", 0) - n_wn
+    plural = "s" if (n_s + n_wn) != 1 else ""
+    searched = ("" if not adv else f" and {n_s} searched realisation{plural}" if not n_wn
+                else f", {n_s} searched and {n_wn} constructed (worst_noise) realisation{plural}")
+    details = [text] * bool(text) + [
+        f"{s['samples']} random samples (seed {s['seed']}, controller {s['controller']}, structure "
+        f"{s['structure']}){searched}; "
+        f"{s['failed_samples']} failed (NaN or diverged) samples: counted, marked in the plots, never dropped.",
+        paper_accuracy(worst, s["digging_error"]["max_cm"], "worst of the random samples at the control steps")]
     if str(s.get("apriori_tube", "")).startswith("did not settle"):
         details.append(f"A-priori tube: it {s['apriori_tube']}.")
     if s.get("integration_check"):
