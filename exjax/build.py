@@ -24,7 +24,7 @@ from exjax import trajectory as traj
 from exjax import tube as tube_mod
 from exjax.config import Config, PayloadModel
 from exjax.loop import ROUND_OUT, n_noise
-from exjax.model import (Bounds, ControllerModel, EstimatorModel, LoopSpec, Model, Reference, Sample)
+from exjax.model import Bounds, ControllerModel, EstimatorModel, LoopSpec, Model, Reference, Sample, spec_of
 from exjax.params import DEFAULT_COULOMB, DEFAULT_VISCOUS, Arm, Soil, default_arm, default_soil, replace
 
 
@@ -193,6 +193,7 @@ def build_model(cfg: Config) -> Model:
     tip_normal, in_cut = traj.path_frame(np.asarray(ref_tip), np.asarray(tip_vel), soil)
     wn = cfg.pd_wn
     model = Model(
+        spec=spec_of(cfg),
         arm_nom=arm, soil=soil, knots_x=np.asarray(cfg.knots_x), noise_true=noise * cfg.noise_sample_scale,
         ref=Reference(q=q, qd=qd, qdd=qdd, tip=np.asarray(ref_tip), payload=m_nom, tip_normal=tip_normal, in_cut=in_cut,
                       d_shift=d_shift),

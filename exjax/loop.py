@@ -35,6 +35,7 @@ from exjax import plant
 from exjax import sets
 from exjax import soil as soil_mod
 from exjax.config import Controller, PayloadEstimate, SoilFeedforward
+from exjax.model import disagreement
 from exjax.params import replace
 from exjax.records import Command, Measurement, Step, Substeps, as_arrays  # noqa: F401  (re-exported)
 
@@ -252,9 +253,13 @@ def close_period(model, spec, tmpl, sums, k, i0, noise, cmd: Command, subs: Subs
 
 
 def check_agree(model, spec):
-    """Raise ValueError where the model was built for another loop than ``spec`` (the static
-    part): the plan on another substep grid, or a horizon longer than the model's. Shapes
-    only, so it costs nothing at run time."""
+    """Raise ValueError where the model was built for another loop than ``spec``: another
+    controller, structure, step or payload model than its own spec's (``model.MODEL_FIELDS``),
+    the plan on another substep grid, or a horizon longer than the model's. Static data and
+    shapes only, so it costs nothing at run time."""
+    if model.spec is not None and (bad := disagreement(model.spec, spec)):
+        raise ValueError(f"this spec's {', '.join(bad)} is not the loop the model was built for (build the model "
+                         "and the spec from one Config)")
     periods, n_grid = model.bounds.eta_lo.shape[-2], model.ref.q.shape[-2]
     if n_grid != periods * spec.n_sub + 1 or model.est.w_support.shape[-3] != periods:
         raise ValueError(f"the model's plan has {n_grid} substep points for {periods} periods; this spec has "
@@ -263,10 +268,12 @@ def check_agree(model, spec):
         raise ValueError(f"this spec runs {spec.n_steps} periods; the model covers {periods}")
 
 
-def rollout(model, sample, spec):
-    """One dig: a ``lax.scan`` over control periods that wires the stages. Returns a ``Step``
-    of per-control-step arrays (leading axis n_steps); the fields at the plant's rate are
-    per-period peaks over every 1 ms substep, or (e_sub, tip_err_sub) every substep."""
+def rollout(model, sample, spec=None):
+    """One dig: a ``lax.scan`` over control periods that wires the stages. ``spec``: the loop,
+    by default the model's own (``model.spec``). Returns a ``Step`` of per-control-step arrays
+    (leading axis n_steps); the fields at the plant's rate are per-period peaks over every 1 ms
+    substep, or (e_sub, tip_err_sub) every substep."""
+    spec = model.spec if spec is None else spec
     check_agree(model, spec)
     if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
         raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "

@@ -39,6 +39,24 @@ class LoopSpec:
     depth_samples: bool = False  # the period's soil part from its samples' and estimate's depths (A63; = rate_strip)
 
 
+MODEL_FIELDS = ("controller", "two_rate", "n_sub", "ts", "payload_model")
+"""The LoopSpec fields a model is built for (``Model.spec``): the plan's grid (n_sub, ts), the
+design model and the single-rate shift (two_rate), the plan's payload (payload_model) and the
+tube, whose delta_a bound is 0 for ctc and absent for pd (controller). A rollout's spec must
+agree with its model's on these; the others (the horizon up to the model's, the integrator,
+diagnostics, remat, the soil force's direction, the payload estimate, the contact, the cuts of
+A61-A63) are the loop's, and every premise they rest on is checked as it runs."""
+
+
+def disagreement(built: LoopSpec, spec: LoopSpec) -> list[str]:
+    """The model-defining fields on which ``spec`` differs from the spec a model was built with."""
+    def shown(v):
+        return repr(getattr(v, "value", v))  # an enum by its config value
+
+    return [f"{f} {shown(getattr(spec, f))} (the model's: {shown(getattr(built, f))})" for f in MODEL_FIELDS
+            if getattr(spec, f) != getattr(built, f)]
+
+
 @pytree_dataclass
 class Reference:
     """The plan, on the substep grid (n_steps * n_sub + 1 points) unless said otherwise."""
@@ -115,9 +133,10 @@ class Bounds:
 
 @pytree_dataclass
 class Model:
-    """Traced static model of one study (arrays only), by what each part is: the plant's
-    truth and the sampler's (here), the plan (``ref``), the controller's beliefs
-    (``ctrl``), the estimator's data (``est``) and the bounds the monitor checks (``bounds``)."""
+    """Traced static model of one study, by what each part is: the plant's truth and the
+    sampler's (here), the plan (``ref``), the controller's beliefs (``ctrl``), the estimator's
+    data (``est``), the bounds the monitor checks (``bounds``), all arrays, and its static part,
+    the loop it was built for (``spec``: part of the pytree's structure, not a leaf)."""
 
     arm_nom: Arm  # the nominal arm (the plant's is it scaled by the sample's mass_scale)
     soil: Soil  # the plant's soil (the sample gives k_c, rho_s along the cut)
@@ -127,6 +146,7 @@ class Model:
     ctrl: ControllerModel
     est: EstimatorModel
     bounds: Bounds
+    spec: LoopSpec | None = dataclasses.field(default=None, metadata=dict(static=True))  # the loop it was built for
 
 
 @pytree_dataclass

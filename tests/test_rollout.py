@@ -229,12 +229,21 @@ def test_plant_step_convergence():
 
 
 def test_model_and_spec_must_agree(model, spec):
-    """A spec whose substep grid or horizon the model was not built for is refused at trace
-    time, before anything runs on misaligned plan indices."""
+    """A spec whose substep grid, horizon, step, structure, controller or payload model the
+    model was not built for is refused at trace time, before anything runs on misaligned plan
+    indices or on a tube made for another controller (ctc's delta_a bound is 0: a paper spec on
+    it would run ctc); the loop's own options pass, and the model's spec is the default."""
+    from exjax.config import Controller, PayloadModel
+
     s = jax.tree_util.tree_map(lambda a: a[0], make_batch(model, 1, seed=0))
-    for bad in (dataclasses.replace(spec, n_sub=spec.n_sub * 2), dataclasses.replace(spec, n_steps=spec.n_steps + 1)):
+    assert model.spec == spec
+    for bad in (dict(n_sub=spec.n_sub * 2), dict(n_steps=spec.n_steps + 1), dict(ts=0.05), dict(two_rate=True),
+                dict(controller=Controller.CTC), dict(payload_model=PayloadModel.SPEED)):
         with pytest.raises(ValueError, match="spec"):
-            jax.eval_shape(lambda m, x: sim.rollout(m, x, bad), model, s)
+            jax.eval_shape(lambda m, x: sim.rollout(m, x, dataclasses.replace(spec, **bad)), model, s)
+    for fine in (dict(), dict(diagnostics=True, n_steps=2, plant_steps=2)):
+        jax.eval_shape(lambda m, x: sim.rollout(m, x, dataclasses.replace(spec, **fine)), model, s)
+    assert jax.eval_shape(lambda m, x: sim.rollout(m, x), model, s).e.shape == (spec.n_steps, 3)
 
 
 def test_soil_ff_plan_changes_only_the_cut_and_stays_sound(two_rate, batched_rollout):
