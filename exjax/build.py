@@ -224,7 +224,8 @@ def build_model(cfg: Config) -> Model:
                                    float),
             post_gain=post_gain, post_const=post_const, post_soil=post_soil, post_payload=post_payload),
     )
-    model = _with_gains_jit(model, GainsKey.of(cfg), gains)
+    # without its spec, so that configurations that differ only in the loop share the program
+    model = replace(_with_gains_jit(replace(model, spec=None), GainsKey.of(cfg), gains), spec=model.spec)
     try:
         tube = apriori_tube(model, cfg)
     except tube_mod.TubeDiverged:  # no a-priori bound for these gains: the tube stays inf (unknown),

@@ -274,6 +274,8 @@ def rollout(model, sample, spec=None):
     (leading axis n_steps); the fields at the plant's rate are per-period peaks over every 1 ms
     substep, or (e_sub, tip_err_sub) every substep."""
     spec = model.spec if spec is None else spec
+    if spec is None:
+        raise ValueError("this model has no spec of its own (build it with build_model): pass the loop's spec")
     check_agree(model, spec)
     if sample.noise.shape[-2:] != (n_noise(spec), 3) or sample.noise.shape[0] < spec.n_steps:
         raise ValueError(f"the realisation's noise has shape {sample.noise.shape}; this loop consumes "

@@ -1,7 +1,8 @@
 """The data of a rollout, by what each part is: ``LoopSpec`` (the static part: anything
-that changes the program; a model keeps the one it was built for as ``Model.spec``), ``Model`` (the traced model of one study: the plant's truth,
-the plan, the controller's beliefs, the estimator's data and the bounds the monitor checks)
-and ``Sample`` (one realisation of the uncertainty). ``exjax.build`` makes a Model from a
+that changes the program; a model keeps the one it was built for as ``Model.spec``),
+``Model`` (the traced model of one study: the plant's truth, the plan, the controller's
+beliefs, the estimator's data and the bounds the monitor checks) and ``Sample`` (one
+realisation of the uncertainty). ``exjax.build`` makes a Model from a
 Config; ``exjax.loop.rollout`` runs one."""
 from __future__ import annotations
 

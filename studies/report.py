@@ -46,6 +46,8 @@ def page_verdict(s):
         text = rest[0].upper() + rest[1:]
     elif s["controller"] == "pd":  # "no guarantee claimed (...)": the headline, word for word
         text = None
+    if text and not text.endswith("."):
+        text += "."  # a sentence, as the other lines of the box
     worst = {j: s["tracking_error_deg"][j]["max"] for j in JOINTS}
     n_wn = (adv or {}).get("per_objective", {}).get("worst_noise", {}).get("k", 0)
     n_s = (adv or {}).get("k", 0) - n_wn
