@@ -87,7 +87,8 @@ def main():
         for _ in range(args.calls):
             jax.block_until_ready(compiled(idx))
         jax.profiler.stop_trace()
-        data, _ = raw_to_tool_data.xspace_to_tool_data(glob.glob(f"{d}/**/*.xplane.pb", recursive=True), "trace_viewer", {})
+        data, _ = raw_to_tool_data.xspace_to_tool_data(glob.glob(f"{d}/**/*.xplane.pb", recursive=True),
+                                                       "trace_viewer", {})
     events = json.loads(data.decode() if isinstance(data, bytes) else data)["traceEvents"]
     count, dur = collections.Counter(), collections.Counter()
     for e in events:
@@ -103,7 +104,8 @@ def main():
         what="per-kernel time of one 1 ms substep of the two-rate loop, traced (jax.profiler + xprof)",
         device=f"{len(jax.devices())} x {jax.devices()[0].device_kind}", samples=args.samples, periods=args.periods,
         kernels_per_substep=len(sub), traced_ns_per_sample_substep=1e3 * total / args.samples,
-        top=[dict(kernel=k, share=v / total, ops=ops.get(k, (1, {}))[0], notable=ops.get(k, (1, {}))[1]) for k, v in top],
+        top=[dict(kernel=k, share=v / total, ops=ops.get(k, (1, {}))[0], notable=ops.get(k, (1, {}))[1])
+             for k, v in top],
         sincos_per_substep=sum(ops.get(k, (0, {}))[1].get("sincos", 0) for k in sub))))
 
 

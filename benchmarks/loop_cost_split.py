@@ -7,11 +7,13 @@ from exjax.config import Integrator
 cfg = C.Config(**C.TWO_RATE).validate()
 model = sim.build_model(cfg); spec = sim.spec_of(cfg)
 key = jax.random.key(0); idx = jnp.arange(128)
-vs = {"rk4": (Integrator.RK4, 1), "heun": (Integrator.HEUN, 1), "euler": (Integrator.SYMPLECTIC_EULER, 1), "rk4x2": (Integrator.RK4, 2)}
+vs = {"rk4": (Integrator.RK4, 1), "heun": (Integrator.HEUN, 1), "euler": (Integrator.SYMPLECTIC_EULER, 1),
+      "rk4x2": (Integrator.RK4, 2)}
 fs = {}
 for n, (ig, ps) in vs.items():
     sp = dataclasses.replace(spec, integrator=ig, plant_steps=ps)
-    fs[n] = jax.jit(jax.vmap(lambda i, sp=sp: mc.reduce_rollout(sim.rollout(model, mc.sample_one(model, cfg, key, i), sp)))).lower(idx).compile()
+    fs[n] = jax.jit(jax.vmap(lambda i, sp=sp: mc.reduce_rollout(
+        sim.rollout(model, mc.sample_one(model, cfg, key, i), sp)))).lower(idx).compile()
 res = {n: [] for n in vs}
 for rep in range(3):
     for n in vs:

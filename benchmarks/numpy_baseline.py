@@ -26,7 +26,8 @@ class Plant:
         g = lambda a: np.asarray(a, float)  # noqa: E731
         self.l, self.m, self.inertia = g(arm.length), g(arm.mass), g(arm.inertia)
         self.d, self.off = g(arm.com_dist), g(arm.com_angle)
-        self.bv, self.bc, self.bs, self.grav = g(arm.viscous), g(arm.coulomb), float(arm.coulomb_speed), float(arm.gravity)
+        self.bv, self.bc, self.bs, self.grav = (g(arm.viscous), g(arm.coulomb), float(arm.coulomb_speed),
+                                                float(arm.gravity))
         self.zg, self.b, self.psi = float(soil.ground_z), float(soil.width), float(soil.psi)
         self.hw, self.veps = float(soil.depth_smoothing), float(soil.speed_eps)
         self.vol, self.delta = float(soil.bucket_volume), float(soil.contact_length)
@@ -289,8 +290,10 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 if rate_strip:  # A61: e_dot at the period's end from pairs of the period's samples
                     zm = np.asarray(zms)[:, j]
                     b_ = n_sub - 1
-                    ivals = [((zm[b_] - zm[b_ - L]) / (L * dt) + pv[j] - (2 * nz[j] + 2e-12) / (L * dt) - m_p * dt * (L + 4) / 2,
-                              (zm[b_] - zm[b_ - L]) / (L * dt) + pv[j] + (2 * nz[j] + 2e-12) / (L * dt) + m_p * dt * (L + 4) / 2)
+                    ivals = [((zm[b_] - zm[b_ - L]) / (L * dt) + pv[j] - (2 * nz[j] + 2e-12) / (L * dt)
+                                  - m_p * dt * (L + 4) / 2,
+                              (zm[b_] - zm[b_ - L]) / (L * dt) + pv[j] + (2 * nz[j] + 2e-12) / (L * dt)
+                                  + m_p * dt * (L + 4) / 2)
                              for L in rate_windows if L < n_sub]
                     lo_v, hi_v = max(v[0] for v in ivals), min(v[1] for v in ivals)
                     poly = clip_polygon(template_vertices(normals, h_pred[j])[:, ::-1], lo_v, hi_v)[:, ::-1]

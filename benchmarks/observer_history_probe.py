@@ -41,7 +41,8 @@ JOINTS = ("boom", "stick", "bucket")
 
 
 def main():
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.observer_history_probe", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.observer_history_probe",
+                                 description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=250)
     ap.add_argument("--seed", type=int, default=32)
     ap.add_argument("--out", default=None)
@@ -75,7 +76,8 @@ def main():
     for name, e in (("random", eta), ("eta floored at the noise-only bound", np.maximum(eta, noise_part[None]))):
         res[name] = dict(ratio_median_code=np.median(h_old[steps] / e[steps], 0).tolist(),
                          ratio_median_history=np.median(h_new[steps] / e[steps], 0).tolist())
-    res["halfwidth_new_over_code"] = dict(median=np.median(h_new / h_old, 0).tolist(), min=(h_new / h_old).min(0).tolist(),
+    res["halfwidth_new_over_code"] = dict(median=np.median(h_new / h_old, 0).tolist(),
+                                          min=(h_new / h_old).min(0).tolist(),
                                           steps_narrowed=((h_new / h_old) < 0.999).mean(0).tolist())
     print(json.dumps(res, indent=1))
     if args.out:

@@ -46,7 +46,8 @@ def main():
     ok = np.all(np.isfinite(peak), axis=1) & np.all(np.isfinite(m), axis=1)
     peak, m = peak[ok], m[ok]
     heavy = m >= 500.0
-    out = dict(samples=args.samples, seed=args.seed, payload_error_affine=list(cfg.payload_error_affine), failed_samples=int((~ok).sum()), max_abs_dm_kg=float(peak.max()),
+    out = dict(samples=args.samples, seed=args.seed, payload_error_affine=list(cfg.payload_error_affine),
+               failed_samples=int((~ok).sum()), max_abs_dm_kg=float(peak.max()),
                max_true_payload_kg=float(m.max()), max_dm_over_m_at_m_ge_500kg=float((peak[heavy] / m[heavy]).max()),
                d_needed_kg={f"{c:g}": float((peak - c * m).max()) for c in SLOPES})
     print(json.dumps(out, indent=1))

@@ -87,7 +87,8 @@ def main():
         o = {k: np.concatenate([x[k] for x in outs]) for k in KEYS}
         name = "code (A70)" if r is None else f"oracle r={r:g}"
         hw[name] = o["step_eta_halfwidth"].max(0).astype(float)  # (n, 3): any sample's largest, per step
-        v = dict(seconds=time.perf_counter() - t0, containment_violations=int(o["containment_violations_premise"].sum()),
+        v = dict(seconds=time.perf_counter() - t0,
+                 containment_violations=int(o["containment_violations_premise"].sum()),
                  sets_halfwidth_max=hw[name].max(0).tolist(),
                  halfwidth_over_largest_eta_median=np.median(hw[name] / o["step_eta"].max(0), axis=0).tolist())
         if r is not None:
@@ -95,7 +96,8 @@ def main():
             v["over_code_median"] = np.median(hw[name] / hw["code (A70)"], axis=0).tolist()
             v["over_code_min"] = (hw[name] / hw["code (A70)"]).min(0).tolist()
         res["variants"][name] = v
-        print(name, json.dumps({k: np.round(x, 3).tolist() if isinstance(x, list) else x for k, x in v.items()}), flush=True)
+        print(name, json.dumps({k: np.round(x, 3).tolist() if isinstance(x, list) else x for k, x in v.items()}),
+              flush=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(res, f, indent=1)

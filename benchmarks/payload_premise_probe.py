@@ -48,7 +48,8 @@ def main():
     n, ns = cfg.n_steps, cfg.n_sub
     masses = np.linspace(0.0, float(dist.payload_grid(m_nom, cfg)[-1]), N_MASS)  # the code's own grid
     gs = np.stack([dist.window_max(np.asarray(dist._payload_gain(
-        arm, q[: n * ns], qd[: n * ns], jnp.asarray([m]), jnp.asarray(cfg.accel_bound), True))[0].reshape(n, ns, 3).max(axis=1),
+        arm, q[: n * ns], qd[: n * ns], jnp.asarray([m]), jnp.asarray(cfg.accel_bound),
+        True))[0].reshape(n, ns, 3).max(axis=1),
         cfg.eta_window) for m in masses])  # (masses, n_steps, 3)
     now = 1.1 * pe[:, None] * gs.max(0)
     code = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m_nom, pe, cfg, structured=True))
@@ -56,7 +57,8 @@ def main():
                reproduces_the_code_to=float(np.max(np.abs(now - code))), variants={})
     for c, d in VARIANTS:
         v = 1.1 * np.max(np.minimum(pe[None, :], c * masses[:, None] + d)[:, :, None] * gs, axis=0)
-        out["variants"][f"c={c:g}, d={d:g} kg"] = dict(part_max=v.max(0).tolist(), over_now=(v.max(0) / now.max(0)).tolist())
+        out["variants"][f"c={c:g}, d={d:g} kg"] = dict(part_max=v.max(0).tolist(),
+                                                       over_now=(v.max(0) / now.max(0)).tolist())
     code_stated = np.asarray(dist.payload_mismatch_bound(arm, q, qd, m_nom, pe, stated, structured=True))
     out["code_at_the_stated_premise"] = dict(payload_error_affine=list(stated.payload_error_affine),
                                              part_max=code_stated.max(0).tolist(),

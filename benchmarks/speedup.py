@@ -69,7 +69,8 @@ def main():
                             contact_length=float(s.contact_length), rate_strip=cfg.rate_strip)
         per.append(time.perf_counter() - t0)
         # the same computation: the NumPy loop's angles against the JAX rollout's (whole dig)
-        res.setdefault("numpy_max_abs_q_diff_deg", []).append(float(np.rad2deg(np.abs(ref["q"] - np.asarray(out.q)).max())))
+        res.setdefault("numpy_max_abs_q_diff_deg", []).append(
+            float(np.rad2deg(np.abs(ref["q"] - np.asarray(out.q)).max())))
     res["numpy_s_per_sample_median"] = statistics.median(per)
     best = max(res[f"jax_N{n}_samples_per_s"] for n in args.sizes)
     res["speedup_per_sample"] = res["numpy_s_per_sample_median"] * best

@@ -39,9 +39,9 @@ for _ in range(reps):
     e = np.concatenate([p["max_e"] for p in parts])
     peak = np.rad2deg(np.nanmax(e, axis=0)).round(4).tolist()
 run_s = statistics.median(times)
-print(json.dumps(dict(devices=len(jax.devices()), dtype=sys.argv[2], chunk=chunk, samples=n, compile_s=round(compile_s, 2),
-                      run_s=round(run_s, 2), runs=[round(x, 2) for x in times], samples_per_s=round(n / run_s, 1),
-                      peak_e_deg=peak)))
+print(json.dumps(dict(devices=len(jax.devices()), dtype=sys.argv[2], chunk=chunk, samples=n,
+                      compile_s=round(compile_s, 2), run_s=round(run_s, 2), runs=[round(x, 2) for x in times],
+                      samples_per_s=round(n / run_s, 1), peak_e_deg=peak)))
 '''
 
 

@@ -22,9 +22,9 @@ JOINTS = ("boom", "stick", "bucket")  # the order of every per-joint array
 
 # the adversarial objectives (exjax.falsify.OBJECTIVES, tested equal), named here so that
 # --help needs no JAX
-OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "payload", "observer",
-             "eta_profile", "edot_profile", "premise_observer_angle", "premise_observer_rate", "premise_depth",
-             "premise_accel", "premise_mismatch", "premise_payload_cap")
+OBJ_NAMES = ("boom", "stick", "bucket", "digging", "containment", "eta", "cost", "tube", "premise", "payload",
+             "observer", "eta_profile", "edot_profile", "premise_observer_angle", "premise_observer_rate",
+             "premise_depth", "premise_accel", "premise_mismatch", "premise_payload_cap")
 # each objective's line in the reports' tables (tested: one for every name)
 OBJECTIVE_TEXT = dict(boom="boom peak |e| [deg]", stick="stick peak |e| [deg]", bucket="bucket peak |e| [deg]",
                       digging="peak tip-path error [cm]",

@@ -110,11 +110,12 @@ def _defer(signum):
 def _on_interrupt(signum, frame):
     """Ctrl-C (and, while run_cli runs a study, SIGTERM) before a study's own handler: flagged,
     then raised. The raise can be lost: JAX's tracing runs bare ``except:`` clauses for every
-    dimension and argument (``core.is_constant_dim``, ``api._is_ref``), which swallow it silently, and raised inside a garbage-collector callback
-    (JAX's ``_xla_gc_callback``, jax-ml/jax#18246) it is printed and dropped; a CI run went on
-    through its build and run (session 32). The flag cannot be lost: ``checkpoint`` raises it
-    again between stages, and while run_cli runs a study the repeater raises it every REPEAT_S
-    seconds until an ``except KeyboardInterrupt`` sees it (``interrupt_seen``)."""
+    dimension and argument (``core.is_constant_dim``, ``api._is_ref``), which swallow it silently,
+    and raised inside a garbage-collector callback (JAX's ``_xla_gc_callback``, jax-ml/jax#18246)
+    it is printed and dropped; a CI run went on through its build and run (session 32). The flag
+    cannot be lost: ``checkpoint`` raises it again between stages, and while run_cli runs a study
+    the repeater raises it every REPEAT_S seconds until an ``except KeyboardInterrupt`` sees it
+    (``interrupt_seen``)."""
     again = _deferred[0]
     if _arrived(signum):
         if _initialising() and not again:  # raised after the import (a second Ctrl-C: at once)

@@ -155,6 +155,7 @@ def adversarial_verdict(summary, facts, broken, bad, k):
     elif n_prem:
         summary["guarantee_held"] = False
         adv = (f"{n_prem} of {k} searched realisations (inside the ranges) broke a premise "
-               f"({describe_broken(facts['assumptions'])}); no containment, cost, eta-bound or tube violation among them")
+               f"({describe_broken(facts['assumptions'])}); no containment, cost, eta-bound or tube violation "
+               "among them")
         summary["verdict"] = (f"guarantee not claimed: {adv}; none in the {summary['samples']} random samples"
                               if random_held else f"{random_verdict}; adversarial search: {adv}")

@@ -133,7 +133,8 @@ def _replay_batch(model, spec, tmpl, w, *rec):
     def one(q_des, q_meas, da, e, e_dot, x_hat, rate):
         e_meas = q_des - q_meas
         lo, hi = e_meas - noise - ROUND_OUT, e_meas + noise + ROUND_OUT
-        c0 = jax.vmap(lambda xh, k: _feedback(model, spec, est.Posterior(None, None, xh, None, None), k)[1])(x_hat, k_idx)
+        c0 = jax.vmap(lambda xh, k: _feedback(model, spec, est.Posterior(None, None, xh, None, None), k)[1])(
+            x_hat, k_idx)
         r = est.replay(tmpl, model.est.init_support, model.est.phi, model.est.gam, w, lo, hi, da, c0, rate)
         h_pred = jnp.concatenate([model.est.init_support[None], r.h_next[:-1]])
         x_true = jnp.stack([e, e_dot], axis=-1)
@@ -166,7 +167,8 @@ def main(argv=None):
         raise CliError("the pd controller has no information sets and no cost bound")
     if cfg.sample_slabs:
         raise CliError("sample_slabs (A62) is not replayed by the estimator floor: run it with sample_slabs = false")
-    out_dir = output_dir(args, "cost_floor", f"{args.config.stem if args.config else 'two_rate'}-n{args.samples}-s{args.seed}")
+    out_dir = output_dir(args, "cost_floor",
+                         f"{args.config.stem if args.config else 'two_rate'}-n{args.samples}-s{args.seed}")
     t0 = time.perf_counter()
     model = sim.build_model(cfg)
     spec = dataclasses.replace(sim.spec_of(cfg), diagnostics=True)
@@ -241,27 +243,31 @@ def main(argv=None):
                    per_period=(np.broadcast_to(s_lo.min(axis=1, keepdims=True), s_lo.shape),
                                np.broadcast_to(s_hi.max(axis=1, keepdims=True), s_hi.shape)),
                    **{f"per_period_symmetric_x{x:g}": (-x * sym, x * sym) for x in (1, 2, 3, 4, 6)})
-    est_facts = dict(ours=dict(edot_halfwidth_ratio=edot_ratio(a["edot_halfwidth"][ok].max(axis=0), np.abs(rec["e_dot"]).max(axis=0)),
+    est_facts = dict(ours=dict(edot_halfwidth_ratio=edot_ratio(a["edot_halfwidth"][ok].max(axis=0),
+                                                               np.abs(rec["e_dot"]).max(axis=0)),
                                median_realised_over_bound=med(cost / bound)))
     for name, (c_lo, c_hi) in classes.items():
         contained, hw, bnd = estimator_floor(model, spec, tmpl, interval_supports(tmpl, b_dt, c_lo, c_hi), rec)
         est_facts[name] = dict(edot_halfwidth_ratio=edot_ratio(hw.max(axis=0), np.abs(rec["e_dot"]).max(axis=0)),
                                median_realised_over_bound=med(cost / bnd),
                                lost_steps=int((~contained).sum()), sample_steps=int(contained.size),
-                               edot_halfwidth_median_deg_s=dict(zip(JOINTS, np.rad2deg(np.median(hw[:, 1:], axis=(0, 1))).tolist())))
+                               edot_halfwidth_median_deg_s=dict(zip(JOINTS, np.rad2deg(
+                                   np.median(hw[:, 1:], axis=(0, 1))).tolist())))
     est_facts["ours"]["edot_halfwidth_median_deg_s"] = dict(zip(JOINTS, np.rad2deg(
         np.median(a["edot_halfwidth"][ok][:, 1:], axis=(0, 1))).tolist()))
     # our sets' Omega_eta (the period's, A60) against that envelope, period by period
     over_env = a["eta_halfwidth"][ok].max(axis=0) / sym[:, 0]
     est_facts["ours"]["omega_eta_over_symmetric_envelope"] = dict(
-        median=dict(zip(JOINTS, np.median(over_env, axis=0).tolist())), max=dict(zip(JOINTS, over_env.max(axis=0).tolist())))
+        median=dict(zip(JOINTS, np.median(over_env, axis=0).tolist())),
+        max=dict(zip(JOINTS, over_env.max(axis=0).tolist())))
     est_facts["meaning"] = (
         "the information sets re-run (exjax.estimator.replay) on each sample's own measurements and applied delta_a "
         "with Omega_eta the envelope of these samples' eta: per_substep an interval on every 1 ms substep (the "
         "envelope of its two ends), per_period one interval per control period (the form of the structured method); "
-        "per_period_symmetric_xS: [-S m_k, S m_k], m_k the period's largest |eta| of any sample (the form of our bounds, S times the least); "
-        "ours: the sets the loop ran, omega_eta_over_symmetric_envelope their Omega_eta's half-width (the largest of any sample, per "
-        "period) over m_k. edot_halfwidth_ratio as summary.json's tightness; lost_steps: steps where the "
+        "per_period_symmetric_xS: [-S m_k, S m_k], m_k the period's largest |eta| of any sample (the form of our "
+        "bounds, S times the least); ours: the sets the loop ran, omega_eta_over_symmetric_envelope their "
+        "Omega_eta's half-width (the largest of any sample, per period) over m_k. edot_halfwidth_ratio as "
+        "summary.json's tightness; lost_steps: steps where the "
         "true state left the re-run set (a check that can fail: the envelope is read at the 1 ms instants only); "
         "delta_a and the trajectories are the loop's own, so this is what the estimator alone would give")
     below = int((bound < floor * (1 - 1e-3) - 1e-15).sum())
@@ -296,7 +302,8 @@ def main(argv=None):
                 "fail: our Omega_eta is such an interval while no eta leaves it)",
         wall_s=time.perf_counter() - t0)
     (out_dir / "cost_floor.json").write_text(json.dumps(summary, indent=2))
-    np.savez(out_dir / "cost_floor.npz", eta_hi=hi, eta_lo=lo, floor_step=floors(b_dt, p, g.r, half, np.zeros((1, *cost.shape[1:])))[0])
+    np.savez(out_dir / "cost_floor.npz", eta_hi=hi, eta_lo=lo,
+             floor_step=floors(b_dt, p, g.r, half, np.zeros((1, *cost.shape[1:])))[0])
     mark_latest(out_dir, "cost_floor")
     print(f"[cost_floor] realised / bound median {summary['median_realised_over_bound']:.3g}; realised / a-priori "
           f"floor median {summary['median_realised_over_floor_apriori']:.3g} (per joint "

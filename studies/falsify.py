@@ -256,7 +256,8 @@ def write_outputs(args, cfg, ev, results, traces, t_start, interrupted):
 
     import numpy as np
 
-    summary = dict(provenance=getattr(args, "provenance", None), interrupted=interrupted, config=json.loads(json.dumps(dataclasses.asdict(cfg))),
+    summary = dict(provenance=getattr(args, "provenance", None), interrupted=interrupted,
+                   config=json.loads(json.dumps(dataclasses.asdict(cfg))),
                    config_file=str(args.config) if args.config else None, seed=args.seed,
                    budget=args.budget, runs=args.runs, results=results,
                    device=f"{len(jax.devices())} x {jax.devices()[0].device_kind} ({jax.devices()[0].platform})",

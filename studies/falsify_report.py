@@ -163,7 +163,8 @@ def write_report(out_dir: pathlib.Path):
     for e in s["results"]:
         rb = e.get("random_best_10000")
         ratio = e.get("found_over_random") if e["sense"] == "max" else None  # a ratio of margins means nothing
-        rows.append([e["objective"], e["method"], e["runs"], f"{e['budget']:.0f}", f"{_fmt(e['best'], e['unit'])} {e['unit']}",
+        rows.append([e["objective"], e["method"], e["runs"], f"{e['budget']:.0f}",
+                     f"{_fmt(e['best'], e['unit'])} {e['unit']}",
                      _fmt(np.nanmedian(e['best_per_run']), e['unit']),
                      e["falsified_runs"] if e["objective"] in _falsifiable() else "-",
                      "-" if e["median_sims_to_falsify"] is None else f"{e['median_sims_to_falsify']:.0f}",
@@ -188,7 +189,8 @@ def write_report(out_dir: pathlib.Path):
                    if np.isfinite(e["best"]) else -np.inf)
         key = f"{oname}_{best['method']}"
         if key in traces:
-            body += f"<p>The worst realisation ({best['method']}, {_fmt(best['best'], best['unit'])} {best['unit']}):</p>"
+            body += (f"<p>The worst realisation ({best['method']}, {_fmt(best['best'], best['unit'])} "
+                     f"{best['unit']}):</p>")
             for f in _worst(plt, traces[key], knots_x, cfg["noise_deg"] * cfg["noise_sample_scale"], dt_sub, ts,
                             f"{oname} / {best['method']}"):
                 body += fig_to_img(f)
@@ -230,7 +232,8 @@ def falsify_verdict(s):
     for e in premise_hits:  # the bounds themselves in the realisation that broke the premise
         b = e.get("best_all_objectives") or {}
         if all(k in b for k in ("containment", "eta", "cost", "tube")):
-            details.append(f"{e['objective']} / {e['method']}: its worst realisation ({_fmt(e['best'], e['unit'])}) has "
+            details.append(f"{e['objective']} / {e['method']}: its worst realisation "
+                           f"({_fmt(e['best'], e['unit'])}) has "
                            f"containment margin {b['containment']:.3g} (below 0: lost), eta ratio {b['eta']:.3g}, "
                            f"cost ratio {b['cost']:.3g} and tube ratio after the first period {b['tube']:.3g} "
                            "(above 1: exceeded); a broken premise voids the claim even where these hold.")

@@ -97,7 +97,8 @@ def main(argv=None):
     if args.adversarial:
         print(f"[ingredients] adversarial search on eta: {args.adversarial} starts, {args.budget} sim-eq",
               file=sys.stderr, flush=True)
-        _, best, _ = search.adversarial_from(model, cfg, sim.spec_of(cfg), key, red, args.adversarial, "eta", args.budget)
+        _, best, _ = search.adversarial_from(model, cfg, sim.spec_of(cfg), key, red, args.adversarial, "eta",
+                                             args.budget)
         real_a, _ = per_step_max(model, cfg, spec, best)
         np.savez(out_dir / "adversarial_realisations.npz", **{f: np.asarray(getattr(best, f)) for f in fz.FIELDS})
     parts = dist.ingredients(model, cfg)
@@ -123,8 +124,8 @@ def main(argv=None):
     obs_err = dict(stated_deg=np.rad2deg(stated).tolist(),
                    random_deg=np.rad2deg(real_r["eps_peak"].max(axis=0)).tolist(),
                    adversarial_deg=np.rad2deg(real_a["eps_peak"].max(axis=0)).tolist() if real_a is not None else None,
-                   note="rows: |th - q| [deg], |thd - qd| [deg/s]; columns boom, stick, bucket; the structured method's "
-                        "premise (A41)")
+                   note="rows: |th - q| [deg], |thd - qd| [deg/s]; columns boom, stick, bucket; the structured "
+                        "method's premise (A41)")
     summary = dict(config=str(args.config), method=cfg.eta_method, samples=args.samples, seed=args.seed,
                    adversarial=args.adversarial, budget=args.budget, units="rad/s^2", table=table,
                    observer_error=obs_err,

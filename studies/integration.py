@@ -37,7 +37,8 @@ def integration_check(arrays, fine_fn, k, spec, rel_tol=0.01, abs_tol_deg=0.01):
         tol = max(rel_tol * max(run_v), 1.0 if name == "digging_cm" else abs_tol_deg)
         # a fine re-run that fails (NaN) disagrees: the comparison below is False for NaN
         agree = bool(np.all(np.isfinite(fine_v)) and abs(np.max(run_v) - np.max(fine_v)) <= tol)
-        out["figures"][name] = dict(samples=p, run=run_v, fine=fine_v, run_max=max(run_v), fine_max=float(np.max(fine_v)),
+        out["figures"][name] = dict(samples=p, run=run_v, fine=fine_v, run_max=max(run_v),
+                                    fine_max=float(np.max(fine_v)),
                                     max_abs_dev=float(np.max(np.abs(np.subtract(run_v, fine_v)))), tol=tol, agree=agree)
         if not agree:
             unit = "cm" if name == "digging_cm" else "deg"

@@ -22,7 +22,8 @@ PAPER_FIGURES = dict(boom=0.1, stick=0.2, bucket=1.0, digging_cm=1.2, digging_pe
 JOINT_METRICS = (("control_steps", "max_e", "at the 0.1 s control steps, whole run (ours until session 10)"),
                  ("plant_rate", "peak_e_sub", "every 1 ms state, whole run"),
                  ("plant_rate_in_cut", "peak_e_cut", "every 1 ms state while the plan's teeth are in the soil"))
-DIG_METRICS = (("same_time_control_steps", "max_tip_err", "|tip - planned tip at the same time|, 0.1 s steps, whole run"),
+DIG_METRICS = (("same_time_control_steps", "max_tip_err",
+                "|tip - planned tip at the same time|, 0.1 s steps, whole run"),
                ("same_time_plant_rate", "peak_tip_sub", "the same at every 1 ms state"),
                ("same_time_in_cut", "peak_tip_cut", "the same while the plan's teeth are in the soil"),
                ("normal_to_path_in_cut", "peak_contour_cut", "distance from the planned path, normal to it, "
@@ -47,9 +48,10 @@ def paper_metrics(a, sel, cfg):
         dig[name] = dict(meaning=text, cm=cm, percent_of_cut={k: v / (100 * CUT_DEPTH_M) * 100 for k, v in cm.items()})
     scale = cfg.init_error_sample_scale
     return dict(joint_error_deg=joints, digging=dig, paper=PAPER_FIGURES, cut_depth_m=CUT_DEPTH_M,
-                initial_error=("zero (the paper's Fig. 6 starts at zero error; the estimator still assumes the initial set)"
-                               if scale == 0 else f"uniform in +- {scale:g} x the initial set (+- {cfg.init_e_deg:g} deg, "
-                                                  f"+- {cfg.init_edot_deg:g} deg/s)"))
+                initial_error=("zero (the paper's Fig. 6 starts at zero error; the estimator still assumes the "
+                               "initial set)"
+                               if scale == 0 else f"uniform in +- {scale:g} x the initial set "
+                                                  f"(+- {cfg.init_e_deg:g} deg, +- {cfg.init_edot_deg:g} deg/s)"))
 
 
 def torque_facts(a, sel, cfg):

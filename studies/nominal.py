@@ -123,7 +123,8 @@ def main(argv=None):
     np.savez(dest / "rollout.npz", **out)
     figs = figures(model, out, f" ({args.structure})")
     ok = bool(np.all(out["finite"]))
-    sections = [("Run", f"<p>Mid-range soil (k_c = {float(model.ctrl.kc_nom):.0f} N/m^2, rho = {float(model.ctrl.rho_nom):.0f} "
+    sections = [("Run", f"<p>Mid-range soil (k_c = {float(model.ctrl.kc_nom):.0f} N/m^2, "
+                        f"rho = {float(model.ctrl.rho_nom):.0f} "
                         f"kg/m^3), noise U(-0.5, 0.5) deg, controller <b>{args.controller}</b>, structure "
                         f"<b>{args.structure}</b>. Finite throughout: {ok} (see the verdict for whether the dig "
                         f"worked). Final payload "

@@ -45,7 +45,8 @@ def variants(base):
         ("gains / 2", "Kp 225, Kv 30 (omega_n halved)", r(x0, kp=(225.0,) * 3, kv=(30.0,) * 3)),
         ("inner 2 ms", "inner loop at 2 ms (n_sub 50; the plant still at 1 ms)", r(x0, n_sub=50, plant_steps=2)),
         ("soil_ff plan", "soil estimate's direction from the plan (A48)", r(x0, soil_ff="plan")),
-        ("fade 0.3 m/s", "the controller's soil estimate fades below 0.3 m/s (comp_speed_eps)", r(x0, comp_speed_eps=0.3)),
+        ("fade 0.3 m/s", "the controller's soil estimate fades below 0.3 m/s (comp_speed_eps)",
+         r(x0, comp_speed_eps=0.3)),
     ]
 
 
@@ -101,9 +102,11 @@ def table_rows(rows):
         dig = pm["digging"]["normal_to_path_in_cut"]["cm"]
         same = pm["digging"]["same_time_in_cut"]["cm"]
         sat = f["torque"]["samples_over_limit"] if f["torque"] else {}
-        out.append([name, what, *(f'{jt[j]["max"]:.3g}' for j in JOINTS), " / ".join(f'{whole[j]["max"]:.3g}' for j in JOINTS),
+        out.append([name, what, *(f'{jt[j]["max"]:.3g}' for j in JOINTS),
+                    " / ".join(f'{whole[j]["max"]:.3g}' for j in JOINTS),
                     f'{dig["max"]:.3g}', f'{same["max"]:.3g}',
-                    " / ".join(str(sat.get(j, "-")) for j in JOINTS), f["guarantee"] + (f" ({f['broken']})" if f["broken"] else "")])
+                    " / ".join(str(sat.get(j, "-")) for j in JOINTS),
+                    f["guarantee"] + (f" ({f['broken']})" if f["broken"] else "")])
     return out
 
 
@@ -122,7 +125,8 @@ def readings_rows(named):
         sat_txt = " / ".join(str(sat.get(j, "-")) for j in JOINTS)
         for rd, dd in READING_PAIRS:
             m, d = pm["joint_error_deg"][rd], pm["digging"][dd]
-            out.append([name, f"{rd.replace('_', ' ')} / {dd.replace('_', ' ')}", *(f'{m[j]["max"]:.3g}' for j in JOINTS),
+            out.append([name, f"{rd.replace('_', ' ')} / {dd.replace('_', ' ')}",
+                        *(f'{m[j]["max"]:.3g}' for j in JOINTS),
                         f'{d["cm"]["max"]:.3g} ({d["percent_of_cut"]["max"]:.3g} %)', sat_txt, f["guarantee"]])
     return out
 
@@ -211,7 +215,8 @@ def readings_main(args, prov, base, t0):
         named.append((name, row_facts(cfg, a)))
         print(f"[paper_gap] readings: {name} ({secs:.0f} s)", file=sys.stderr, flush=True)
     verdict = Verdict("Each reading of the paper's figures (A50), per configuration", "info", [
-        f"{args.samples} samples per configuration (seed {args.seed}). Paper: 0.1 / 0.2 / 1 deg, 1.2 cm = 3.5 %."], [], "")
+        (f"{args.samples} samples per configuration (seed {args.seed}). "
+         "Paper: 0.1 / 0.2 / 1 deg, 1.2 cm = 3.5 %.")], [], "")
     return write_outputs(args, prov, base, t0, [dict(name=n, **f) for n, f in named],
                          "exjax: the paper's figures read each way",
                          ("Readings", table(readings_rows(named), READINGS_HEADER)), verdict)

@@ -41,12 +41,14 @@ def realised_premises(parts, cfg=None) -> dict:
     if cfg is not None and cfg.payload_speed_bound > 0 and all("max_payload_err_ratio" in p for p in parts):
         r = float(worst("max_payload_err_ratio"))
         from exjax.disturbance import bucket_cap  # every term of the premise: the stated, the capacity's, the swept
-        pay = dict(payload_error=min(cfg.payload_error, bucket_cap(cfg)) * r, payload_speed_bound=cfg.payload_speed_bound * r)
+        pay = dict(payload_error=min(cfg.payload_error, bucket_cap(cfg)) * r,
+                   payload_speed_bound=cfg.payload_speed_bound * r)
         if cfg.payload_error_affine:  # and the affine premise in the true payload (A68)
             pay["payload_error_affine"] = tuple(float(v) * r for v in cfg.payload_error_affine)
     else:
         pay = dict(payload_error=float(worst("max_payload_err")))
-    return dict(**pay, observer_angle_bound_deg=tuple(map(float, eps[0])), observer_rate_bound_deg=tuple(map(float, eps[1])),
+    return dict(**pay, observer_angle_bound_deg=tuple(map(float, eps[0])),
+                observer_rate_bound_deg=tuple(map(float, eps[1])),
                 accel_bound=tuple(map(float, worst("peak_accel"))))
 
 
@@ -74,7 +76,8 @@ def rerun(cfg, model, seed, n, chunk=250):
     from exjax import simulate as sim
 
     spec, key = sim.spec_of(cfg), jax.random.key(seed)
-    f = jax.jit(jax.vmap(lambda i: mc.reduce_rollout(sim.rollout(model, mc.sample_one(model, cfg, key, i, spec), spec))))
+    f = jax.jit(jax.vmap(
+        lambda i: mc.reduce_rollout(sim.rollout(model, mc.sample_one(model, cfg, key, i, spec), spec))))
     reds = []
     for s0 in range(0, n, chunk):
         reds.append({k: np.asarray(v) for k, v in f(jnp.arange(s0, min(s0 + chunk, n))).items()})
@@ -123,7 +126,8 @@ def main(argv=None):
         stepmax.append(step_maxima(parts[-1]))
     worst = realised_premises(parts, cfg)
     rows = {}
-    variants = [("as stated", {})] + [(f"{p} at the worst realised", {k: v for k, v in worst.items() if k.startswith(p)})
+    variants = [("as stated", {})] + [(f"{p} at the worst realised",
+                                       {k: v for k, v in worst.items() if k.startswith(p)})
                                       for p in PREMISES] + [
         ("all four at the worst realised", dict(worst))]
     from exjax import simulate as sim

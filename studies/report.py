@@ -152,8 +152,8 @@ def write_report(out_dir: pathlib.Path):
               ["cost <= bound", s["cost"]["checks"], s["cost"]["violations"]],
               ["eta in Omega_eta", s["eta_bound"]["checks"], s["eta_bound"]["violations"]],
               *([["|a - qdd| within the mismatch bound M at every integrator stage of every 1 ms substep (premise of "
-                  "the structured and derived Omega_eta; since session 18 the period's M' of A60, which A61's e_dot cut "
-                  "rests on; since session 19 narrowed by A63; checks: per period and joint)",
+                  "the structured and derived Omega_eta; since session 18 the period's M' of A60, which A61's e_dot "
+                  "cut rests on; since session 19 narrowed by A63; checks: per period and joint)",
                   s["eta_bound"]["checks"], s["eta_bound"]["mismatch_violations"]]]
                 if s["eta_bound"].get("method") in ("derived", "structured") else []),
               *[[f"samples: {k.removeprefix('samples_').replace('_', ' ')}" + (
@@ -173,7 +173,8 @@ def write_report(out_dir: pathlib.Path):
         "the arm and the noise inside what the controller assumes unless the configuration widens them on "
         "purpose: sample_range_scale, mass_mismatch, noise_sample_scale; the controller holds delta_a inside "
         "the tube's bound): each compares a simulated quantity "
-        "with a bound computed before the sample ran. The last two rows test the set arithmetic itself: a violation there is a bug. Violations "
+        "with a bound computed before the sample ran. The last two rows test the set arithmetic itself: a violation "
+        "there is a bug. Violations "
         "in the first rows with none in the last two mean a broken premise (eta outside Omega_eta, or noise "
         "beyond its bound), which voids the guarantee. Premises of other Omega_eta methods than this run's are not "
         "listed. "
@@ -221,7 +222,8 @@ def write_report(out_dir: pathlib.Path):
     axs[1].set_xlabel("per-sample max digging (tip-path) error [cm]")
     fig.tight_layout()
     sec.append(Section("Cost and digging error", fig_to_img(fig, "cost and digging histograms")))
-    drivers = [("kc_mean", "mean k_c", "along the cut [kN/m^2]", 1e-3), ("rho_mean", "mean rho_s", "along the cut [kg/m^3]", 1.0)]
+    drivers = [("kc_mean", "mean k_c", "along the cut [kN/m^2]", 1e-3),
+               ("rho_mean", "mean rho_s", "along the cut [kg/m^3]", 1.0)]
     if "contact_length" in a and np.ptp(a["contact_length"]) > 0:  # sampled (A59); older runs: fixed
         drivers.append(("contact_length", "elastic contact length", "[cm]", 100.0))
     fig, axs = plt.subplots(1, len(drivers), figsize=(5 * len(drivers), 3))

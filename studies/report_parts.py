@@ -43,9 +43,10 @@ def objectives_table(s):
                f"from the {adv.get('k_per_objective', adv['k'])} worst random samples of "
                f"{'each' if len(searched) > 1 else 'it'}" if searched else "")
         if wn:
-            how += ((", and " if how else "") + f"{wn['k']} were <b>constructed</b> (worst_noise, exjax.worst_noise): on "
-                    f"the sample worst at each control step's |eta| and |e_dot| and at the largest |e| ({wn['targets']}), "
-                    f"the angle noise replaced over the {max(wn.get('window_s', {'': float('nan')}).values()):.1f} s before the "
+            how += ((", and " if how else "") + f"{wn['k']} were <b>constructed</b> (worst_noise, exjax.worst_noise): "
+                    f"on the sample worst at each control step's |eta| and |e_dot| and at the largest |e| "
+                    f"({wn['targets']}), the angle noise replaced over the "
+                    f"{max(wn.get('window_s', {'': float('nan')}).values()):.1f} s before the "
                     "target by the +-N sign pattern of the quantity's "
                     "impulse response, the most any noise inside its bound can add there")
         text += (f"<p>Of the {adv['k']} adversarial realisations, {how} ({adv['sims_used']:.0f} "
@@ -62,14 +63,14 @@ def _factors_text(t) -> str:
     f = t.get("apriori_ratio_factors")
     if not f:
         return ""
-    parts = "; ".join(f"{j} {t['apriori_ratio'][j]:.3g} = {f[j]['tube_step']:.4f} x {f[j]['eta_halfwidth_ratio_peak']:.3g}"
-                      f" x {f[j]['realised_eta_over_kp_e']:.3g}" for j in JOINTS)
+    parts = "; ".join(f"{j} {t['apriori_ratio'][j]:.3g} = {f[j]['tube_step']:.4f} x "
+                      f"{f[j]['eta_halfwidth_ratio_peak']:.3g} x {f[j]['realised_eta_over_kp_e']:.3g}" for j in JOINTS)
     return ("<p>Where the a-priori ratio comes from, exactly: the tube's peak over Omega_eta's largest half-width / Kp "
-            "(what the tube's own step adds) x Omega_eta's peak ratio x the largest |eta| found over Kp x the worst |e| "
-            f"found (the realised eta's peak not held long enough to make that error): {parts}. A first factor near 1 "
-            "means the tube is Omega_eta's peak over Kp: it tightens only with Omega_eta's peak, or with an Omega_eta "
-            "shaped in time like the samples' envelope (<code>python -m studies.tube_budget --run DIR</code> splits "
-            "the tube into its inputs' parts; docs/estimator.md, the a-priori tube).</p>")
+            "(what the tube's own step adds) x Omega_eta's peak ratio x the largest |eta| found over Kp x the worst "
+            f"|e| found (the realised eta's peak not held long enough to make that error): {parts}. A first factor "
+            "near 1 means the tube is Omega_eta's peak over Kp: it tightens only with Omega_eta's peak, or with an "
+            "Omega_eta shaped in time like the samples' envelope (<code>python -m studies.tube_budget --run DIR</code> "
+            "splits the tube into its inputs' parts; docs/estimator.md, the a-priori tube).</p>")
 
 
 def _premises_held_text(th):
@@ -77,7 +78,8 @@ def _premises_held_text(th):
     if not th:
         return ""
     parts = "; ".join(f"{k} " + " / ".join(f"{th[k][j]:.3g}" for j in JOINTS)
-                      for k in ("apriori_ratio", "eta_halfwidth_ratio", "eta_halfwidth_ratio_sets", "edot_halfwidth_ratio")
+                      for k in ("apriori_ratio", "eta_halfwidth_ratio", "eta_halfwidth_ratio_sets",
+                                "edot_halfwidth_ratio")
                       if all(th.get(k, {}).get(j) is not None for j in JOINTS))
     return ("<p>Some searched realisations broke a premise, and the bounds are not claimed for them; over the "
             f"random samples and the searched ones that kept every premise (boom / stick / bucket): {parts}.</p>")
@@ -123,7 +125,8 @@ def apriori_section(s, st):
               "control steps only.</p>"
             + f"<p>Tightness ({t.get('sources', 'random')} samples): each bound over the worst found; a large ratio "
               "is a defect, whatever the verdict."
-            + (" In brackets: random and the first round's searches from random samples only (no constructed noise)." if t0 else "")
+            + (" In brackets: random and the first round's searches from random samples only (no constructed noise)."
+               if t0 else "")
             + "</p>"
             + table(trows, ["ratio", *JOINTS, "target"])
             + _premises_held_text(s.get("tightness_premises_held"))
@@ -135,13 +138,16 @@ def apriori_section(s, st):
             + _factors_text(t)
             + ("<p>The sets also take each period's 1 ms angle samples: every prediction is cut by the interval of "
                "e_dot that they and the commanded accelerations give (A61"
-               + (", and by one slab in (e, e_dot) per chosen sample, A62" if s.get("config", {}).get("sample_slabs") else "")
+               + (", and by one slab in (e, e_dot) per chosen sample, A62"
+                  if s.get("config", {}).get("sample_slabs") else "")
                + ("; and the period's Omega_eta takes its soil part at the depths the samples allow, A63"
                   if "A63" in str(s.get("checked", "")) else "")  # runs since session 19
                + (", and its payload part at the payload the controller's model used, A70"
                   if "A70" in str(s.get("checked", "")) else "")  # runs since session 30
-               + "; docs/estimator.md, the period's angle samples).</p>" if s.get("config", {}).get("rate_strip") else "")
-            + f"<p>Realised cost over its guaranteed bound: median {c.get('median_realised_over_bound', float('nan')):.2g}, "
+               + "; docs/estimator.md, the period's angle samples).</p>"
+               if s.get("config", {}).get("rate_strip") else "")
+            + "<p>Realised cost over its guaranteed bound: median "
+              f"{c.get('median_realised_over_bound', float('nan')):.2g}, "
               f"max {c['max_realised_over_bound']:.2g} (target: median at least 0.1)."
             + (f" An oracle's floor: realised cost over the least bound a set of this form could give if its "
                f"Omega_eta knew each sample's own eta (an interval holding 0 and eta at every instant): median "
@@ -321,7 +327,8 @@ def paper_metrics_section(s, table):
     def cell(v, lim):
         return f'{v:.3g}' + ("" if v <= lim else "*")
 
-    rows = [["paper (Gurko et al. 2015)", *(f"< {p[j]:g}" for j in JOINTS), "Fig. 6, the true state, every instant shown"]]
+    rows = [["paper (Gurko et al. 2015)", *(f"< {p[j]:g}" for j in JOINTS),
+             "Fig. 6, the true state, every instant shown"]]
     for name, m in pm["joint_error_deg"].items():
         rows.append([name.replace("_", " "), *(f'{cell(m[j]["max"], p[j])} (p99 {m[j]["p99"]:.3g})' for j in JOINTS),
                      m["meaning"]])

@@ -17,8 +17,8 @@ import json
 import sys
 import time
 
-from studies._cli import (JOINTS, Parser, add_out_options, enable_compile_cache, mark_latest, output_dir, positive_int, run_cli,
-                          setup_host_devices)
+from studies._cli import (JOINTS, Parser, add_out_options, enable_compile_cache, mark_latest, output_dir, positive_int,
+                          run_cli, setup_host_devices)
 
 setup_host_devices()
 
@@ -134,7 +134,8 @@ def fig6_8(out, title):
     axs[3].set_ylabel("digging error [cm]"), axs[3].set_xlabel("time t [s]")
     axs[0].legend(fontsize=7, loc="upper left")
     n_fail = int((~ok).sum())
-    axs[0].set_title(f"Figs. 6 and 8: {title} (every finite sample" + (f"; {n_fail} failed, not drawn)" if n_fail else ")"),
+    axs[0].set_title(f"Figs. 6 and 8: {title} (every finite sample"
+                     + (f"; {n_fail} failed, not drawn)" if n_fail else ")"),
                      color="r" if n_fail else "k")
     return fig_to_img(fig)
 
@@ -208,19 +209,21 @@ def main(argv=None):
         results["readings: " + name] = named[-1][1]
         print(f"[reproduce_paper] readings: {name}", file=sys.stderr, flush=True)
     (args.out / "results.json").write_text(json.dumps(
-        {k: {kk: (vv.tolist() if isinstance(vv, np.ndarray) else vv) for kk, vv in v.items()} for k, v in results.items()},
+        {k: {kk: (vv.tolist() if isinstance(vv, np.ndarray) else vv) for kk, vv in v.items()}
+         for k, v in results.items()},
         indent=1))
     sections = [
         ("Side by side", f"<p>Maximum over {args.samples} sampled digs (soil varying along the cut inside the "
                          "paper's ranges, uniform 0.5 deg noise). Violations are counted over all steps and joints. "
-                         "The two-rate rows use exjax.config.TWO_RATE: Kp = 900, Kv = 60 at 1 ms (docs/assumptions.md A13).</p>"
+                         "The two-rate rows use exjax.config.TWO_RATE: Kp = 900, Kv = 60 at 1 ms "
+                         "(docs/assumptions.md A13).</p>"
                          + table(rows, HEADER)),
         ("Which assumption moves the numbers", "<p>Two-rate paper controller, one assumption changed per row.</p>"
          + table(srows, HEADER)),
-        ("The paper's figures, read each way", "<p>The same samples through the analyser (montecarlo.BatchRunner), each "
-         "reading of docs/assumptions.md A50: joint errors at the control steps, at 1 ms, at 1 ms while the plan's "
-         "teeth are in the soil; the digging error as the same-time tip error and as the contour error (normal to "
-         "the planned path), in % of the 34 cm cut. Paper: 0.1 / 0.2 / 1 deg, 1.2 cm = 3.5 %. The limited rows "
+        ("The paper's figures, read each way", "<p>The same samples through the analyser (montecarlo.BatchRunner), "
+         "each reading of docs/assumptions.md A50: joint errors at the control steps, at 1 ms, at 1 ms while the "
+         "plan's teeth are in the soil; the digging error as the same-time tip error and as the contour error (normal "
+         "to the planned path), in % of the 34 cm cut. Paper: 0.1 / 0.2 / 1 deg, 1.2 cm = 3.5 %. The limited rows "
          "enforce the A49 torque limits; 'samples over a torque limit' counts commands past them (boom / stick / "
          "bucket); paper target starts at zero error (the paper's Fig. 6), the others in the initial set; "
          "python -m studies.paper_gap changes one mechanism at a time.</p>"

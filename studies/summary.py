@@ -87,21 +87,23 @@ def checked_premises(cfg, model, has_tube):
            + ("the period's Omega_eta from the |a| it commanded, A60)" if cfg.eta_method == "structured"
               and cfg.controller != "pd" else "the stated Omega_eta)")]
     if cfg.eta_method in ("envelope", "derived", "structured") and cfg.controller != "pd":
-        out.append(f"cut depth of the true and the estimated state within the envelope's (the plan's +- {cfg.eta_window} periods + "
-                   f"{100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)" + (", the true one within its angle sample's bound "
-                   "(A63, every 1 ms substep)" if cfg.rate_strip else ""))
+        out.append("cut depth of the true and the estimated state within the envelope's (the plan's "
+                   f"+- {cfg.eta_window} periods + {100 * cfg.eta_depth_margin:g} cm, every 1 ms substep)" + (", the "
+                   "true one within its angle sample's bound (A63, every 1 ms substep)" if cfg.rate_strip else ""))
         if cfg.soil_contact == "elastic":
             out.append("the elastic contact's cutting force within k_c b h, |shear| <= 1 (every 1 ms substep)")
     if cfg.eta_method in ("derived", "structured") and cfg.controller != "pd":
         acc = ", ".join(f"{v:g}" for v in cfg.accel_bound)
         cap = dist.bucket_cap(cfg)
-        pe = f"{min(cfg.payload_error, cap):g} kg" + (" (rho_max x the bucket's volume)" if cap < cfg.payload_error else "")
+        pe = (f"{min(cfg.payload_error, cap):g} kg"
+              + (" (rho_max x the bucket's volume)" if cap < cfg.payload_error else ""))
         pe += (f" and <= rho_max b {cfg.payload_speed_bound:g} m/s x the envelope depth's integral so far"
                if cfg.payload_speed_bound else "")
         if cfg.payload_error_affine:
             pe += " and <= {:g} x the true payload + {:g} kg (A68)".format(*cfg.payload_error_affine)
-        m_txt = ("M' (the period's, from the |a| it commanded, A60" + (", the depths its samples allow, A63" if
-                 cfg.rate_strip else "") + ", and the payload its model took, A70)") if cfg.eta_method == "structured" else "M"
+        m_txt = (("M' (the period's, from the |a| it commanded, A60" + (", the depths its samples allow, A63" if
+                  cfg.rate_strip else "") + ", and the payload its model took, A70)")
+                 if cfg.eta_method == "structured" else "M")
         out.append(f"|a - qdd| <= {m_txt} (every integrator stage of every 1 ms substep), payload error <= {pe}, "
                    f"|a| <= ({acc}) rad/s^2 (every 1 ms substep, at its start; a is held over it)")
         out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step; "
@@ -133,12 +135,14 @@ def describe_broken(x):
                  samples_payload_error_above_stated="payload error above the stated bound",
                  samples_accel_above_stated="|a| above the stated bound",
                  samples_mismatch_premise_failed="|a - qdd| above its bound",
-                 samples_deeper_than_envelope="cut deeper than the envelope assumed (since session 19 also: than A63's sample bound)",
+                 samples_deeper_than_envelope="cut deeper than the envelope assumed (since session 19 also: than A63's "
+                                              "sample bound)",
                  samples_contact_above_failure="the elastic contact's cutting force above k_c b h",
                  samples_payload_above_cap="payload above the |D^-1| grid's cap",
                  samples_delta_a_above_bound="|delta_a| above the a-priori tube's bound",
                  samples_observer_error_above_stated="inner observer's error above the stated bound",
-                 samples_torque_excess_above_stated="torque command past limit + stated excess (saturation Omega_eta does not cover)")
+                 samples_torque_excess_above_stated="torque command past limit + stated excess (saturation Omega_eta "
+                                                    "does not cover)")
     return ", ".join(f"{names[k]}: {v}" for k, v in x.items() if k in names and v)
 
 
@@ -151,8 +155,8 @@ def intersample_counts(a, sel=None):
     over = a["peak_e_sub"][sel] > a["track_bound"][sel]
     return dict(samples_1ms_peak_above_own_set_bound={j: int(over[:, i].sum()) for i, j in enumerate(JOINTS)},
                 samples=int(sel.sum()),
-                largest_1ms_peak_over_own_set_bound={j: float(np.max(a["peak_e_sub"][sel, i] / a["track_bound"][sel, i]))
-                                                     for i, j in enumerate(JOINTS)})
+                largest_1ms_peak_over_own_set_bound={
+                    j: float(np.max(a["peak_e_sub"][sel, i] / a["track_bound"][sel, i])) for i, j in enumerate(JOINTS)})
 
 
 def _has_tube(model):
@@ -162,7 +166,8 @@ def _has_tube(model):
 
 
 def edot_ratio(halfwidth_max, edot_max):
-    """{joint: edot_halfwidth_ratio} from the per-step maxima (n_steps, 3) (``tightness``); step 0 is the initial set."""
+    """{joint: edot_halfwidth_ratio} from the per-step maxima (n_steps, 3) (``tightness``); step 0 is the
+    initial set."""
     with np.errstate(divide="ignore", invalid="ignore"):
         return {j: float(np.nanmedian((halfwidth_max / edot_max)[1:, i])) for i, j in enumerate(JOINTS)}
 
@@ -200,7 +205,8 @@ def tightness(arrays, model, sources="random", stepmax=None):
         out["apriori_ratio"][j] = float(tube[:, i].max() / worst_e[i]) if has_tube else None
     if has_tube:  # the a-priori ratio's three exact factors (studies.tube_budget)
         out["apriori_ratio_factors"] = {j: apriori_factors(float(tube[:, i].max()), float(hw[:, i].max()), float(
-            model.ctrl.gains.kp[i]), out["apriori_ratio"][j], out["eta_halfwidth_ratio_peak"][j]) for i, j in enumerate(JOINTS)}
+            model.ctrl.gains.kp[i]), out["apriori_ratio"][j], out["eta_halfwidth_ratio_peak"][j])
+            for i, j in enumerate(JOINTS)}
     out["edot_halfwidth_ratio"] = edot_ratio(cat["step_edot_halfwidth"].max(axis=0), cat["step_edot"].max(axis=0))
     if sets_step is not None:  # the estimator's Omega_eta per period (A60): the largest of any sample at the step
         out["eta_halfwidth_ratio_sets"] = {j: float(np.nanmedian(sets_step[:, i])) for i, j in enumerate(JOINTS)}
@@ -246,8 +252,8 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
         verdict = ("guarantee held: no containment, cost, eta-bound" + (" or a-priori-tube" if has_tube else "")
                    + " violation; checked and inside their ranges: " + "; ".join(checked))
     else:
-        verdict = (f"guarantee NOT held: {found}, {failed} failed samples"
-                   + (f"; assumptions broken in {n_broken} samples ({describe_broken(assumptions)})" if n_broken else ""))
+        verdict = (f"guarantee NOT held: {found}, {failed} failed samples" + (f"; assumptions broken in {n_broken} "
+                   f"samples ({describe_broken(assumptions)})" if n_broken else ""))
     tube_facts = None
     if has_tube:
         r = a["max_tube_ratio"][sel]  # (N, 2, 3)
@@ -259,11 +265,11 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
                           delta_a_clipped_at_bound=True,  # A51: the controller holds it there
                           meaning="a-priori bounds on |e| and |e_dot| at every 1 ms instant, from the initial set, "
                                   "the mismatch bound M and the noise bound (exjax.tube); a ratio above 1 is a "
-                                  "sample outside its tube; in the first period the tube is the initial set, which the sampler fills. "
-                                  "Conditional on every stated premise (checked per sample, 'assumptions'): stated premises "
-                                  "can be broken by inputs inside the ranges (on the two-rate default, searches broke the "
-                                  "observer-error and |a| ones, docs/assumptions.md A69), so it is not a bound over every "
-                                  "admissible input")
+                                  "sample outside its tube; in the first period the tube is the initial set, which the "
+                                  "sampler fills. Conditional on every stated premise (checked per sample, "
+                                  "'assumptions'): stated premises can be broken by inputs inside the ranges (on the "
+                                  "two-rate default, searches broke the observer-error and |a| ones, "
+                                  "docs/assumptions.md A69), so it is not a bound over every admissible input")
     return dict(
         samples=n, seed=args.seed, controller=cfg.controller, structure=cfg.structure, dtype=args.dtype,
         verdict=verdict, guarantee_held=bool(held), violations_found=bool(sets_on and not clean),
@@ -282,14 +288,15 @@ def summarise(a, cfg, args, model, timing, stepmax=None):
                   violations=cost_v, checks=checks if sets_on else 0,
                   violations_while_assumptions_held=int(a["cost_violations_premise"].sum()) if sets_on else 0),
         containment=dict(checks=checks if sets_on else 0, violations=cont_v,
-                         violations_while_assumptions_held=int(a["containment_violations_premise"].sum()) if sets_on else 0,
+                         violations_while_assumptions_held=(
+                             int(a["containment_violations_premise"].sum()) if sets_on else 0),
                          steps_with_assumptions_held=int(a["premise_steps"].sum()) * 3 if sets_on else 0),
         eta_bound=dict(checks=checks if sets_on else 0, violations=eta_v, method=cfg.eta_method,
                        mismatch_violations=int(a["mismatch_violations"].sum()) if sets_on else 0,
                        max_payload_error_kg=float(a["max_payload_err"][sel].max()),
                        max_cut_depth_m=float(a["max_depth"][sel].max()),
-                       envelope_depth_m=float(np.max(model.bounds.depth_bound)) if np.isfinite(np.max(model.bounds.depth_bound))
-                       else None,
+                       envelope_depth_m=float(np.max(model.bounds.depth_bound))
+                       if np.isfinite(np.max(model.bounds.depth_bound)) else None,
                        peak_commanded_accel=[float(v) for v in a["peak_accel"][sel].max(axis=0)]),
         empty_sets=int(a["empty_sets"].sum()),
         failed_samples=failed,
@@ -311,7 +318,8 @@ def objective_na(k, s):
         return "n/a (no a-priori tube)"
     if k == "observer" and cfg["structure"] != "two_rate":
         return "n/a (no inner observer)"
-    if (k in ("premise", "payload") or k.startswith("premise_")) and (cfg["eta_method"] not in ("derived", "structured") or cfg["controller"] == "pd"):
+    if ((k in ("premise", "payload") or k.startswith("premise_"))
+            and (cfg["eta_method"] not in ("derived", "structured") or cfg["controller"] == "pd")):
         return f"n/a (the {cfg['eta_method']} Omega_eta states no such premises)"
     if k in ("containment", "eta", "cost", "eta_profile") and cfg["controller"] == "pd":
         return "n/a (pd: no sets)"

@@ -50,7 +50,8 @@ def factors(rows: dict, tightness: dict) -> dict:
     from exjax.tube import apriori_factors
 
     return {j: dict(**apriori_factors(r["tube_e"], r["eta_halfwidth_max"], r["kp"], tightness["apriori_ratio"][j],
-                                      tightness["eta_halfwidth_ratio_peak"][j]), apriori_ratio=tightness["apriori_ratio"][j])
+                                      tightness["eta_halfwidth_ratio_peak"][j]),
+                    apriori_ratio=tightness["apriori_ratio"][j])
             for j, r in rows.items()}
 
 
@@ -65,9 +66,11 @@ def table(rows: dict, fac: dict | None) -> str:
         lines.append(f"  {title}: total " + " / ".join(f"{rows[j][kind + '_total'] * deg:.3g}" for j in JOINTS))
         for part in rows[JOINTS[0]][kind]:
             lines.append(f"    {part}: " + " / ".join(f"{rows[j][kind][part] * deg:.3g}" for j in JOINTS))
-    lines.append("  Omega_eta half-width there [rad/s^2]: " + " / ".join(f"{rows[j]['eta_halfwidth']:.4g}" for j in JOINTS)
+    lines.append("  Omega_eta half-width there [rad/s^2]: "
+                 + " / ".join(f"{rows[j]['eta_halfwidth']:.4g}" for j in JOINTS)
                  + ";  M there: " + " / ".join(f"{rows[j]['m_bound']:.4g}" for j in JOINTS))
-    lines.append("  l1 gain x Kp, eta -> e (design model): " + " / ".join(f"{rows[j]['gain_eta_to_e_x_kp']:.4f}" for j in JOINTS)
+    lines.append("  l1 gain x Kp, eta -> e (design model): "
+                 + " / ".join(f"{rows[j]['gain_eta_to_e_x_kp']:.4f}" for j in JOINTS)
                  + ";  m -> e (recursion): " + " / ".join(f"{rows[j]['gain_m_to_e_x_kp']:.3f}" for j in JOINTS))
     if fac:
         lines.append("a-priori ratio = tube step x Omega_eta's peak ratio x realised |eta| over Kp |e|:")
@@ -81,9 +84,11 @@ def table(rows: dict, fac: dict | None) -> str:
 def main(argv=None):
     ap = Parser(prog="python -m studies.tube_budget", description=__doc__.splitlines()[0])
     src = ap.add_mutually_exclusive_group()
-    src.add_argument("--config", type=pathlib.Path, default=None, help="a TOML configuration (default: the two-rate default)")
-    src.add_argument("--run", type=pathlib.Path, default=None, help="a studies.worst_case output folder: its configuration, "
-                     "and its a-priori ratio split into factors")
+    src.add_argument("--config", type=pathlib.Path, default=None,
+                     help="a TOML configuration (default: the two-rate default)")
+    src.add_argument("--run", type=pathlib.Path, default=None,
+                     help="a studies.worst_case output folder: its configuration, "
+                          "and its a-priori ratio split into factors")
     ap.add_argument("--out", type=pathlib.Path, default=None, help="write the budget as JSON here")
     args = ap.parse_args(argv)
     check_writable(args.out)
@@ -130,12 +135,14 @@ def main(argv=None):
         saved = [summary["tracking_bound_apriori_deg"][j] for j in JOINTS]
         built = [math.degrees(rows[j]["tube_e"]) for j in JOINTS]
         if any(abs(a - b) > 1e-6 * abs(a) for a, b in zip(saved, built)):
-            raise CliError(f"{args.run}: this code's a-priori tube ({' / '.join(f'{b:.4g}' for b in built)} deg) is not "
+            raise CliError(f"{args.run}: this code's a-priori tube "
+                           f"({' / '.join(f'{b:.4g}' for b in built)} deg) is not "
                            f"the run's ({' / '.join(f'{a:.4g}' for a in saved)}): the run was made with other code")
         fac = factors(rows, summary["tightness"])
     print(table(rows, fac))
     if args.out is not None:
-        args.out.write_text(json.dumps(dict(config=dataclasses.asdict(cfg), run=None if args.run is None else str(args.run),
+        args.out.write_text(json.dumps(dict(config=dataclasses.asdict(cfg),
+                                            run=None if args.run is None else str(args.run),
                                             units="rad, rad/s^2", peaks=rows, factors=fac), indent=1, default=str))
     return 0
 

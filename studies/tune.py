@@ -73,7 +73,8 @@ def validate(model, cfg, gains, n, seed, chunk=500, adversarial=0, budget=1000.0
                                   + (red["max_tube_ratio"].max(axis=(-2, -1)) > 1 + 1e-9).sum()),
                    failed=int((~red["finite"].astype(bool)).sum()), premises_broken=int(broken.sum()),
                    samples_with_a_bound_broken=int(bad.sum()))
-    return dict(samples=n, adversarial=adv, peak_1ms_deg=np.rad2deg(a["peak_e_sub"][sel].max(0)).tolist(), failed=int((~ok).sum()), max_deg=e.max(0).tolist(), p99_deg=np.percentile(e, 99, 0).tolist(),
+    return dict(samples=n, adversarial=adv, peak_1ms_deg=np.rad2deg(a["peak_e_sub"][sel].max(0)).tolist(),
+                failed=int((~ok).sum()), max_deg=e.max(0).tolist(), p99_deg=np.percentile(e, 99, 0).tolist(),
                 dig_max_cm=float(100 * a["max_tip_err"][sel].max()),
                 peak_torque_kNm=(a["peak_tau"][sel].max(0) / 1e3).tolist(),
                 peak_torque_commanded_kNm=(a["peak_tau_cmd"][sel].max(0) / 1e3).tolist(),
@@ -167,8 +168,8 @@ def main(argv=None):
     from exjax import provenance
 
     summary = dict(provenance=provenance.collect("studies.tune", argv, args.config, args.seed),
-                   config=dataclasses.asdict(cfg), train_samples=args.train_samples, iters=args.iters, optimizer=opt_name, seed=args.seed,
-                   validation_seed=val_seed, train_s=train_s, validation=rows,
+                   config=dataclasses.asdict(cfg), train_samples=args.train_samples, iters=args.iters,
+                   optimizer=opt_name, seed=args.seed, validation_seed=val_seed, train_s=train_s, validation=rows,
                    epsilon_beta_1e3=scenario_epsilon(args.val_samples, 1e-3),
                    start=tu.gains_to_json(model.ctrl.gains), tuned=tu.gains_to_json(tuned))
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -189,21 +190,22 @@ def write_report(out, summary, history):
     axs[1].semilogy([h["grad_norm"] for h in history]), axs[1].set_title("gradient norm")
     axs[1].set_xlabel("iteration"), axs[1].set_ylabel("|gradient| [-]")
     fig.tight_layout()
-    g_rows = [[k, ", ".join(f"{v:.4g}" for v in summary["start"][k]), ", ".join(f"{v:.4g}" for v in summary["tuned"][k])]
+    g_rows = [[k, ", ".join(f"{v:.4g}" for v in summary["start"][k]),
+               ", ".join(f"{v:.4g}" for v in summary["tuned"][k])]
               for k in summary["start"]]
     v_rows = []
     for name, r in summary["validation"].items():
         v_rows.append([name, *(f"{x:.3g}" for x in r["max_deg"]), *(f"{x:.3g}" for x in r["p99_deg"]),
                        f"{r['dig_max_cm']:.3g}", ", ".join(f"{x:.0f}" for x in r["peak_torque_kNm"]),
                        ", ".join(f"{x:.0f}" for x in r.get("peak_torque_commanded_kNm", [])) or "-",
-                       ", ".join(str(x) for x in r.get("samples_over_limit", [])) or "-", r["containment_violations"], r["cost_violations"], r["eta_violations"],
-                       r.get("mismatch_violations", "-"), r["failed"],
+                       ", ".join(str(x) for x in r.get("samples_over_limit", [])) or "-", r["containment_violations"],
+                       r["cost_violations"], r["eta_violations"], r.get("mismatch_violations", "-"), r["failed"],
                        (f'{r["adversarial"]["peak_1ms_deg"][2]:.3g} ({r["adversarial"]["violations"]} viol.)'
                         if r.get("adversarial") else "-")])
     head = ["gains", "max boom", "max stick", "max bucket", "p99 boom", "p99 stick", "p99 bucket", "dig max [cm]",
             "peak delivered torque [kN m]", "peak commanded torque [kN m] (A49 limits 600, 415, 200)",
-            "samples with the command over a limit", "containment viol.", "cost viol.", "eta viol.", "|a - qdd| > M", "failed",
-            "adversarial: bucket peak at 1 ms [deg]"]
+            "samples with the command over a limit", "containment viol.", "cost viol.", "eta viol.", "|a - qdd| > M",
+            "failed", "adversarial: bucket peak at 1 ms [deg]"]
     sections = [("Training", f"<p>{summary['train_samples']} training samples (seed {summary['seed']}), "
                              f"{summary['iters']} iterations of {summary['optimizer']}, {summary['train_s']:.0f} s.</p>"
                  + fig_to_img(fig)),

@@ -58,8 +58,9 @@ def parse(argv):
     ap.add_argument("--chunk", type=positive_int, default=250,
                     help="samples per compiled batch (250: fastest here of 100-4000, measured; docs/findings.md)")
     ap.add_argument("--dtype", choices=("float64", "float32"), default="float64",
-                    help="floating-point type of the whole loop (float32: no guarantee; the sets' 1e-12 outward rounding "
-                         "is below its round-off, and a saved realisation that float64 contains loses containment)")
+                    help="floating-point type of the whole loop (float32: no guarantee; the sets' 1e-12 outward "
+                         "rounding is below its round-off, and a saved realisation that float64 contains loses "
+                         "containment)")
     ap.add_argument("--gains", type=pathlib.Path, default=None,
                     help="gains.json written by studies.tune (replaces kp, kv, p11, p12, p22, r)")
     ap.add_argument("--resume", action="store_true",
@@ -124,7 +125,8 @@ def resolve_config(args):
 def config_hash(cfg, args):
     from exjax.config import comparable
 
-    blob = json.dumps([comparable(dataclasses.asdict(cfg)), args.seed, args.dtype, args.chunk], sort_keys=True, default=str)
+    blob = json.dumps([comparable(dataclasses.asdict(cfg)), args.seed, args.dtype, args.chunk], sort_keys=True,
+                      default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -161,8 +163,10 @@ def main(argv=None):
     from exjax import simulate as sim
 
     cfg = resolve_config(args)
-    if args.adversarial and cfg.controller == "pd" and {"containment", "cost", "eta_profile"} & set(args.adversarial_objective):
-        raise CliError("the pd controller has no information sets: no containment, cost or eta_profile objective to search")
+    if args.adversarial and cfg.controller == "pd" and (
+            {"containment", "cost", "eta_profile"} & set(args.adversarial_objective)):
+        raise CliError("the pd controller has no information sets: no containment, cost or eta_profile objective "
+                       "to search")
     if args.adversarial and "worst_noise" in args.adversarial_objective and (
             cfg.structure != "two_rate" or cfg.controller == "pd"):
         raise CliError("worst_noise aims the noise at the two-rate inner observer: it needs structure = two_rate "
@@ -364,7 +368,8 @@ def main(argv=None):
     bounds.update({f"stepmax_{k}": v for k, v in stepmax.items()})
     np.savez(out_dir / "bounds.npz", **bounds)
     np.savez(out_dir / "worst.npz", worst_index=worst, eta_lo=np.asarray(model.bounds.eta_lo),
-             eta_hi=np.asarray(model.bounds.eta_hi), normals=np.asarray(model.est.normals), vertex_maps=np.asarray(model.est.vertex_maps), **trace)
+             eta_hi=np.asarray(model.bounds.eta_hi), normals=np.asarray(model.est.normals),
+             vertex_maps=np.asarray(model.est.vertex_maps), **trace)
     summary["timing"]["analysis_s"] = time.perf_counter() - t_start  # start to summary, what the report shows
     if not summary.get("integration_check", {}).get("converged", True):  # after the adversarial verdict
         summary["verdict"] += "; " + summary["integration_check"]["remark"]

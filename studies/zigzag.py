@@ -46,7 +46,8 @@ VARIANTS = dict(
     soil_ff_plan="the estimate's direction from the plan's tip velocity (soil_ff = plan)",
     inner_2ms="the inner loop at 2 ms (n_sub = 50; the plant still at 1 ms)",
 )
-DEFAULT_INDICES = (7506, 4413, 7837)  # the default run's three worst bucket samples at 1 ms (seed 0, N = 10^4, session 15)
+# the default run's three worst bucket samples at 1 ms (seed 0, N = 10^4, session 15)
+DEFAULT_INDICES = (7506, 4413, 7837)
 CUT_M = 0.01  # "in the soil": the true tip deeper than 1 cm at the control step
 MAX_FLIPS = 3  # at most this many sign changes of the bucket error in the cut: no zigzag
 
@@ -70,7 +71,8 @@ def _no_soil_ff(m):
 def variant_setup(name, cfg):
     """(config, model transform, sample transform) of one variant."""
     changes = dict(no_delta_a=dict(controller="ctc"), comp_fade=dict(comp_speed_eps=0.3),
-                   plant_fade=dict(soil_contact="fade", speed_eps=0.3, contact_length_spread=1.0), soil_ff_plan=dict(soil_ff="plan"),
+                   plant_fade=dict(soil_contact="fade", speed_eps=0.3, contact_length_spread=1.0),
+                   soil_ff_plan=dict(soil_ff="plan"),
                    inner_2ms=dict(n_sub=cfg.n_sub // 2, plant_steps=2 * cfg.plant_steps)).get(name, {})
     cfg_v = dataclasses.replace(cfg, **changes).validate()
     model_fn = dict(no_soil_ff=_no_soil_ff).get(name, _same)

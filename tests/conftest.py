@@ -2,13 +2,14 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from studies._cli import enable_compile_cache  # noqa: E402
+from studies._cli import enable_compile_cache, run_cli  # noqa: E402
 
 # the studies' persistent XLA cache (EXJAX_CACHE): a program one test file, worker or the quick
 # selection compiled (a model build's jitted bounds, a batch) is read back, not compiled again
 enable_compile_cache()
 
 import dataclasses  # noqa: E402
+import pathlib  # noqa: E402
 
 import jax.numpy as jnp  # noqa: E402
 import pytest  # noqa: E402
@@ -74,3 +75,15 @@ def _free_compiled_programs():
 
     jax.clear_caches()
     gc.collect()
+
+
+LITERAL = pathlib.Path(__file__).parents[1] / "configs" / "literal.toml"
+
+
+def run_worst_case(args):
+    """studies.worst_case's main on args, as its command line runs it; without the integration
+    check (a compile of its own) unless args ask for it (the ``four`` fixture does)."""
+    from studies import worst_case
+
+    args = [str(a) for a in args]
+    return run_cli(worst_case.main, args if "--integration-check" in args else args + ["--integration-check", "0"])

@@ -387,7 +387,8 @@ def test_falsify_verdict_tells_a_broken_premise_from_an_exceeded_bound():
     assert v.headline.startswith("Guarantee NOT CLAIMED") and "premise_depth by gradient in 2 of 2" in v.headline
     assert v.status == "unclaimed" and any("eta ratio 0.34" in d and "tube ratio" in d for d in v.details)
     v = falsify_verdict({"results": [entry("premise_depth", 1), entry("containment", 1)]})
-    assert v.headline.startswith("Guarantee FALSIFIED: containment") and "a premise broke too: premise_depth" in v.headline
+    assert v.headline.startswith("Guarantee FALSIFIED: containment")
+    assert "a premise broke too: premise_depth" in v.headline
     assert v.status == "violated"
     just_past = dict(entry("premise_accel", 1), best=1.00028)  # a break just past 1 must not read as 1
     assert any("(1.00028)" in d for d in falsify_verdict({"results": [just_past]}).details)

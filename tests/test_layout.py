@@ -1,9 +1,9 @@
-"""The library's layout, as issue 12 states it: no module over 400 lines, every line of the
-library within 120 characters (so the first rule is not met by packing), ``rollout`` a short
-function that wires the stages, ``config`` a leaf, and no string comparison in the code that
-runs under jit. Source checks only: no JAX program is compiled here. Each fails on the code
-that a change could bring back (a module grown past 400 lines, a stage inlined in rollout, a
-string tested in a stage)."""
+"""The layout, as issue 12 states it: no module over 400 lines and every line within 120
+characters (so the first rule is not met by packing), in the library, the studies, the
+benchmarks and the tests alike; ``rollout`` a short function that wires the stages, ``config``
+a leaf, and no string comparison in the code that runs under jit. Source checks only: no JAX
+program is compiled here. Each fails on the code that a change could bring back (a module grown
+past 400 lines, a stage inlined in rollout, a string tested in a stage)."""
 import ast
 import inspect
 import pathlib
@@ -12,18 +12,21 @@ import exjax
 from exjax import loop
 
 LIB = pathlib.Path(exjax.__file__).parent
+ROOT = LIB.parent
 TRACED = ("plant", "estimator", "observer", "control", "monitor", "loop", "sets", "dynamics", "soil", "kinematics",
           "eta_period", "records", "rfunctions")  # modules whose functions run under jit
 
 
 def _modules():
-    return sorted(LIB.glob("*.py"))
+    return sorted(p for d in ("exjax", "studies", "benchmarks", "tests") for p in (ROOT / d).glob("*.py"))
 
 
 def test_no_module_over_400_lines_nor_any_line_over_120_characters():
-    long = {p.name: n for p in _modules() if (n := len(p.read_text().splitlines())) > 400}
+    mods = _modules()
+    assert len({p.parent.name for p in mods}) == 4, "the layout check lost a folder"
+    long = {str(p.relative_to(ROOT)): n for p in mods if (n := len(p.read_text().splitlines())) > 400}
     assert not long, f"modules over 400 lines: {long}"
-    wide = [f"{p.name}:{i}" for p in _modules() for i, line in enumerate(p.read_text().splitlines(), 1)
+    wide = [f"{p.relative_to(ROOT)}:{i}" for p in mods for i, line in enumerate(p.read_text().splitlines(), 1)
             if len(line) > 120]
     assert not wide, f"lines over 120 characters: {wide}"
 

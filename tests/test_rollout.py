@@ -83,7 +83,8 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     # derived (l1) bound at every step: eta = m + Kp eps0 + Kv eps1
     assert out["mismatch_in"].all()
     base = np.maximum(-np.asarray(model.bounds.eta_lo_base), np.asarray(model.bounds.eta_hi_base))
-    obs_pad = (np.asarray(model.bounds.eta_hi) - np.asarray(model.bounds.eta_hi_base)) - (np.asarray(model.bounds.mismatch_bound) - base)
+    b = model.bounds
+    obs_pad = (np.asarray(b.eta_hi) - np.asarray(b.eta_hi_base)) - (np.asarray(b.mismatch_bound) - base)
     assert np.all(out["observer_peak"] <= obs_pad) and np.all(obs_pad > 0)
     assert out["observer_peak"].max() > 0.1 * obs_pad.min()  # a bound of the right order, not vacuous
     # the cost's floor (monitor.cost_floor): positive, and never above our bound while eta is
@@ -120,7 +121,8 @@ def test_two_rate_sound_and_too_small_bound_caught(two_rate, batched_rollout):
     assert flat["payload_err_ratio"].max() > 1.9 and (flat["premise_ratios"][..., 2] > 1).any()
     sloped = as_np(batched_rollout(aff(0.05, d), batch, spec))["payload_err_ratio"]
     assert np.all(sloped >= alone["payload_err_ratio"] * (1 - 1e-12))
-    assert np.all(sloped <= flat["payload_err_ratio"] * (1 + 1e-12)) and (sloped < flat["payload_err_ratio"] * 0.99).any()
+    assert np.all(sloped <= flat["payload_err_ratio"] * (1 + 1e-12))
+    assert (sloped < flat["payload_err_ratio"] * 0.99).any()
     # the guarantee check must catch a deliberately too-small Omega_eta (both the a-priori one
     # and the period's from the commanded |a|, A60, which the estimator uses where it is
     # tighter: everywhere here), and the monitor a too-small payload-error premise
@@ -223,7 +225,8 @@ def test_plant_step_convergence():
     for n_sub in (10, 100):
         c = Config(mode="bucket", n_sub=n_sub, controller="pd", noise_deg=1e-9)
         m = sim.build_model(c)
-        outs.append(as_np(jax.jit(sim.rollout, static_argnums=2)(m, sim.nominal_sample(m, sim.spec_of(c)), sim.spec_of(c))))
+        sp = sim.spec_of(c)
+        outs.append(as_np(jax.jit(sim.rollout, static_argnums=2)(m, sim.nominal_sample(m, sp), sp)))
     diff = np.abs(outs[0]["q"][:15] - outs[1]["q"][:15]).max()
     assert np.isfinite(diff) and np.rad2deg(diff) < 0.01, np.rad2deg(diff)
 
@@ -294,7 +297,8 @@ def test_torque_saturation_enforced_and_reported_as_a_broken_premise(two_rate, b
     red = {k: np.asarray(v) for k, v in mc.reduce_rollout(out).items()} | dict(mass_scale=np.asarray(batch.mass_scale))
     n_sat = int(np.any(red["torque_excess_periods"] > 0, axis=-1).sum())
     assert n_sat == int(sat.any(axis=(1, 2)).sum()) > 0
-    assert broken_assumptions(red, dataclasses.replace(cfg, torque_limit=tuple(lim)))["samples_torque_excess_above_stated"] == n_sat
+    limited = dataclasses.replace(cfg, torque_limit=tuple(lim))
+    assert broken_assumptions(red, limited)["samples_torque_excess_above_stated"] == n_sat
     red_free = {k: np.asarray(v) for k, v in mc.reduce_rollout(free).items()} | dict(mass_scale=red["mass_scale"])
     assert broken_assumptions(red_free, cfg)["samples_torque_excess_above_stated"] == 0
     # a stated excess (A49): Omega_eta grows by exactly (1 + margin) |D^-1| E, the same
@@ -338,7 +342,8 @@ def test_paper_metrics_in_the_cut_and_zero_initial_error(two_rate, batched_rollo
     o = as_np(out)
     n, ns = spec.n_steps, spec.n_sub
     mask = cut[: n * ns].reshape(n, ns)
-    np.testing.assert_array_equal(o["e_cut_peak"], np.max(np.where(mask[None, :, :, None], np.abs(o["e_sub"]), 0.0), axis=2))
+    np.testing.assert_array_equal(o["e_cut_peak"],
+                                  np.max(np.where(mask[None, :, :, None], np.abs(o["e_sub"]), 0.0), axis=2))
     np.testing.assert_array_equal(o["tip_cut_peak"], np.max(np.where(mask[None], o["tip_err_sub"], 0.0), axis=2))
     shifted = np.max(np.where(np.roll(mask, 1, axis=1)[None, :, :, None], np.abs(o["e_sub"]), 0.0), axis=2)
     assert np.any(shifted != o["e_cut_peak"])  # the check sees a one-substep shift
