@@ -33,10 +33,12 @@ from studies import worst_case  # noqa: E402
 KEYS = ("eta_halfwidth_ratio_sets", "eta_halfwidth_ratio", "edot_halfwidth_ratio", "apriori_ratio")
 
 
-def run(samples, seed, out, both):
+def run(samples, seed, out, **kw):
+    """studies.worst_case with the constructed noise alone, ``search.worst_noise_from`` given ``kw``
+    (benchmarks.relay_probe runs it too): its tightness, verdict and worst found."""
     orig = search.worst_noise_from
-    if both:
-        search.worst_noise_from = functools.partial(orig, eta_both_signs=True)
+    if kw:
+        search.worst_noise_from = functools.partial(orig, **kw)
     try:
         t0 = time.perf_counter()
         rc = worst_case.main(["--samples", str(samples), "--seed", str(seed), "--adversarial", "1",
@@ -62,8 +64,8 @@ def main():
     a = ap.parse_args()
     res = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, both in (("own_sign", False), ("both_signs", True)):
-            res[name] = run(a.samples, a.seed, pathlib.Path(tmp) / name, both)
+        for name, kw in (("own_sign", {}), ("both_signs", dict(eta_both_signs=True))):
+            res[name] = run(a.samples, a.seed, pathlib.Path(tmp) / name, **kw)
             print(name, json.dumps(res[name]["tightness"]), "realisations", res[name]["realisations"],
                   f"{res[name]['wall_s']:.0f} s", "held" if res[name]["guarantee_held"] else "NOT HELD", flush=True)
     out = dict(command=" ".join(sys.argv), samples=a.samples, seed=a.seed, runs=res)

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from exjax import kinematics as kin
 from exjax import montecarlo as mc
 from exjax import simulate as sim
 from exjax.config import Config
@@ -257,7 +258,8 @@ def adversarial_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
 
 
 def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key, red_random,
-                     stepmax=None, extra=None, top_e: int = 4, batch: int = 32, eta_both_signs: bool = False):
+                     stepmax=None, extra=None, top_e: int = 4, batch: int = 32, eta_both_signs: bool = False,
+                     relay: bool = False):
     """Constructed noise (``exjax.worst_noise``) on the samples worst at each target, their
     soil, initial error and the rest of their noise kept:
     - eta: at every control step k >= 1 and joint j, the sample with the largest |eta_j| in
@@ -270,7 +272,10 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     say the searched ones, where one of those is worse. ``stepmax``: {step_eta, step_edot and
     argmax_ of each: (n_steps, 3)} the random samples' per-step maxima and the samples
     attaining them, where ``red_random`` holds the per-step arrays no longer (a worst-case
-    run keeps only their maxima). Returns (reductions, realisations, facts) as ``adversarial_from``."""
+    run keeps only their maxima). ``relay``: also, at every control step k >= 1 in the cut and joint j,
+    on the sample with the largest |eta_j| in period k, every joint's observer rate error aimed at the
+    substep of that |eta_j| with the signs that turn the estimated tip velocity against the plan's
+    (``worst_noise.relay_signs``). Returns (reductions, realisations, facts) as ``adversarial_from``."""
     from exjax import worst_noise as wn
 
     if not spec.two_rate:
@@ -280,6 +285,8 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
     g = model.ctrl.gains
     taps = wn.responses(cfg.observer_alpha, cfg.observer_beta, np.asarray(g.kp), np.asarray(g.kv), dt,
                         spec.n_steps * ns)
+    if relay:
+        taps["relay"] = wn.rate_taps(cfg.observer_alpha, cfg.observer_beta, dt, spec.n_steps * ns)
 
     def worst_of(red):  # {key: (value, index)} each (n_steps, 3), and the peak |e| (N, 3)
         ok = np.asarray(red["finite"]).astype(bool)
@@ -308,6 +315,10 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
         plan += [(ids[int(best[k, j])], q, k, None) for k in range(1, spec.n_steps) for j in range(3)]
         if q == "eta" and eta_both_signs:  # also against the sign eta had at the target
             plan += [(ids[int(best[k, j])], q, k, "flip") for k in range(1, spec.n_steps) for j in range(3)]
+        if q == "eta" and relay:  # the relay, where the plan is in the cut
+            cut = np.asarray(model.ref.in_cut)
+            plan += [(ids[int(best[k, j])], "relay", k, j) for k in range(1, spec.n_steps)
+                     for j in range(3) if cut[k * ns:(k + 1) * ns].any()]
     # e: one joint at a time and both signs (through the arm's coupling and the soil, a pattern
     # on every joint at once, or the sign e had at the target, added less in trials)
     plan += [(ids[int(i)], "e", None, (j, sg)) for j in range(3) for i in np.argsort(-pe[:, j], kind="stable")[:top_e]
@@ -344,11 +355,14 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
         elif q == "e":  # over the dig: where the base's |e| and what the pattern can add are largest together
             t, sgn = wn.targets(base_q[b][q], None, wn.reach(taps[q], spec.n_steps * ns, model.noise_true))
             sgn = np.full(3, one[1])
+        elif q == "relay":  # every joint at the substep of the aimed joint's largest |eta| in period k
+            t = np.full(3, wn.targets(base_q[b]["eta"], k)[0][one])
+            sgn = wn.relay_signs(kin.tip_jacobian(model.arm_nom, model.ref.q[t[0]]), model.ref.qd[t[0]])
         else:
             t, sgn = wn.targets(base_q[b][q], k)
             sgn = -sgn if one == "flip" else sgn
         noise = wn.construct(base_s[b].noise, taps[q], t, sgn, np.asarray(model.noise_true),
-                             (0, 1, 2) if one in (None, "flip") else (one[0],))
+                             (0, 1, 2) if one in (None, "flip") or q == "relay" else (one[0],))
         realisations.append(dataclasses.replace(base_s[b], noise=noise))
     stack = jax.tree_util.tree_map(lambda *a: np.stack(a), *realisations)
     ev = Evaluator(model, cfg, spec, batch=batch, starts=1)
@@ -361,7 +375,7 @@ def worst_noise_from(model: sim.Model, cfg: Config, spec: sim.LoopSpec, seed_key
                  sims_used=float(len(plan) + len(chunks) * batch), grad_cost_sims=0.0,
                  start_indices=[p[0][1] if p[0][0] == "random" else -1 - p[0][1] for p in plan], steps=1,
                  starts_searched=len(bases), bases_searched=sum(1 for b in bases if b[0] == "extra"),
-                 targets={q: sum(1 for p in plan if p[1] == q) for q in wn.QUANTITIES},
+                 targets={q: sum(1 for p in plan if p[1] == q) for q in wn.QUANTITIES + (("relay",) if relay else ())},
                  gain_per_unit_noise={q: [float(x) for x in np.abs(h).sum(axis=0)] for q, h in taps.items()},
                  window_s={q: float(h.shape[0] * dt) for q, h in taps.items()},
                  wall_s=time.perf_counter() - t0)

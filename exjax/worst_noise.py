@@ -47,6 +47,29 @@ def responses(alpha: float, beta: float, kp, kv, dt: float, length: int, rel_tol
     return out
 
 
+def rate_taps(alpha: float, beta: float, dt: float, length: int, rel_tol: float = 1e-9):
+    """(L, 3) row l: the inner observer's rate error (thd - qd) at substep i from a unit noise at
+    substep i - l, with the plant following its command (m = 0), truncated as ``responses``. The
+    observer's error does not depend on the loop's gains; the relay pattern aims it."""
+    a_obs, _, bn = obs_mod.matrices(alpha, beta, dt)
+    eps, h = np.asarray(bn, float), np.zeros(length)
+    for lag in range(length):
+        h[lag] = eps[1]
+        eps = a_obs @ eps
+    tail = np.cumsum(np.abs(h[::-1]))[::-1]
+    return np.tile(h[: max(int((tail > rel_tol * tail[0]).nonzero()[0].max()) + 1, 1)][:, None], (1, 3))
+
+
+def relay_signs(j_tip, qd):
+    """(3,) the sign per joint of the rate error that turns the estimated tip velocity J (qd + eps1)
+    most against the true one J qd (j_tip: (2, 3) [m/rad], qd: (3,) [rad/s]): eps1_j of sign
+    -sgn((J^T J qd)_j) at its largest. Then the computed torque's soil force, which takes its
+    direction from the estimated tip velocity (soil_ff = estimated), turns against the plant's: the
+    reversal at which the soil part of Omega_eta is attained (docs/estimator.md)."""
+    g = np.asarray(j_tip, float).T @ (np.asarray(j_tip, float) @ np.asarray(qd, float))
+    return np.where(g > 0, -1.0, 1.0)
+
+
 def gain(taps, t_star):
     """(3,) sum_l |h_l| over the lags the dig has before substep t_star (per joint)."""
     t = np.broadcast_to(np.asarray(t_star), (3,))

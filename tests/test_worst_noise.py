@@ -24,12 +24,12 @@ def run_linear(noise):
     rest at 0, written with the loop's observer.predict / correct: per substep the
     observer's part of eta, e and e_dot (at the substep's start). noise (n_steps, n_sub, 3)."""
     q, qd, th, thd, a_prev = (np.zeros(3) for _ in range(5))
-    rec = {k: [] for k in wn.QUANTITIES}
+    rec = {k: [] for k in wn.QUANTITIES + ("rate",)}
     for y_noise in noise.reshape(-1, 3):  # period-major: substep k n_sub + j
         th, thd = obs_mod.correct(*obs_mod.predict(th, thd, a_prev, DT), q + y_noise, ALPHA, BETA, DT)
         a = KP * (0.0 - th) + KV * (0.0 - thd)
         rec["eta"].append(KP * (th - q) + KV * (thd - qd))
-        rec["e"].append(-q), rec["edot"].append(-qd)
+        rec["e"].append(-q), rec["edot"].append(-qd), rec["rate"].append(thd - qd)
         q, qd, a_prev = q + DT * qd + 0.5 * DT**2 * a, qd + DT * a, a
     return {k: np.asarray(v) for k, v in rec.items()}
 
@@ -56,6 +56,28 @@ def test_pattern_attains_the_l1_bound_and_nothing_exceeds_it(taps, quantity):
     # the pattern one substep off target attains less (the index is the loop's)
     y = run_linear(wn.construct(base, taps[quantity], t - 1, s, N))[quantity]
     assert np.all(s * y[t, np.arange(3)] < bound * (1 - 1e-6))
+
+
+def test_relay_pattern_attains_the_rate_bound_and_turns_the_estimated_tip_velocity():
+    """The relay pattern (benchmarks.relay_probe): the rate error's taps attain N sum |h| at the
+    target in the loop's own observer functions, and relay_signs picks, of the 8 sign patterns
+    of a rate error at that extreme, the one that turns J (qd + eps1) most against J qd."""
+    from exjax import kinematics as kin
+    from exjax.params import default_arm
+
+    taps = wn.rate_taps(ALPHA, BETA, DT, N_STEPS * N_SUB)
+    t, s = np.array([1700, 1523, 1999]), np.array([1.0, -1.0, 1.0])
+    y = run_linear(wn.construct(np.zeros((N_STEPS, N_SUB, 3)), taps, t, s, N))["rate"]
+    np.testing.assert_allclose(s * y[t, np.arange(3)], N * wn.gain(taps, t), rtol=1e-7)
+    rng = np.random.default_rng(4)
+    arm, reach = default_arm(), N * np.abs(taps).sum(axis=0)
+    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3)).reshape(3, -1).T  # (8, 3)
+    for _ in range(20):
+        q, qd = np.array([0.5, -1.2, -1.0]) + rng.uniform(-0.4, 0.4, 3), rng.uniform(-0.6, 0.6, 3)
+        jac = np.asarray(kin.tip_jacobian(arm, q))
+        v = jac @ qd
+        along = [v @ (jac @ (qd + reach * sg)) for sg in signs]
+        assert v @ (jac @ (qd + reach * wn.relay_signs(jac, qd))) == pytest.approx(min(along), rel=1e-12)
 
 
 def test_targets_take_the_largest_and_its_sign():
