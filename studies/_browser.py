@@ -1,7 +1,8 @@
 """Headless Chromium (Debian's chromium and chromium-driver) through Selenium: open a
 generated page as a reader would, check it, and take screenshots.
 
-Used by the browser test (tests/test_browser.py) and by ``python -m studies.screenshots``.
+Used by the browser test (tests/test_worst_case.py::test_report_in_a_real_browser) and by
+``python -m studies.screenshots``.
 """
 from __future__ import annotations
 
