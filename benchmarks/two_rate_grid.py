@@ -3,11 +3,13 @@
 device count and the dtype must be fixed before JAX starts.
 
     python -m benchmarks.two_rate_grid [--samples 1000] [--devices 1 2] [--dtypes float64 float32]
-        [--chunks 125 250 500 1000] [--repeats 2]
+        [--chunks 125 250 500 1000] [--repeats 2] [--xla-flags base NAME=VALUE ...] [--rounds 1]
 
 Prints one JSON line per point: compile [s], run [s] (median of the repeats, the batch
 program already compiled) and samples/s, and the peak |e| of the batch per joint, so that
-a dtype's effect on the figures is seen beside its speed.
+a dtype's effect on the figures is seen beside its speed. ``--xla-flags``: each entry one more
+setting of the XLA CPU backend per point (``base``: none), and ``--rounds`` passes over all the
+points, so that settings alternate in one sitting (this machine's speed drifts).
 """
 from __future__ import annotations
 
@@ -53,16 +55,25 @@ def main():
     ap.add_argument("--dtypes", nargs="+", default=["float64", "float32"], help="loop dtypes")
     ap.add_argument("--chunks", type=int, nargs="+", default=[125, 250, 500, 1000], help="samples per batch")
     ap.add_argument("--repeats", type=int, default=2, help="timed runs per point (median)")
+    ap.add_argument("--xla-flags", nargs="+", default=["base"],
+                    help="XLA settings, one per point, each added to the device count without its leading "
+                         "dashes (xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_RUNTIME; base: none)")
+    ap.add_argument("--rounds", type=int, default=1, help="passes over every point")
     args = ap.parse_args()
-    for d in args.devices:
-        for dtype in args.dtypes:
-            for c in args.chunks:
-                env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={d}", EXJAX_CACHE="off")
-                r = subprocess.run([sys.executable, "-c", CHILD, str(args.samples), dtype, str(c), str(args.repeats)],
-                                   env=env, capture_output=True, text=True)
-                line = r.stdout.strip().splitlines()[-1] if r.returncode == 0 and r.stdout.strip() else json.dumps(
-                    dict(devices=d, dtype=dtype, chunk=c, error=(r.stderr.strip().splitlines() or ["?"])[-1]))
-                print(line, flush=True)
+    for _ in range(args.rounds):
+        for d in args.devices:
+            for dtype in args.dtypes:
+                for c in args.chunks:
+                    for flags in args.xla_flags:
+                        extra = "" if flags == "base" else f" --{flags}"
+                        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={d}{extra}",
+                                   EXJAX_CACHE="off")
+                        r = subprocess.run([sys.executable, "-c", CHILD, str(args.samples), dtype, str(c),
+                                            str(args.repeats)], env=env, capture_output=True, text=True)
+                        ok = r.returncode == 0 and r.stdout.strip()
+                        res = json.loads(r.stdout.strip().splitlines()[-1]) if ok else dict(
+                            devices=d, dtype=dtype, chunk=c, error=(r.stderr.strip().splitlines() or ["?"])[-1])
+                        print(json.dumps(dict(res, xla_flags=flags)), flush=True)
 
 
 if __name__ == "__main__":
