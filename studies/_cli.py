@@ -288,6 +288,8 @@ def load_config(config_path=None, controller=None, gains_path=None, base=None):
             d = tomllib.loads(config_path.read_text())
         except FileNotFoundError:
             raise CliError(f"config file not found: {config_path}") from None
+        except OSError as e:  # a folder, no permission
+            raise CliError(f"cannot read config file {config_path}: {e.strerror or e}") from None
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
             raise CliError(f"malformed config file {config_path}: {e}") from None
         d = d.get("config", d)
@@ -298,6 +300,8 @@ def load_config(config_path=None, controller=None, gains_path=None, base=None):
             d = {**d, **{k: list(g[k]) for k in ("kp", "kv", "p11", "p12", "p22", "r")}}
         except FileNotFoundError:
             raise CliError(f"gains file not found: {gains_path}") from None
+        except OSError as e:
+            raise CliError(f"cannot read gains file {gains_path}: {e.strerror or e}") from None
         except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError) as e:
             raise CliError(f"malformed gains file {gains_path}: {e!r}") from None
     try:

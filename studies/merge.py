@@ -25,9 +25,9 @@ def read_shards(dirs):
         f = pathlib.Path(d) / "shard.json"
         try:
             shards.append((pathlib.Path(d), json.loads(f.read_text())))
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):
             raise CliError(f"{d}: no shard.json (not a studies.worst_case --shard output)") from None
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError) as e:
             raise CliError(f"{f}: unreadable ({e})") from None
     first = shards[0][1]
     for d, s in shards[1:]:

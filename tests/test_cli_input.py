@@ -20,6 +20,9 @@ STRUCTURED = "structure = 'two_rate'\neta_method = 'structured'"  # valid alone
     ["--distributed", "--shard", "0/2"], ["--num-processes", "0"],
     ["--config", "configs/literal.toml", "--adversarial", "1", "--adversarial-objective", "worst_noise"],
     ["--adversarial-rounds", "2"], ["--adversarial", "1", "--adversarial-rounds", "0"],
+    # a folder for a file (it was IsADirectoryError's traceback)
+    ["--config", str(pathlib.Path(__file__).parents[1] / "configs")],
+    ["--gains", str(pathlib.Path(__file__).parents[1] / "configs")],
 ])
 def test_bad_input_one_line_exit_2(args, capsys, tmp_path):
     assert run(args + ["--out", tmp_path]) == 2

@@ -238,6 +238,8 @@ def test_shards_merge_to_the_single_run_summary(tmp_path, capsys):
         assert run(base + ["--shard", f"{i}/2", "--out", tmp_path / f"s{i}"]) == 0
         assert not (tmp_path / f"s{i}" / "summary.json").exists()
     assert run_cli(merge.main, [str(tmp_path / "s0"), "--out", str(tmp_path / "m")]) == 2  # shard 1 missing
+    (tmp_path / "a_file").write_text("x")  # a file for a shard's folder (it was NotADirectoryError's traceback)
+    assert run_cli(merge.main, [str(tmp_path / "a_file"), "--out", str(tmp_path / "m")]) == 2
     assert "exactly once" in capsys.readouterr().err
     assert run_cli(merge.main, [str(tmp_path / "s0"), str(tmp_path / "s1"), "--out", str(tmp_path / "m")]) == 0
     one, merged = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("single", "m"))
