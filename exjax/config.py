@@ -318,8 +318,9 @@ def from_dict(d: dict) -> Config:
             raise ValueError(f"unknown config key {key!r}")
         default = fields[key].default
         if isinstance(default, tuple):
-            if not isinstance(val, (list, tuple)):
-                raise ValueError(f"config key {key!r} must be a list")
+            if not isinstance(val, (list, tuple)) or not all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in val):
+                raise ValueError(f"config key {key!r} must be a list of numbers")
             val = tuple(float(v) for v in val)
         elif isinstance(default, bool) or isinstance(default, str):
             if not isinstance(val, type(default)):
