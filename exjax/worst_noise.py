@@ -40,11 +40,14 @@ def responses(alpha: float, beta: float, kp, kv, dt: float, length: int, rel_tol
         acc = -kp * e - kv * v + w
         e, v = e + dt * v + 0.5 * dt**2 * acc, v + dt * acc
         eps = a_obs @ eps
-    for q, h in out.items():
-        tail = np.cumsum(np.abs(h[::-1]), axis=0)[::-1]  # tail[l] = sum_{l' >= l} |h_l'|
-        keep = tail > rel_tol * tail[0]
-        out[q] = h[: max(int(keep.any(axis=1).nonzero()[0].max()) + 1, 1)]
-    return out
+    return {q: _truncate(h, rel_tol) for q, h in out.items()}
+
+
+def _truncate(h, rel_tol):
+    """h (length, 3) cut after the last lag whose tail still holds more than rel_tol of its l1 norm."""
+    tail = np.cumsum(np.abs(h[::-1]), axis=0)[::-1]  # tail[l] = sum_{l' >= l} |h_l'|
+    keep = tail > rel_tol * tail[0]
+    return h[: max(int(keep.any(axis=1).nonzero()[0].max()) + 1, 1)]
 
 
 def rate_taps(alpha: float, beta: float, dt: float, length: int, rel_tol: float = 1e-9):
@@ -56,8 +59,7 @@ def rate_taps(alpha: float, beta: float, dt: float, length: int, rel_tol: float 
     for lag in range(length):
         h[lag] = eps[1]
         eps = a_obs @ eps
-    tail = np.cumsum(np.abs(h[::-1]))[::-1]
-    return np.tile(h[: max(int((tail > rel_tol * tail[0]).nonzero()[0].max()) + 1, 1)][:, None], (1, 3))
+    return _truncate(np.tile(h[:, None], (1, 3)), rel_tol)
 
 
 def relay_signs(j_tip, qd):
