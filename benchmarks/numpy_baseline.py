@@ -140,7 +140,8 @@ def min_max(verts, g, p, r):
 
 
 def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1, two_rate=False, elastic=False,
-                  contact_length=None, rate_strip=False, rate_windows=(2, 3, 5, 8, 12, 18, 27, 40, 60, 99)):
+                  contact_length=None, rate_strip=False, rate_windows=(2, 3, 5, 8, 12, 18, 27, 40, 60, 99),
+                  soil_shift=False):
     """The 'paper' controller, one sample, single-rate or two-rate.
 
     Single-rate: noise (n_steps, 3) [rad], the torque held over the period. Two-rate
@@ -157,7 +158,10 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     ``depth_samples``) the soil part of the period's M takes the largest depth the samples
     allow (each sample's teeth height less |dz/dq| delta + delta' R delta / 2, R the reaches
     from joint max(i, k) to the teeth) and the largest depth the observer's estimate had, in
-    place of the envelope's.
+    place of the envelope's. ``soil_shift`` (A71, with ``rate_strip``): the computed torque's soil
+    estimate as a known shift, s = D_h^-1 tl^ at every substep; where that M' is tighter, the payload
+    and rigid-body parts at max |a + s|, no part for the estimate's depth, B_d of -s added (scipy's
+    expm at the substeps' midpoints) and A61's known terms under a + s.
 
     Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
     """
@@ -230,12 +234,14 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
         sups.append(np.stack(h_r))
         a_peak = np.zeros(3)  # the period's largest commanded |a| (A60)
         pv, pp, zms = np.zeros(3), np.zeros(3), []  # A61: sum of the known velocity and position terms
+        a_peak_s, pv_s, pp_s, zms_s, s_all = np.zeros(3), np.zeros(3), np.zeros(3), [], []  # the same under a + s
         dep = np.zeros(2)  # A63: the period's largest true-depth bound and estimated depth
         m_used = []  # A70: the payloads the controller's model took
         for j in range(n_sub):
             i = i0 + j
             if two_rate:
                 zms.append(ref_q[i] - (q + noise[k, j]) - pp)  # the sample, less the known terms so far
+                zms_s.append(ref_q[i] - (q + noise[k, j]) - pp_s)
                 th_p, thd_p = th + dt * thd + 0.5 * dt**2 * a_prev, thd + dt * a_prev  # alpha-beta predict
                 res = q + noise[k, j] - th_p
                 th, thd = th_p + alpha * res, thd_p + beta / dt * res
@@ -247,6 +253,12 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 h_h = true.hw * np.logaddexp(0.0, (true.zg - joints[3][1]) / true.hw)
                 tau = np.clip(ctc(nom, th, thd, a_prev, m_hat, kc_nom, kc_k, rho_k), -lim, lim)
                 m_used.append(m_hat)
+                s_j = np.zeros(3)
+                if soil_shift:  # A71: the acceleration the estimate's soil torque stands for, at D(th, m^)
+                    d_h = nom.derivative(th, thd, m_hat, np.zeros(3), kc_k, rho_k)[3]
+                    s_j = np.linalg.solve(d_h, nom.soil_torque(th, thd, kc_nom))
+                s_all.append(s_j)
+                a_peak_s = np.maximum(a_peak_s, np.abs(a_prev + s_j))
                 dm_h, df_h = true.intake(joints[3], v_h, h_h, rho_nom, front_hat, m_hat)
                 if rate_strip:  # A63, re-derived: the sample's box and the teeth's height
                     delta = nz + dt * (np.abs(thd) + e1_stated) + 0.5 * dt**2 * (np.abs(a_prev) + mis[k])
@@ -256,6 +268,8 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                 m_hat, front_hat = m_hat + dt * dm_h, front_hat + dt * df_h
                 pp = pp + dt * pv + (ref_q[i + 1] - ref_q[i] - dt * ref_qd[i]) - dt**2 / 2 * a_prev
                 pv = pv + (ref_qd[i + 1] - ref_qd[i]) - dt * a_prev
+                pp_s = pp_s + dt * pv_s + (ref_q[i + 1] - ref_q[i] - dt * ref_qd[i]) - dt**2 / 2 * (a_prev + s_j)
+                pv_s = pv_s + (ref_qd[i + 1] - ref_qd[i]) - dt * (a_prev + s_j)
 
             def f(yy):
                 qq, vv, mm, ff, ss = yy
@@ -268,31 +282,43 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
             k4 = f([u + dt * w for u, w in zip(y, k3)])
             q, qd, ms, front, shear = (u + dt / 6 * (a + 2 * b + 2 * c + d) for u, a, b, c, d in zip(y, k1, k2, k3, k4))
         if two_rate:  # the estimator's Omega_eta for the period from the a it commanded (A60)
+            s_all = np.asarray(s_all)
             for j in range(3):
                 m_a = mis[k, j]
-                cand = post_c[k, j] + post_g[k, j] @ a_peak
-                if rate_strip and np.isfinite(depth_env[k]):
-                    cand -= np.maximum(depth_env[k] - dep, 0.0) @ post_s[k, :, j]
                 # A70: a true payload in the cell [m_a, m_b] lies at most max(m_b - lo, hi - m_a) from
                 # the model's payload in [lo, hi]; the part at that premise replaces the a-priori one
                 gc, cc, prem, mc = cells[0][k][:, j], cells[1][k][:, j], cells[2][k], cells[3]
                 near = np.minimum(prem, np.maximum(np.maximum(mc[1:] - min(m_used), max(m_used) - mc[:-1]), 0.0))
-                def part(pr):
-                    return (pr[:, None] * gc).max(axis=0) @ a_peak + (pr * cc).max()
-                cand -= (1 - 1e-9) * (part(prem) - part(near))
-                m_p = min(m_a, cand) if np.isfinite(m_a) else m_a
+
+                def cand_at(acc, dep_):
+                    def part(pr):
+                        return (pr[:, None] * gc).max(axis=0) @ acc + (pr * cc).max()
+                    c = post_c[k, j] + post_g[k, j] @ acc
+                    if rate_strip and np.isfinite(depth_env[k]):
+                        c -= np.maximum(depth_env[k] - dep_, 0.0) @ post_s[k, :, j]
+                    return c - (1 - 1e-9) * (part(prem) - part(near))
+                m_p = min(m_a, cand_at(a_peak, dep)) if np.isfinite(m_a) else m_a
+                shift = soil_shift and np.isfinite(m_a) and min(m_a, cand_at(a_peak_s, [dep[0], 0.0])) < m_p
+                if shift:  # A71: the soil estimate as a known shift
+                    m_p = min(m_a, cand_at(a_peak_s, [dep[0], 0.0]))
                 if m_p < m_a:
                     lo, hi = eta_lo[k, j] + (m_a - m_p), eta_hi[k, j] - (m_a - m_p)
                     proj = b_mid[j] @ normals.T  # (Q, M)
                     w = (np.maximum(lo * proj, hi * proj).sum(axis=0) * ts / len(b_mid[j])
                          + 1e-3 * max(-lo, hi) * np.abs(proj).sum(axis=0) * ts / len(b_mid[j]) + 1e-15)
+                    if shift:
+                        a_c = np.array([[0.0, 1.0], [-kp[j], -kv[j]]])
+                        resp = sum(scipy.linalg.expm(a_c * (ts - (i + 0.5) * dt))[:, 1] * dt * -s_all[i, j]
+                                   for i in range(n_sub))
+                        w = w + normals @ resp + (1e-3 * np.abs(s_all[:, j]).max() * np.abs(proj).sum(axis=0)
+                                                  * ts / len(b_mid[j]))
                     h_pred[j] = h_pred[j] + (w - w_sup[k, j])
                 if rate_strip:  # A61: e_dot at the period's end from pairs of the period's samples
-                    zm = np.asarray(zms)[:, j]
+                    zm, pv_j = (np.asarray(zms_s)[:, j], pv_s[j]) if shift else (np.asarray(zms)[:, j], pv[j])
                     b_ = n_sub - 1
-                    ivals = [((zm[b_] - zm[b_ - L]) / (L * dt) + pv[j] - (2 * nz[j] + 2e-12) / (L * dt)
+                    ivals = [((zm[b_] - zm[b_ - L]) / (L * dt) + pv_j - (2 * nz[j] + 2e-12) / (L * dt)
                                   - m_p * dt * (L + 4) / 2,
-                              (zm[b_] - zm[b_ - L]) / (L * dt) + pv[j] + (2 * nz[j] + 2e-12) / (L * dt)
+                              (zm[b_] - zm[b_ - L]) / (L * dt) + pv_j + (2 * nz[j] + 2e-12) / (L * dt)
                                   + m_p * dt * (L + 4) / 2)
                              for L in rate_windows if L < n_sub]
                     lo_v, hi_v = max(v[0] for v in ivals), min(v[1] for v in ivals)

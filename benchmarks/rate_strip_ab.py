@@ -33,10 +33,12 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    variants = {"none": (dict(rate_strip=False, sample_slabs=False), {}),  # (Config, LoopSpec changes)
-                "A61": (dict(rate_strip=True, sample_slabs=False), dict(depth_samples=False)),
-                "A61+A63": (dict(rate_strip=True, sample_slabs=False), {}),
-                "A61+A62+A63": (dict(rate_strip=True, sample_slabs=True), {})}
+    off = dict(soil_shift=False)  # A71 (the default since session 37) needs A63's depth samples
+    variants = {"none": (dict(rate_strip=False, sample_slabs=False, **off), {}),  # (Config, LoopSpec changes)
+                "A61": (dict(rate_strip=True, sample_slabs=False, **off), dict(depth_samples=False)),
+                "A61+A63": (dict(rate_strip=True, sample_slabs=False, **off), {}),
+                "A61+A63+A71": (dict(rate_strip=True, sample_slabs=False), {}),
+                "A61+A62+A63": (dict(rate_strip=True, sample_slabs=True, **off), {})}
     key = jax.random.key(0)
     runners, res = {}, dict(device=f"{len(jax.devices())} x {jax.devices()[0].device_kind}", samples=args.samples,
                             chunk=args.chunk, compile_s={}, samples_per_s={})

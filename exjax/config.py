@@ -78,6 +78,7 @@ class Config:
     n_dirs: int = 32  # template directions of the information sets
     rate_strip: bool = False  # two-rate: cut each prediction by the e_dot interval of the period's 1 ms samples (A61)
     sample_slabs: bool = False  # with rate_strip: and by a slab in (e, e_dot) per chosen sample (A62)
+    soil_shift: bool = False  # with rate_strip: the period's Omega_eta takes the soil estimate as a known shift (A71)
     # kinematic control
     mode: str = "combined"
     ik_lambda: float = 1e-2
@@ -241,6 +242,9 @@ class Config:
                              "checked) and an integrator other than symplectic_euler (A61; pd has no sets to cut)")
         if self.sample_slabs and not self.rate_strip:
             raise ValueError("sample_slabs needs rate_strip (A62 rests on A61's premise)")
+        if self.soil_shift and not (self.rate_strip and self.eta_method == "structured"):
+            raise ValueError("soil_shift needs rate_strip and the structured Omega_eta (A71 narrows the period's bound "
+                             "of A60 and A63; pd, which has no sets, ignores it)")
         k = list(self.knots_x)
         if len(k) < 2 or any(b <= a for a, b in zip(k, k[1:])):
             raise ValueError("knots_x must be at least two increasing positions")
@@ -256,7 +260,7 @@ TWO_RATE = dict(structure="two_rate", n_sub=100, kp=(900.0,) * 3, kv=(60.0,) * 3
                 payload_error_affine=(), payload_speed_bound=1.0, payload_factor=6.0, accel_bound=(60.0, 72.0, 300.0),
                 observer_angle_bound_deg=(1.5, 1.5, 6.0), observer_rate_bound_deg=(60.0, 100.0, 360.0),
                 soil_contact="elastic",
-                contact_length_spread=2.0, rate_strip=True)
+                contact_length_spread=2.0, rate_strip=True, soil_shift=True)
 """The two-rate structure (MODEL.md "Rates"; docs/assumptions.md A13, A25-A28, A39-A41 and the
 raises A52-A67; A68 withdrawn, A69): CTC on its own 1 ms angle samples with a 30 rad/s critically damped loop, the
 payload estimated along the observer's path, and the structured Omega_eta (docs/estimator.md):
@@ -264,12 +268,14 @@ the soil torque's mismatch in any direction at the envelope's depth (plan + 30 c
 payload error (at most 1200 kg, A56, and the bucket's capacity, A55; A68's 0.9 x the true
 payload + 100 kg was broken by a search, A69) under |a| <= accel_bound (A65, A66), the rigid-body
 and friction terms at the stated observer error (A65), margin 0.1,
-plus the observer's part; every premise checked at every 1 ms substep. The plant: RK4 at 1 ms
+plus the observer's part; every premise checked at every 1 ms substep. The estimator's sets cut by
+the period's 1 ms samples (A61, A63), the payload its model took (A70) and, since session 37, its own
+soil estimate as a known shift (A71). The plant: RK4 at 1 ms
 (A21, A47) with the elastic soil contact (A58), its contact length drawn per sample in [0.5,
 2] cm (A59)."""
 
 TWO_RATE_DERIVED = dict(TWO_RATE, eta_method="derived", eta_margin=0.5, eta_depth_margin=0.05, payload_error=2500.0,
-                        payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0), rate_strip=False)
+                        payload_factor=2.5, accel_bound=(40.0, 40.0, 150.0), rate_strip=False, soil_shift=False)
 """The session-3 two-rate default (A25-A28): the derived Omega_eta, sound under its checked
 premises but 100-300 times the realised |eta| (docs/estimator.md); kept to compare."""
 
@@ -286,7 +292,7 @@ LATER_KEYS = {"soil_ff": "estimated", "init_error_sample_scale": 1.0, "torque_ex
               "payload_speed_bound": 0.0, "payload_model": "speed", "bucket_volume": 0.0,
               "soil_contact": "fade", "speed_eps": 0.01, "contact_length": 0.01,
               "contact_length_spread": 1.0, "rate_strip": False,
-              "sample_slabs": False, "payload_error_affine": []}
+              "sample_slabs": False, "payload_error_affine": [], "soil_shift": False}
 
 
 def comparable(d: dict) -> dict:

@@ -17,6 +17,7 @@ FIELD_INFO = dict(
     rate_strip=(LOOP, "", "two-rate: also cut each prediction by the e_dot interval of the period's 1 ms angle "
                           "samples (A61)"),
     sample_slabs=(LOOP, "", "with rate_strip: also by one slab in (e, e_dot) per chosen 1 ms sample (A62)"),
+    soil_shift=(LOOP, "", "with rate_strip: the period's Omega_eta takes the soil estimate as a known shift (A71)"),
     mode=(KIN, "", "digging mode of the dig path"),
     ik_lambda=(KIN, "", "Tikhonov regularisation of the inverse kinematics"),
     kp=(GAINS, "1/s^2", "K_p per joint (boom, stick, bucket)"),

@@ -151,11 +151,14 @@ def posterior_affine(arm: Arm, soil: Soil, parts, cfg: Config, dinv):
 class PeriodBound(NamedTuple):
     """Omega_eta over one period as the estimator uses it: [lo, hi] (3,) and B_d of it (3, M);
     mismatch (3,) the bound on |a - qdd| it rests on, M' (the monitor checks it; A61's rate
-    interval uses it)."""
+    interval uses it). shifted (3,) bool (A71): for these joints eta + s lies in [lo, hi] and
+    |a + s - qdd| <= M', s the controller's own soil acceleration at each substep (known), and
+    w_support holds B_d of the shift -s as well."""
     lo: jnp.ndarray
     hi: jnp.ndarray
     w_support: jnp.ndarray
     mismatch: jnp.ndarray
+    shifted: jnp.ndarray
 
 
 def input_response_sums(tmpl, b_s, ts: float):
@@ -217,4 +220,31 @@ def narrowed(bounds, w_prior, k, cand, sums) -> PeriodBound:
     lo, hi = bounds.eta_lo[k] + d, bounds.eta_hi[k] - d
     w = (hi[:, None] * sums[:, 0] + lo[:, None] * sums[:, 1]
          + 1e-3 * jnp.maximum(-lo, hi)[:, None] * sums[:, 2] + 1e-15)
-    return PeriodBound(lo, hi, jnp.where(tighter[:, None], w, w_prior), jnp.where(tighter, cand, m))
+    return PeriodBound(lo, hi, jnp.where(tighter[:, None], w, w_prior), jnp.where(tighter, cand, m),
+                       jnp.zeros(3, bool))
+
+
+def shifted_bound(bounds, w_prior, k, s_sub, accel, sums, b_dt, normals, depths, payload_range) -> PeriodBound:
+    """Period k's Omega_eta with the controller's own soil estimate as a known shift (A71), per
+    joint where it is tighter than ``period_bound``'s; that one elsewhere.
+
+    The computed torque adds tl^ = D_h s (D_h the controller's mass matrix at its estimate and
+    payload, s = D_h^-1 tl^ known at every substep and held over it). Then, exactly,
+    a - qdd = -s + D^-1 (D - D_h)(a + s) - D^-1 (N_h - N) + D^-1 tl + (friction, saturation),
+    so m + s has the payload and rigid-body parts at a + s in place of a, the true force's soil
+    part, and no part for the estimate's force: M'' = candidate at alpha'' = max |a + s| with the
+    estimate's depth at 0 (its coefficient's whole part removed). eta + s then lies in
+    [lo, hi] narrowed by M - M'', and w_k in B_d of that plus sum_i b_dt,i (-s_i) (the midpoint
+    rule, as ``input_response_sums``, with its 1e-3 allowance on max |s|). s_sub (n, 3),
+    accel (n, 3) the commanded a, b_dt (3, n, 2) the design model's response to an input held
+    over each substep times dt, normals (M, 2) the template's; depths (2,) and payload_range as
+    ``period_bound``'s (A63, A70), both needed."""
+    base = period_bound(bounds, w_prior, k, jnp.max(jnp.abs(accel), axis=0), sums, depths, payload_range)
+    alt = period_bound(bounds, w_prior, k, jnp.max(jnp.abs(accel + s_sub), axis=0), sums,
+                       depths.at[1].set(0.0), payload_range)
+    use = alt.mismatch < base.mismatch  # alt is tighter than the a-priori M too: base.mismatch <= M
+    shift = jnp.einsum("jna,nj->ja", b_dt, -s_sub)  # (3, 2) the response to -s over the period
+    w_alt = (alt.w_support + shift @ normals.T
+             + 1e-3 * jnp.max(jnp.abs(s_sub), axis=0)[:, None] * sums[:, 2])
+    return PeriodBound(jnp.where(use, alt.lo, base.lo), jnp.where(use, alt.hi, base.hi),
+                       jnp.where(use[:, None], w_alt, base.w_support), jnp.where(use, alt.mismatch, base.mismatch), use)

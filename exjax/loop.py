@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from exjax import control as ctl
+from exjax import dynamics as dyn
 from exjax import eta_period
 from exjax import estimator as est
 from exjax import kinematics as kin
@@ -144,11 +145,22 @@ def _ctc(model, spec, i, qh, qdh, a, payload_hat):
     return ctl.computed_torque(model.arm_nom, model.ctrl.soil, model.ctrl.kc_nom, qh, qdh, a, payload_hat, qd_soil)
 
 
+def soil_accel(model, spec, i, qh, qdh, payload_hat):
+    """(3,) s = D_h^-1 tl^: the acceleration the computed torque's soil estimate stands for, at its
+    own mass matrix (A71; zero unless ``spec.soil_shift``). Known to the controller."""
+    if not spec.soil_shift:
+        return jnp.zeros_like(qh)
+    qd_soil = model.ref.qd[i] if spec.soil_ff is SoilFeedforward.PLAN else qdh
+    tl = soil_mod.load_torque(model.arm_nom, model.ctrl.soil, qh, qd_soil, model.ctrl.kc_nom)
+    return dyn.solve3(dyn.mass_matrix(model.arm_nom, qh, payload_hat), tl)
+
+
 def inner_control(model, spec, obs, q_meas, i, da, m_k, dt):
     """One 1 ms step of the two-rate inner loop on its angle sample ``q_meas``: the inner
     observer's predict and correct, the acceleration it commands, computed torque at its
     estimate (before saturation), the payload estimate and A63's depth bounds (``m_k``: the
-    period's |a - qdd| bound). Returns (obs, a, tau_cmd, the payload the torque took, depths)."""
+    period's |a - qdd| bound). Returns (obs, a, tau_cmd, the payload the torque took, depths, and
+    the soil estimate's acceleration, ``soil_accel``)."""
     g = model.ctrl.gains
     th, thd, a_prev, m_hat, front_hat = obs
     th, thd = obs_mod.correct(*obs_mod.predict(th, thd, a_prev, dt), q_meas, model.ctrl.obs_alpha,
@@ -166,7 +178,7 @@ def inner_control(model, spec, obs, q_meas, i, da, m_k, dt):
         m_use = model.ref.payload[i]
     tau_cmd = _ctc(model, spec, i, th, thd, a, m_use)
     depths = sample_depths(model, q_meas, th, thd, a, m_k, dt) if spec.depth_samples else jnp.full(2, jnp.inf)
-    return (th, thd, a, m_hat, front_hat), a, tau_cmd, m_use, depths
+    return (th, thd, a, m_hat, front_hat), a, tau_cmd, m_use, depths, soil_accel(model, spec, i, th, thd, m_use)
 
 
 def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inner_loop: bool):
@@ -181,23 +193,25 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
         y, obs = sc
         i = i0 + j
         if inner:
-            obs, a, tau_cmd, m_use, depths = inner_control(model, spec, obs, y.q + noise[j], i, cmd.da, m_k, dt)
+            obs, a, tau_cmd, m_use, depths, s_hat = inner_control(model, spec, obs, y.q + noise[j], i, cmd.da,
+                                                                  m_k, dt)
             tau = saturate(model, tau_cmd)
         else:
             a, tau, tau_cmd = cmd.acc, cmd.tau0, cmd.tau0_cmd
             m_use = model.ref.payload[i]
-            depths = jnp.full(2, jnp.inf)
+            depths, s_hat = jnp.full(2, jnp.inf), jnp.zeros(3, y.q.dtype)
         y_next, (qdd, tl, tip_i, qdd_range) = plant.step(arm, soil_true, model.knots_x, sample.kc, sample.rho, y,
                                                             tau, dt, spec.integrator, spec.plant_steps,
                                                             spec.payload_model, spec.soil_contact)
         th_i, thd_i = (obs[0], obs[1]) if inner else (y.q, y.qd)
-        rec = mon.substep(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da)
+        rec = mon.substep(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, cmd.da,
+                          s_hat)
         depths = jnp.append(depths, soil.ground_z - tip_i[1])  # and the true one, for the monitor
         # the tip error as a vector: the monitor's record takes the contour error from it
-        return (y_next, obs), (*rec, tau_cmd, tip_i - model.ref.tip[i], depths, m_use)
+        return (y_next, obs), Substeps(*rec[:10], tau_cmd, tip_i - model.ref.tip[i], depths, m_use, rec[10], s_hat)
 
     (y1, obs), subs = jax.lax.scan(sub, (y, obs), jnp.arange(spec.n_sub))
-    return y1, obs, Substeps(*subs)
+    return y1, obs, subs
 
 
 def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
@@ -221,7 +235,7 @@ def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
 
 
 
-def close_period(model, spec, tmpl, sums, k, i0, noise, cmd: Command, subs: Substeps, uses_sets: bool):
+def close_period(model, spec, tmpl, sums, b_dt, k, i0, noise, cmd: Command, subs: Substeps, uses_sets: bool):
     """The estimator at the end of period k, with what its substeps showed: the period's
     Omega_eta from the |a| it commanded (A60), the depths its angle samples allow (A63) and the
     payload its model took (A70); the prediction for k + 1 with it, cut by the e_dot interval of
@@ -233,20 +247,27 @@ def close_period(model, spec, tmpl, sums, k, i0, noise, cmd: Command, subs: Subs
     if spec.depth_samples and uses_sets:  # ground - teeth over the period, true and estimated (A63)
         depths = jnp.stack([soil_mod.depth_below(model.soil, jnp.max(subs.depths[:, 0])),
                             soil_mod.depth_below(model.ctrl.soil, jnp.max(subs.depths[:, 1]))])
-    dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths,
-                                  (jnp.min(subs.m_use), jnp.max(subs.m_use)))
+    pay = (jnp.min(subs.m_use), jnp.max(subs.m_use))
+    if spec.soil_shift and uses_sets:  # the soil estimate as a known shift where tighter (A71)
+        if depths is None:
+            raise ValueError("soil_shift needs the period's depth samples (depth_samples, with rate_strip; A71)")
+        dis = eta_period.shifted_bound(model.bounds, w_prior, k, subs.s_hat, subs.accel, sums, b_dt, tmpl.normals,
+                                       depths, pay)
+    else:
+        dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths,
+                                      pay)
+    # A61's recursion under a + s where shifted: a - qdd = -s + (a + s - qdd), |a + s - qdd| <= M'
+    accel = subs.accel + jnp.where(dis.shifted, subs.s_hat, 0.0)
     h_next = cmd.h_next + (dis.w_support - w_prior) if uses_sets else cmd.h_next
     cut_empty, rate = jnp.zeros(3, bool), jnp.stack([jnp.full(3, -jnp.inf), jnp.full(3, jnp.inf)])
     if spec.rate_strip and uses_sets:
         plan_q, plan_qd = (jax.lax.dynamic_slice_in_dim(x, i0, spec.n_sub + 1) for x in (model.ref.q, model.ref.qd))
         e_meas = subs.e - noise  # the period's 1 ms angle samples, as errors
-        lo_v, hi_v = est.rate_interval(e_meas, subs.accel, plan_q, plan_qd, dt, model.ctrl.noise, dis.mismatch,
-                                       ROUND_OUT)
+        lo_v, hi_v = est.rate_interval(e_meas, accel, plan_q, plan_qd, dt, model.ctrl.noise, dis.mismatch, ROUND_OUT)
         h_next, cut_empty = est.cut_rate(tmpl, h_next, lo_v, hi_v)
         rate = jnp.stack([lo_v, hi_v])
         if spec.sample_slabs:
-            slabs = est.sample_slabs(e_meas, subs.accel, plan_q, plan_qd, dt, model.ctrl.noise, dis.mismatch,
-                                     ROUND_OUT)
+            slabs = est.sample_slabs(e_meas, accel, plan_q, plan_qd, dt, model.ctrl.noise, dis.mismatch, ROUND_OUT)
             h_next, empty2 = est.cut_slabs(tmpl, h_next, *slabs)
             cut_empty = cut_empty | empty2
     return h_next, dis, cut_empty, rate
@@ -297,7 +318,8 @@ def rollout(model, sample, spec=None):
         post, contained, margin = ctrl.estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
         cmd = ctrl.command(model, spec, tmpl, p, post, meas, k, i0, h_pred)
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
-        h_next, dis, cut_empty, rate = close_period(model, spec, tmpl, sums, k, i0, noise, cmd, subs, ctrl.uses_sets)
+        h_next, dis, cut_empty, rate = close_period(model, spec, tmpl, sums, b_dt, k, i0, noise, cmd, subs,
+                                                    ctrl.uses_sets)
         out = mon.record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin,
                          cmd, subs, dis, cut_empty, rate)
         return (y1, h_next, meas.q_meas, obs1), out

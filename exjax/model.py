@@ -38,6 +38,7 @@ class LoopSpec:
     rate_strip: bool = False  # cut each prediction by the e_dot interval of the period's 1 ms samples (A61)
     sample_slabs: bool = False  # and by one slab per chosen sample (A62)
     depth_samples: bool = False  # the period's soil part from its samples' and estimate's depths (A63; = rate_strip)
+    soil_shift: bool = False  # the period's bound takes the soil estimate as a known shift (A71)
 
 
 MODEL_FIELDS = ("controller", "two_rate", "n_sub", "ts", "payload_model")
@@ -175,4 +176,5 @@ def spec_of(cfg: Config) -> LoopSpec:
                     payload_estimate=PayloadEstimate(cfg.payload_estimate), integrator=Integrator(cfg.integrator),
                     plant_steps=cfg.plant_steps, soil_ff=SoilFeedforward(cfg.soil_ff),
                     payload_model=PayloadModel(cfg.payload_model), soil_contact=SoilContact(cfg.soil_contact),
-                    rate_strip=cfg.rate_strip, sample_slabs=cfg.sample_slabs, depth_samples=cfg.rate_strip)
+                    rate_strip=cfg.rate_strip, sample_slabs=cfg.sample_slabs, depth_samples=cfg.rate_strip,
+                    soil_shift=cfg.soil_shift)

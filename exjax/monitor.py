@@ -47,9 +47,10 @@ def payload_premise(b, k, m_true, m_use):
     return jnp.stack([err, ratio, ratio])
 
 
-def substep(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, da):
+def substep(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, da, s_hat):
     """The monitor at one substep: eta, the mismatch (at the start, and the largest |a - qdd| over
-    every integrator stage: A61's premise), the tube and the premises."""
+    every integrator stage: A61's premise), the tube and the premises; last, the largest
+    |a + s_hat - qdd| over the stages (A71's premise, s_hat the soil estimate's acceleration)."""
     g, soil = model.ctrl.gains, model.soil
     mismatch = a - qdd  # commanded minus realised acceleration
     e_i = model.ref.q[i] - y.q
@@ -81,7 +82,8 @@ def substep(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th
         m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
         prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric),
                                                  jnp.abs(mismatch - m_soil - m_fric), v_i, th_i - y.q, thd_i - y.qd])])
-    return eta, mismatch, jnp.maximum(a - qdd_range[0], qdd_range[1] - a), tau, tl, a, e_i, tip_err_i, tube_r, prem
+    return (eta, mismatch, jnp.maximum(a - qdd_range[0], qdd_range[1] - a), tau, tl, a, e_i, tip_err_i, tube_r, prem,
+            jnp.maximum(a + s_hat - qdd_range[0], qdd_range[1] - a - s_hat))
 
 
 def cost_floor(b_dt, p, eta, da, r):
@@ -110,18 +112,23 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
     x_next = jnp.stack([model.ref.q[i0 + spec.n_sub] - y1.q, model.ref.qd[i0 + spec.n_sub] - y1.qd], axis=-1)
     # the ratio to the edge on eta's side: lo < 0 < hi (Omega_eta contains 0, and a zero
     # edge would make the ratio meaningless: a where() guard here gave NaN gradients)
-    eta_ratio = jnp.max(jnp.maximum(s.eta / dis.hi, s.eta / dis.lo), axis=0)
+    # where the period's bound takes the soil estimate as a known shift (A71), eta + s against [lo, hi]
+    eta_c = s.eta + jnp.where(dis.shifted, s.s_hat, 0.0)
+    eta_ratio = jnp.max(jnp.maximum(eta_c / dis.hi, eta_c / dis.lo), axis=0)
     cost = jnp.einsum("ji,jil,jl->j", x_next, p, x_next) + g.r * da**2
     w_true = x_next - jnp.einsum("jab,jb->ja", model.est.phi, x_true) - cmd.c0 + model.est.gam * da[:, None]
     tip = kin.tip_position(arm, y.q)
     tip_des = kin.tip_position(model.arm_nom, model.ref.q[i0])
     finite = jnp.all(jnp.isfinite(y1.q)) & jnp.all(jnp.isfinite(y1.qd)) & jnp.all(jnp.abs(y1.q) < 1e3)
     mis_peak = jnp.max(s.mismatch_stages, 0)  # |a - qdd| at every integrator stage (A61)
+    # what M' bounds: |a + s - qdd| where shifted (A71), which leaves |a - qdd| <= M (A63's premise) to check
+    mis_used = jnp.where(dis.shifted, jnp.max(s.mismatch_shift, 0), mis_peak)
+    mis_apri = jnp.where(dis.shifted, mis_peak / b.mismatch_bound[k], 0.0)
     # each stated premise's largest realised value over its bound, in records.PREMISES' order
     prem_ratios = jnp.stack([jnp.max(prem_peak[0] / b.premise_scale[0]),
                              jnp.max(prem_peak[1] / b.premise_scale[1]), prem_peak[2, 1],
                              prem_peak[3, 0] / b.depth_bound[k], jnp.max(jnp.max(jnp.abs(s.accel), 0) / b.accel_bound),
-                             jnp.max(mis_peak / dis.mismatch), y1.payload / b.payload_cap])
+                             jnp.max(jnp.maximum(mis_used / dis.mismatch, mis_apri)), y1.payload / b.payload_cap])
     cut = jax.lax.dynamic_slice_in_dim(model.ref.in_cut, i0, spec.n_sub)
     # the contour error (kin.contour_error) over the period's substeps at once
     normals = jax.lax.dynamic_slice_in_dim(model.ref.tip_normal, i0, spec.n_sub)
@@ -133,9 +140,10 @@ def record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs, x_true, meas: Mea
         tip=tip, tip_des=tip_des, tip_err=jnp.linalg.norm(tip - tip_des), e=x_true[:, 0], e_dot=x_true[:, 1],
         x_hat=post.x_hat, delta_a=da, cost_bound=cmd.cost_bound, cost=cost,
         cost_floor=cost_floor(b_dt, p, s.eta, da, g.r), contained=contained,
-        eta_in=eta_in(s.eta, dis.lo, dis.hi), eta_halfwidth=jnp.maximum(-dis.lo, dis.hi),
+        eta_in=eta_in(eta_c, dis.lo, dis.hi), eta_halfwidth=jnp.maximum(-dis.lo, dis.hi),
         w_in=disturbance_in(tmpl, dis.w_support, w_true, spec.containment_tol),
-        eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak, mismatch_in=mis_peak <= dis.mismatch,
+        eta_peak=jnp.max(jnp.abs(s.eta), 0), mismatch_peak=mis_peak,
+        mismatch_in=(mis_used <= dis.mismatch) & ~(mis_apri > 1.0),
         accel_peak=jnp.max(jnp.abs(s.accel), 0),
         payload_err=y.payload - (obs[3] if spec.payload_estimate is PayloadEstimate.ESTIMATED
                                  else model.ref.payload[i0]),

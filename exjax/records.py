@@ -48,6 +48,9 @@ class Substeps(NamedTuple):
     # (n_sub, 3) ground - teeth height [m]: A63's bound for the true state, the estimate's, the true (inf: none)
     depths: jnp.ndarray
     m_use: jnp.ndarray  # (n_sub,) the payload the controller's model took [kg] (A70)
+    # (n_sub, 3) the largest |a + s - qdd| over the integrator's stages (A71's premise; s = 0 without it)
+    mismatch_shift: jnp.ndarray
+    s_hat: jnp.ndarray  # (n_sub, 3) the soil estimate's acceleration s = D_h^-1 tl^ (A71; 0 without soil_shift)
 
 
 class Step(NamedTuple):
@@ -82,7 +85,9 @@ class Step(NamedTuple):
     w_in: jnp.ndarray  # (3,) the period's exact disturbance w_k inside B_d Omega_eta
     eta_peak: jnp.ndarray  # (3,) largest |eta| over the substeps [rad/s^2]
     mismatch_peak: jnp.ndarray  # (3,) largest |a - qdd| over the substeps' integrator stages [rad/s^2]
-    mismatch_in: jnp.ndarray  # (3,) mismatch_peak inside the period's bound M' (A60; the a-priori M where none)
+    # (3,) mismatch_peak inside the period's bound M' (A60; the a-priori M where none); where the bound
+    # is shifted (A71), |a + s - qdd| inside M' and mismatch_peak inside the a-priori M
+    mismatch_in: jnp.ndarray
     accel_peak: jnp.ndarray  # (3,) largest |a| commanded [rad/s^2]
     payload_err: jnp.ndarray  # () true payload minus the controller's [kg]
     observer_peak: jnp.ndarray  # (3,) largest |Kp eps0 + Kv eps1| (the inner observer's part of eta) [rad/s^2]

@@ -144,6 +144,8 @@ def apriori_section(s, st):
                   if "A63" in str(s.get("checked", "")) else "")  # runs since session 19
                + (", and its payload part at the payload the controller's model used, A70"
                   if "A70" in str(s.get("checked", "")) else "")  # runs since session 30
+               + (", and, where tighter, the computed torque's own soil estimate as a known shift in place of "
+                  "its part (A71)" if s.get("config", {}).get("soil_shift") else "")
                + "; docs/estimator.md, the period's angle samples).</p>"
                if s.get("config", {}).get("rate_strip") else "")
             + "<p>Realised cost over its guaranteed bound: median "

@@ -29,8 +29,7 @@ def assumption_masks(a, cfg):
     |delta_a| inside the bound the tube rests on; with torque limits, the command inside
     them (Omega_eta and the tube assume the torque delivered as commanded)."""
     zero = np.zeros(a["finite"].shape, bool)
-    kc_lo, kc_hi = cfg.kc_range
-    r_lo, r_hi = cfg.rho_range
+    (kc_lo, kc_hi), (r_lo, r_hi) = cfg.kc_range, cfg.rho_range
     masks = dict(
         samples_outside_soil_ranges=lambda: ((a["kc_min"] < kc_lo) | (a["kc_max"] > kc_hi) | (a["rho_min"] < r_lo)
                                              | (a["rho_max"] > r_hi)) if "kc_max" in a else zero,
@@ -104,6 +103,8 @@ def checked_premises(cfg, model, has_tube):
         m_txt = (("M' (the period's, from the |a| it commanded, A60" + (", the depths its samples allow, A63" if
                   cfg.rate_strip else "") + ", and the payload its model took, A70)")
                  if cfg.eta_method == "structured" else "M")
+        m_txt += ("; where the soil estimate is its known shift, |a + s - qdd| <= M' and |a - qdd| <= M, A71"
+                  if cfg.soil_shift else "")
         out.append(f"|a - qdd| <= {m_txt} (every integrator stage of every 1 ms substep), payload error <= {pe}, "
                    f"|a| <= ({acc}) rad/s^2 (every 1 ms substep, at its start; a is held over it)")
         out.append(f"payload <= {float(model.bounds.payload_cap):.0f} kg, the |D^-1| grid's cap (every control step; "
@@ -154,8 +155,7 @@ def intersample_counts(a, sel=None):
     sel = np.ones(a["finite"].shape, bool) if sel is None else sel
     over = a["peak_e_sub"][sel] > a["track_bound"][sel]
     return dict(samples_1ms_peak_above_own_set_bound={j: int(over[:, i].sum()) for i, j in enumerate(JOINTS)},
-                samples=int(sel.sum()),
-                largest_1ms_peak_over_own_set_bound={
+                samples=int(sel.sum()), largest_1ms_peak_over_own_set_bound={
                     j: float(np.max(a["peak_e_sub"][sel, i] / a["track_bound"][sel, i])) for i, j in enumerate(JOINTS)})
 
 

@@ -169,9 +169,10 @@ def test_config_hash_keeps_older_runs_resumable():
     from exjax.config import LATER_KEYS, comparable, two_rate_config
 
     args = types.SimpleNamespace(seed=0, dtype="float64", chunk=250)
-    # the default before A54, A55, A58, A59, A61 and A68
+    # the default before A54, A55, A58, A59, A61, A68 and A71
     cfg = dataclasses.replace(two_rate_config(), payload_speed_bound=0.0, payload_model="speed", bucket_volume=0.0,
-                              soil_contact="fade", contact_length_spread=1.0, rate_strip=False, payload_error_affine=())
+                              soil_contact="fade", contact_length_spread=1.0, rate_strip=False, payload_error_affine=(),
+                              soil_shift=False)
     old = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in LATER_KEYS}
     assert comparable(dataclasses.asdict(cfg)) == old
     assert comparable(dataclasses.asdict(two_rate_config())) != old  # today's plant is another configuration
@@ -191,7 +192,8 @@ def test_config_hash_keeps_older_runs_resumable():
                             # and session 23 the bucket's |a| and observer bounds (A65)
                             accel_bound=(60.0, 60.0, 250.0),
                             observer_angle_bound_deg=(1.5, 1.5, 5.0),
-                            payload_error_affine=())  # and session 28 A68
+                            payload_error_affine=(),  # and session 28 A68
+                            soil_shift=False)  # and session 37 A71
     assert same_as_saved(saved, two_rate_config(contact_length_spread=1.0, **before_a52_raise))
     assert not same_as_saved(saved, two_rate_config(**before_a52_raise))
     assert not same_as_saved(saved, two_rate_config(contact_length_spread=1.0))

@@ -183,6 +183,21 @@ def test_sample_slabs_keep_the_state_and_narrow_the_posterior(two_rate, batched_
     assert np.median(out["edot_halfwidth"][:, 1:]) <= np.median(base["edot_halfwidth"][:, 1:])
 
 
+def test_soil_shift_keeps_every_check_and_narrows_the_bucket(two_rate, batched_rollout):
+    """A71 (the default since session 37): the period's Omega_eta with the soil estimate as a known
+    shift. Every check holds, and against the loop without it the bucket's half-width in the cut
+    falls (the probe: 11 % at the median period); the boom and the stick move by under 5 %."""
+    model, spec = two_rate
+    assert spec.soil_shift
+    batch = make_batch(model, 4, seed=5, spec=spec)
+    base = as_np(batched_rollout(model, batch, dataclasses.replace(spec, soil_shift=False)))
+    out = as_np(batched_rollout(model, batch, spec))
+    assert all(out[k].all() for k in ("contained", "eta_in", "w_in", "mismatch_in")) and not out["empty"].any()
+    cut = np.asarray(model.ref.in_cut)[:-1].reshape(-1, spec.n_sub).any(axis=1)
+    r = np.median(out["eta_halfwidth"][:, cut] / base["eta_halfwidth"][:, cut], axis=(0, 1))
+    assert r[2] < 0.95 and np.all(np.abs(r[:2] - 1) < 0.05), r
+
+
 def test_cost_floor_is_the_reach_of_the_half_interval_class():
     """monitor.cost_floor against an independent reference: for eta = 2h held constant, the
     point of the reach {int b u : |u| <= h} extreme in e has e = h int_0^Ts |[expm(A s) B]_e| ds
