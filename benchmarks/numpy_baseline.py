@@ -161,7 +161,7 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
     place of the envelope's. ``soil_shift`` (A71, with ``rate_strip``): the computed torque's soil
     estimate as a known shift, s = D_h^-1 tl^ at every substep; where that M' is tighter, the payload
     and rigid-body parts at max |a + s|, no part for the estimate's depth, B_d of -s added (scipy's
-    expm at the substeps' midpoints) and A61's known terms under a + s.
+    expm of the input held over each substep) and A61's known terms under a + s.
 
     Returns q (n, 3), delta_a (n, 3), cost_bound (n, 3), set supports (n, 3, M).
     """
@@ -306,11 +306,14 @@ def numpy_rollout(model, kc_k, rho_k, noise, x0, n_steps=None, n_sub=10, ts=0.1,
                     proj = b_mid[j] @ normals.T  # (Q, M)
                     w = (np.maximum(lo * proj, hi * proj).sum(axis=0) * ts / len(b_mid[j])
                          + 1e-3 * max(-lo, hi) * np.abs(proj).sum(axis=0) * ts / len(b_mid[j]) + 1e-15)
-                    if shift:
+                    if shift:  # the exact response to -s held over each substep, by scipy
                         a_c = np.array([[0.0, 1.0], [-kp[j], -kv[j]]])
-                        resp = sum(scipy.linalg.expm(a_c * (ts - (i + 0.5) * dt))[:, 1] * dt * -s_all[i, j]
+                        big = np.zeros((3, 3))
+                        big[:2, :2], big[1, 2] = a_c * dt, dt
+                        held = scipy.linalg.expm(big)[:2, 2]
+                        resp = sum(scipy.linalg.expm(a_c * (ts - (i + 1) * dt)) @ held * -s_all[i, j]
                                    for i in range(n_sub))
-                        w = w + normals @ resp + (1e-3 * np.abs(s_all[:, j]).max() * np.abs(proj).sum(axis=0)
+                        w = w + normals @ resp + (1e-9 * np.abs(s_all[:, j]).max() * np.abs(proj).sum(axis=0)
                                                   * ts / len(b_mid[j]))
                     h_pred[j] = h_pred[j] + (w - w_sup[k, j])
                 if rate_strip:  # A61: e_dot at the period's end from pairs of the period's samples

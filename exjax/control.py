@@ -93,6 +93,21 @@ def design_model(kp, kv, ts: float, two_rate: bool, n_quad: int = 400):
     return jax.vmap(one)(kp, kv)
 
 
+def held_responses(kp, kv, ts: float, n_sub: int):
+    """(3, n_sub, 2) per joint, the two-rate design model's exact response at the period's end to a
+    unit input held over substep i: expm(A (Ts - (i + 1) dt)) int_0^dt expm(A u) B du, dt = Ts / n_sub
+    (A71's known shift; ``design_model``'s b_s at midpoints times dt is this to O(kp dt^2))."""
+    dt = ts / n_sub
+
+    def one(p, v):
+        a = jnp.array([[0.0, 1.0], [-p, -v]])
+        big = jnp.zeros((3, 3)).at[:2, :2].set(a * dt).at[1, 2].set(dt)
+        held = jax.scipy.linalg.expm(big)[:2, 2]
+        return jax.vmap(lambda i: jax.scipy.linalg.expm(a * (ts - (i + 1) * dt)) @ held)(jnp.arange(n_sub))
+
+    return jax.vmap(one)(jnp.asarray(kp, float), jnp.asarray(kv, float))
+
+
 def _min_max_terms(verts, g_vec, p, r):
     """a, s (K,), c (K,) of f(da) = a da^2 + max_i (c_i - 2 s_i da), the objective of (17)."""
     pg = p @ g_vec

@@ -224,7 +224,7 @@ def narrowed(bounds, w_prior, k, cand, sums) -> PeriodBound:
                        jnp.zeros(3, bool))
 
 
-def shifted_bound(bounds, w_prior, k, s_sub, accel, sums, b_dt, normals, depths, payload_range) -> PeriodBound:
+def shifted_bound(bounds, w_prior, k, s_sub, accel, sums, held, normals, depths, payload_range) -> PeriodBound:
     """Period k's Omega_eta with the controller's own soil estimate as a known shift (A71), per
     joint where it is tighter than ``period_bound``'s; that one elsewhere.
 
@@ -234,17 +234,17 @@ def shifted_bound(bounds, w_prior, k, s_sub, accel, sums, b_dt, normals, depths,
     so m + s has the payload and rigid-body parts at a + s in place of a, the true force's soil
     part, and no part for the estimate's force: M'' = candidate at alpha'' = max |a + s| with the
     estimate's depth at 0 (its coefficient's whole part removed). eta + s then lies in
-    [lo, hi] narrowed by M - M'', and w_k in B_d of that plus sum_i b_dt,i (-s_i) (the midpoint
-    rule, as ``input_response_sums``, with its 1e-3 allowance on max |s|). s_sub (n, 3),
-    accel (n, 3) the commanded a, b_dt (3, n, 2) the design model's response to an input held
-    over each substep times dt, normals (M, 2) the template's; depths (2,) and payload_range as
-    ``period_bound``'s (A63, A70), both needed."""
+    [lo, hi] narrowed by M - M'', and w_k in B_d of that plus sum_i held_i (-s_i), the design
+    model's exact response to -s held over each substep (``control.held_responses``; 1e-9 of
+    max |s| int |n.b| for round-off). s_sub (n, 3), accel (n, 3) the commanded a, held (3, n, 2),
+    normals (M, 2) the template's; depths (2,) and payload_range as ``period_bound``'s (A63, A70),
+    both needed."""
     base = period_bound(bounds, w_prior, k, jnp.max(jnp.abs(accel), axis=0), sums, depths, payload_range)
     alt = period_bound(bounds, w_prior, k, jnp.max(jnp.abs(accel + s_sub), axis=0), sums,
                        depths.at[1].set(0.0), payload_range)
     use = alt.mismatch < base.mismatch  # alt is tighter than the a-priori M too: base.mismatch <= M
-    shift = jnp.einsum("jna,nj->ja", b_dt, -s_sub)  # (3, 2) the response to -s over the period
+    shift = jnp.einsum("jna,nj->ja", held, -s_sub)  # (3, 2) the response to -s over the period
     w_alt = (alt.w_support + shift @ normals.T
-             + 1e-3 * jnp.max(jnp.abs(s_sub), axis=0)[:, None] * sums[:, 2])
+             + 1e-9 * jnp.max(jnp.abs(s_sub), axis=0)[:, None] * sums[:, 2])
     return PeriodBound(jnp.where(use, alt.lo, base.lo), jnp.where(use, alt.hi, base.hi),
                        jnp.where(use[:, None], w_alt, base.w_support), jnp.where(use, alt.mismatch, base.mismatch), use)

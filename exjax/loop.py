@@ -235,7 +235,7 @@ def sample_depths(model, q_meas, th, thd, a, m_bound, dt):
 
 
 
-def close_period(model, spec, tmpl, sums, b_dt, k, i0, noise, cmd: Command, subs: Substeps, uses_sets: bool):
+def close_period(model, spec, tmpl, sums, held, k, i0, noise, cmd: Command, subs: Substeps, uses_sets: bool):
     """The estimator at the end of period k, with what its substeps showed: the period's
     Omega_eta from the |a| it commanded (A60), the depths its angle samples allow (A63) and the
     payload its model took (A70); the prediction for k + 1 with it, cut by the e_dot interval of
@@ -251,7 +251,7 @@ def close_period(model, spec, tmpl, sums, b_dt, k, i0, noise, cmd: Command, subs
     if spec.soil_shift and uses_sets:  # the soil estimate as a known shift where tighter (A71)
         if depths is None:
             raise ValueError("soil_shift needs the period's depth samples (depth_samples, with rate_strip; A71)")
-        dis = eta_period.shifted_bound(model.bounds, w_prior, k, subs.s_hat, subs.accel, sums, b_dt, tmpl.normals,
+        dis = eta_period.shifted_bound(model.bounds, w_prior, k, subs.s_hat, subs.accel, sums, held, tmpl.normals,
                                        depths, pay)
     else:
         dis = eta_period.period_bound(model.bounds, w_prior, k, jnp.max(jnp.abs(subs.accel), axis=0), sums, depths,
@@ -307,6 +307,7 @@ def rollout(model, sample, spec=None):
     p = ctl.p_blocks(model.ctrl.gains)  # the cost's P blocks: once per rollout, not per period
     g = model.ctrl.gains  # the design model's response to eta held over each substep (the cost's floor)
     b_dt = ctl.design_model(g.kp, g.kv, spec.ts, spec.two_rate, n_quad=spec.n_sub)[2] * (spec.ts / spec.n_sub)
+    held = ctl.held_responses(g.kp, g.kv, spec.ts, spec.n_sub) if spec.soil_shift else None  # A71's shift
     sums = eta_period.input_response_sums(tmpl, ctl.design_model(g.kp, g.kv, spec.ts, spec.two_rate)[2], spec.ts)
 
     def period(carry, xs):
@@ -318,7 +319,7 @@ def rollout(model, sample, spec=None):
         post, contained, margin = ctrl.estimate(model, spec, tmpl, h_pred, meas, x_true, i0)
         cmd = ctrl.command(model, spec, tmpl, p, post, meas, k, i0, h_pred)
         y1, obs1, subs = inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd, ctrl.inner_loop)
-        h_next, dis, cut_empty, rate = close_period(model, spec, tmpl, sums, b_dt, k, i0, noise, cmd, subs,
+        h_next, dis, cut_empty, rate = close_period(model, spec, tmpl, sums, held, k, i0, noise, cmd, subs,
                                                     ctrl.uses_sets)
         out = mon.record(model, spec, tmpl, p, b_dt, arm, k, i0, y, y1, obs1, x_true, meas, post, contained, margin,
                          cmd, subs, dis, cut_empty, rate)

@@ -55,7 +55,8 @@ def test_the_shift_is_the_design_models_exact_response_and_is_taken_where_tighte
     """``shifted_bound`` on a period whose estimate sits 0.3 m deep: where the estimate's soil part
     is what the alternative drops (stick, bucket), the shift is taken and the interval narrows by
     that part; B_d of it holds the design model's exact response to -s held over each substep
-    (scipy's expm, not the midpoint rule), within the 1e-3 allowance; where there is none
+    (scipy's expm) to round-off, for the default's gains and for stiffer ones on a coarser grid,
+    where the midpoint rule would miss it by more than 1e-3 of it; where there is none
     (the boom), the period's bound is ``period_bound``'s."""
     cfg = two_rate_config()
     kp, kv, ts, n = np.array(cfg.kp), np.array(cfg.kv), cfg.ts, cfg.n_sub
@@ -63,7 +64,7 @@ def test_the_shift_is_the_design_models_exact_response_and_is_taken_where_tighte
     tmpl = sets.make_template(cfg.n_dirs, ts)
     normals = np.asarray(tmpl.normals)
     sums = ep.input_response_sums(tmpl, ctl.design_model(kp, kv, ts, True)[2], ts)
-    b_dt = np.asarray(ctl.design_model(kp, kv, ts, True, n_quad=n)[2]) * dt
+    held = np.asarray(ctl.held_responses(kp, kv, ts, n))
     m_a, pad = np.array([40.0, 300.0, 1300.0]), np.array([80.0, 90.0, 450.0])
     soil = np.array([[[0.0, 100.0, 900.0], [0.0, 80.0, 700.0]]])  # per metre, true and estimated depth
     fake = types.SimpleNamespace(mismatch_bound=m_a[None], post_const=(m_a - 1.0)[None], post_gain=np.zeros((1, 3, 3)),
@@ -74,7 +75,7 @@ def test_the_shift_is_the_design_models_exact_response_and_is_taken_where_tighte
     s_sub = rng.uniform(-1, 1, (n, 3)) * np.array([1.0, 20.0, 150.0]) + np.array([0.0, 5.0, 60.0])
     accel = rng.uniform(-1, 1, (n, 3)) * 10.0
     depths, pay = jnp.array([0.4, 0.3]), (0.0, 0.0)
-    got = ep.shifted_bound(fake, w_prior, 0, s_sub, accel, sums, b_dt, normals, depths, pay)
+    got = ep.shifted_bound(fake, w_prior, 0, s_sub, accel, sums, held, normals, depths, pay)
     base = ep.period_bound(fake, w_prior, 0, np.abs(accel).max(0), sums, depths, pay)
     alt = ep.period_bound(fake, w_prior, 0, np.abs(accel + s_sub).max(0), sums, depths.at[1].set(0.0), pay)
     np.testing.assert_array_equal(np.asarray(got.shifted), [False, True, True])
@@ -89,6 +90,17 @@ def test_the_shift_is_the_design_models_exact_response_and_is_taken_where_tighte
         exact = sum(scipy.linalg.expm(a_c * (ts - (i + 1) * dt)) @ held * (-s_sub[i, j]) for i in range(n))
         added = np.asarray(got.w_support)[j] - np.asarray(alt.w_support)[j]
         assert np.all(added >= normals @ exact)  # sound: B_d of the shift holds the exact response
-        assert np.all(added - normals @ exact <= 2e-3 * np.abs(s_sub[:, j]).max() * np.asarray(sums)[j, 2] + 1e-12)
+        assert np.all(added - normals @ exact <= 2e-9 * np.abs(s_sub[:, j]).max() * np.asarray(sums)[j, 2] + 1e-12)
         # the shift with its sign reversed would not hold it
         assert np.any(normals @ (-exact) + 1e-3 * np.abs(s_sub[:, j]).max() * np.asarray(sums)[j, 2] < normals @ exact)
+    # stiffer gains on a coarser grid: the exact response where the midpoint rule errs by over 1e-3
+    kp2, kv2, n2 = np.full(3, 3600.0), np.full(3, 120.0), 10
+    h2 = np.asarray(ctl.held_responses(kp2, kv2, ts, n2))
+    mid = np.asarray(ctl.design_model(kp2, kv2, ts, True, n_quad=n2)[2]) * (ts / n2)
+    a_c = np.array([[0.0, 1.0], [-kp2[0], -kv2[0]]])
+    big = np.zeros((3, 3))
+    big[:2, :2], big[1, 2] = a_c * ts / n2, ts / n2
+    ref = np.stack([scipy.linalg.expm(a_c * (ts - (i + 1) * ts / n2)) @ scipy.linalg.expm(big)[:2, 2]
+                    for i in range(n2)])
+    np.testing.assert_allclose(h2[0], ref, rtol=1e-9, atol=1e-15)
+    assert np.abs(mid[0] - ref).sum() > 1e-3 * np.abs(ref).sum()
