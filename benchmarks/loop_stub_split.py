@@ -44,9 +44,9 @@ def cheap_ctc(model, spec, i, qh, qdh, a, m):
     return 1e3 * a + qh
 
 
-def cheap_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, da):
+def cheap_record(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, da, s_hat):
     z = jnp.abs(a - qdd)
-    return z, z, z, tau, tl, a, z, jnp.sum(z), jnp.stack([z, z]), jnp.stack([z] * 5)
+    return z, z, z, z + s_hat, tau, tl, a, z, jnp.sum(z), jnp.stack([z, z]), jnp.stack([z] * 5)
 
 
 def cheap_depths(model, q_meas, th, thd, a, m_bound, dt):

@@ -139,10 +139,15 @@ def saturate(model, tau):
     return jnp.clip(tau, -model.ctrl.torque_limit, model.ctrl.torque_limit)
 
 
+def _soil_rates(model, spec, i, qdh):
+    """The joint rates the computed torque's soil estimate takes its direction from (``spec.soil_ff``)."""
+    return model.ref.qd[i] if spec.soil_ff is SoilFeedforward.PLAN else qdh
+
+
 def _ctc(model, spec, i, qh, qdh, a, payload_hat):
     """Computed torque at the estimate; its soil force's direction as ``spec.soil_ff`` says."""
-    qd_soil = model.ref.qd[i] if spec.soil_ff is SoilFeedforward.PLAN else None
-    return ctl.computed_torque(model.arm_nom, model.ctrl.soil, model.ctrl.kc_nom, qh, qdh, a, payload_hat, qd_soil)
+    return ctl.computed_torque(model.arm_nom, model.ctrl.soil, model.ctrl.kc_nom, qh, qdh, a, payload_hat,
+                               _soil_rates(model, spec, i, qdh))
 
 
 def soil_accel(model, spec, i, qh, qdh, payload_hat):
@@ -150,8 +155,7 @@ def soil_accel(model, spec, i, qh, qdh, payload_hat):
     own mass matrix (A71; zero unless ``spec.soil_shift``). Known to the controller."""
     if not spec.soil_shift:
         return jnp.zeros_like(qh)
-    qd_soil = model.ref.qd[i] if spec.soil_ff is SoilFeedforward.PLAN else qdh
-    tl = soil_mod.load_torque(model.arm_nom, model.ctrl.soil, qh, qd_soil, model.ctrl.kc_nom)
+    tl = soil_mod.load_torque(model.arm_nom, model.ctrl.soil, qh, _soil_rates(model, spec, i, qdh), model.ctrl.kc_nom)
     return dyn.solve3(dyn.mass_matrix(model.arm_nom, qh, payload_hat), tl)
 
 
@@ -208,7 +212,7 @@ def inner_period(model, sample, spec, arm, y, obs, noise, i0, cmd: Command, inne
                           s_hat)
         depths = jnp.append(depths, soil.ground_z - tip_i[1])  # and the true one, for the monitor
         # the tip error as a vector: the monitor's record takes the contour error from it
-        return (y_next, obs), Substeps(*rec[:10], tau_cmd, tip_i - model.ref.tip[i], depths, m_use, rec[10], s_hat)
+        return (y_next, obs), Substeps(*rec, tau_cmd, tip_i - model.ref.tip[i], depths, m_use, s_hat)
 
     (y1, obs), subs = jax.lax.scan(sub, (y, obs), jnp.arange(spec.n_sub))
     return y1, obs, subs

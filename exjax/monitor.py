@@ -49,8 +49,8 @@ def payload_premise(b, k, m_true, m_use):
 
 def substep(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th_i, thd_i, da, s_hat):
     """The monitor at one substep: eta, the mismatch (at the start, and the largest |a - qdd| over
-    every integrator stage: A61's premise), the tube and the premises; last, the largest
-    |a + s_hat - qdd| over the stages (A71's premise, s_hat the soil estimate's acceleration)."""
+    every integrator stage: A61's premise, and of |a + s_hat - qdd|: A71's, s_hat the soil estimate's
+    acceleration), the tube and the premises: the first fields of ``records.Substeps``, in order."""
     g, soil = model.ctrl.gains, model.soil
     mismatch = a - qdd  # commanded minus realised acceleration
     e_i = model.ref.q[i] - y.q
@@ -82,8 +82,8 @@ def substep(model, spec, arm, y, i, a, qdd, qdd_range, tl, tip_i, tau, m_use, th
         m_fric = dyn.solve3(d_true, dyn.friction(arm, y.qd) - dyn.friction(model.arm_nom, thd_i))
         prem = jnp.concatenate([prem, jnp.stack([jnp.abs(m_soil), jnp.abs(m_fric),
                                                  jnp.abs(mismatch - m_soil - m_fric), v_i, th_i - y.q, thd_i - y.qd])])
-    return (eta, mismatch, jnp.maximum(a - qdd_range[0], qdd_range[1] - a), tau, tl, a, e_i, tip_err_i, tube_r, prem,
-            jnp.maximum(a + s_hat - qdd_range[0], qdd_range[1] - a - s_hat))
+    return (eta, mismatch, jnp.maximum(a - qdd_range[0], qdd_range[1] - a),
+            jnp.maximum(a + s_hat - qdd_range[0], qdd_range[1] - a - s_hat), tau, tl, a, e_i, tip_err_i, tube_r, prem)
 
 
 def cost_floor(b_dt, p, eta, da, r):

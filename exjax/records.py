@@ -36,6 +36,8 @@ class Substeps(NamedTuple):
     eta: jnp.ndarray
     mismatch: jnp.ndarray  # a - qdd at the substep's start
     mismatch_stages: jnp.ndarray  # the largest |a - qdd| over the integrator's stages (A61's premise)
+    # (n_sub, 3) the largest |a + s - qdd| over the integrator's stages (A71's premise; s = 0 without it)
+    mismatch_shift: jnp.ndarray
     tau: jnp.ndarray
     tau_load: jnp.ndarray
     accel: jnp.ndarray
@@ -48,8 +50,6 @@ class Substeps(NamedTuple):
     # (n_sub, 3) ground - teeth height [m]: A63's bound for the true state, the estimate's, the true (inf: none)
     depths: jnp.ndarray
     m_use: jnp.ndarray  # (n_sub,) the payload the controller's model took [kg] (A70)
-    # (n_sub, 3) the largest |a + s - qdd| over the integrator's stages (A71's premise; s = 0 without it)
-    mismatch_shift: jnp.ndarray
     s_hat: jnp.ndarray  # (n_sub, 3) the soil estimate's acceleration s = D_h^-1 tl^ (A71; 0 without soil_shift)
 
 
